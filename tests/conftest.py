@@ -1,0 +1,14 @@
+"""Test isolation: every test process keeps DDS on loopback, on a domain of its own, with
+ROS logs in a temporary folder. Set before anything imports rclpy."""
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+os.environ.setdefault('ROS_LOG_DIR', tempfile.mkdtemp(prefix='flexcart-test-roslog-'))
+for p in (ROOT / 'tools', ROOT / 'ros2_ws' / 'src' / 'flexcart_plant', ROOT / 'ros2_ws' / 'src' / 'flexcart_controller'):
+    if str(p) not in sys.path:
+        sys.path.append(str(p))

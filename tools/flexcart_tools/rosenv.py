@@ -1,0 +1,95 @@
+"""The ROS environment of a flexcart checkout, computed rather than sourced.
+
+`environment()` gives the variables a process needs to import rclpy and flexcart_msgs and to
+find the workspace packages: what sourcing install/setup.bash plus the venv would give, and
+the project's network hygiene (DDS discovery on loopback unless the user asks otherwise).
+"""
+from __future__ import annotations
+
+import os
+import shlex
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+VENV = ROOT / '.venv'
+WS_INSTALL = ROOT / 'ros2_ws' / 'install'
+WS_PACKAGES = ('flexcart_msgs', 'flexcart_plant', 'flexcart_controller')
+PY_SITE = f'lib/python{sys.version_info.major}.{sys.version_info.minor}/site-packages'
+# Set by the bootstrapper of the ROS wheels once it has rebuilt LD_LIBRARY_PATH; a child that
+# inherits it but gets another LD_LIBRARY_PATH cannot load rclpy, so children start without it.
+BOOTSTRAP_GUARD = '_ROS_WHEELS_BOOTSTRAP_COMPLETE'
+MARKER = 'FLEXCART_ENV'
+
+# The only way to widen DDS discovery: FLEXCART_DISCOVERY_RANGE (or `flexcart --discovery-range`).
+# An inherited ROS_AUTOMATIC_DISCOVERY_RANGE is overridden, because the default range sends
+# discovery packets out of the machine's network interface.
+DEFAULT_DISCOVERY_RANGE = 'LOCALHOST'
+
+
+def _join(front: list[str], existing: str | None) -> str:
+    parts = [p for p in front if p]
+    for p in (existing or '').split(os.pathsep):
+        if p and p not in parts:
+            parts.append(p)
+    return os.pathsep.join(parts)
+
+
+def _python_paths(prefix: Path) -> list[str]:
+    """site-packages of an installed package, plus the target of its egg-link if it has one.
+
+    `colcon build --symlink-install` installs ament_python packages as an egg-link to
+    build/<pkg> (which symlinks the sources); a PYTHONPATH entry does not read .egg-link files,
+    so the target is added explicitly.
+    """
+    site = prefix / PY_SITE
+    paths = [str(site)]
+    for link in sorted(site.glob('*.egg-link')) if site.is_dir() else []:
+        target = link.read_text().splitlines()[0].strip()
+        if target:
+            paths.append(target)
+    return paths
+
+
+def environment(base: dict[str, str] | None = None, discovery_range: str | None = None) -> dict[str, str]:
+    """A copy of `base` (default os.environ) with the flexcart ROS environment applied."""
+    env = dict(os.environ if base is None else base)
+    pkgs = [WS_INSTALL / p for p in WS_PACKAGES]
+    env['AMENT_PREFIX_PATH'] = _join([str(p) for p in pkgs] + [str(VENV)], env.get('AMENT_PREFIX_PATH'))
+    env['PYTHONPATH'] = _join([d for p in pkgs for d in _python_paths(p)] + [str(ROOT / 'tools')],
+                              env.get('PYTHONPATH'))
+    env['LD_LIBRARY_PATH'] = _join([str(WS_INSTALL / 'flexcart_msgs' / 'lib')], env.get('LD_LIBRARY_PATH'))
+    env['PATH'] = _join([str(VENV / 'bin')], env.get('PATH'))
+    env['RMW_IMPLEMENTATION'] = 'rmw_fastrtps_cpp'
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = (discovery_range or env.get('FLEXCART_DISCOVERY_RANGE')
+                                            or DEFAULT_DISCOVERY_RANGE)
+    env.pop('ROS_LOCALHOST_ONLY', None)  # deprecated; the range above says it
+    env.pop(BOOTSTRAP_GUARD, None)
+    env[MARKER] = str(ROOT)
+    return env
+
+
+def ensure_environment() -> None:
+    """Re-exec this process once with the flexcart environment if it does not have it yet."""
+    if os.environ.get(MARKER) == str(ROOT) and os.environ.get(BOOTSTRAP_GUARD):
+        return
+    os.execve(sys.executable, sys.orig_argv, environment())
+
+
+def child_environment(**overrides: str) -> dict[str, str]:
+    """The environment for a node or recorder process started by the tools."""
+    env = environment()
+    env.update({k: str(v) for k, v in overrides.items()})
+    return env
+
+
+EXPORTED = ('AMENT_PREFIX_PATH', 'PYTHONPATH', 'LD_LIBRARY_PATH', 'PATH', 'RMW_IMPLEMENTATION',
+            'ROS_AUTOMATIC_DISCOVERY_RANGE', MARKER)
+
+
+def shell_exports(env: dict[str, str] | None = None) -> str:
+    env = env or environment()
+    lines = [f'export {k}={shlex.quote(env[k])}' for k in EXPORTED]
+    # Variables the current shell might carry that would break rclpy in children.
+    lines.append(f'unset {BOOTSTRAP_GUARD} ROS_LOCALHOST_ONLY')
+    return '\n'.join(lines)
