@@ -1,0 +1,116 @@
+"""The set-up is real: custom messages import and cross a real rclpy publisher/subscriber pair,
+and the node executables are installed where `ros2 run` looks for them."""
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+INSTALL = ROOT / 'ros2_ws' / 'install'
+
+
+def test_node_executables_are_where_ros2_run_looks():
+    for pkg, exe in (('flexcart_plant', 'plant_node'), ('flexcart_controller', 'pd_controller')):
+        path = INSTALL / pkg / 'lib' / pkg / exe
+        assert path.is_file() and os.access(path, os.X_OK), path
+        assert path.read_text().startswith('#!' + str(ROOT / '.venv' / 'bin' / 'python')), path
+
+
+def test_parameters_file_is_installed_in_share():
+    installed = INSTALL / 'flexcart_plant' / 'share' / 'flexcart_plant' / 'config' / 'rig.yaml'
+    source = ROOT / 'ros2_ws' / 'src' / 'flexcart_plant' / 'config' / 'rig.yaml'
+    assert installed.read_text() == source.read_text()
+
+
+def test_discovery_is_confined_to_loopback_in_tests():
+    assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+
+
+def test_flexcart_env_prints_exports_that_let_a_plain_shell_import_the_messages(tmp_path):
+    exports = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'env'], capture_output=True, text=True,
+                             check=True).stdout
+    assert 'export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST' in exports
+    script = exports + f'\nexport ROS_LOG_DIR={tmp_path}\n' + \
+        'python -c "from flexcart_msgs.msg import EncoderCounts; import rclpy; print(EncoderCounts(counts=[3, -4]).counts.tolist())"'
+    clean_env = {'PATH': '/usr/bin:/bin', 'HOME': os.environ.get('HOME', '/root')}
+    out = subprocess.run(['bash', '-c', script], capture_output=True, text=True, env=clean_env, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == '[3, -4]'
+
+
+def test_custom_messages_round_trip_through_rclpy_pub_sub():
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        pub_node = Node('setup_test_pub', context=ctx)
+        sub_node = Node('setup_test_sub', context=ctx)
+        received = {'encoder': [], 'command': [], 'state': []}
+        sub_node.create_subscription(EncoderCounts, 'encoder', received['encoder'].append, 10)
+        sub_node.create_subscription(MotorCommand, 'motor_command', received['command'].append, 10)
+        sub_node.create_subscription(PlantState, 'plant_state', received['state'].append, 10)
+        enc_pub = pub_node.create_publisher(EncoderCounts, 'encoder', 10)
+        cmd_pub = pub_node.create_publisher(MotorCommand, 'motor_command', 10)
+        state_pub = pub_node.create_publisher(PlantState, 'plant_state', 10)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(pub_node)
+        executor.add_node(sub_node)
+
+        enc = EncoderCounts(sample=7, counts=[123456, -2**23])
+        cmd = MotorCommand(voltage=-4.99755859375, sample=7)
+        state = PlantState(sample=7, position=[0.01, 0.02], velocity=[-0.5, 0.25], current=0.75,
+                           voltage=4.9951171875, power=3.746337890625, commanded_voltage=5.2,
+                           at_end_stop=[False, True], command_timed_out=False, rejected_commands=3)
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and not all(received.values()):
+            enc_pub.publish(enc)
+            cmd_pub.publish(cmd)
+            state_pub.publish(state)
+            executor.spin_once(timeout_sec=0.05)
+        executor.shutdown()
+        got_enc, got_cmd, got_state = received['encoder'][0], received['command'][0], received['state'][0]
+        assert got_enc.sample == 7 and list(got_enc.counts) == [123456, -2**23]
+        assert got_cmd.voltage == -4.99755859375 and got_cmd.sample == 7
+        assert list(got_state.position) == [0.01, 0.02] and list(got_state.velocity) == [-0.5, 0.25]
+        assert got_state.power == 3.746337890625 and list(got_state.at_end_stop) == [False, True]
+        assert got_state.rejected_commands == 3
+        pub_node.destroy_node()
+        sub_node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
+def test_second_setup_run_skips_the_work_already_done():
+    out = subprocess.run(['bash', str(ROOT / 'scripts' / 'setup.sh')], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert 'installing' not in out.stdout and 'colcon build' not in out.stdout, out.stdout
+    assert 'ready' in out.stdout
+
+
+def _pins(path):
+    pins = {}
+    for line in path.read_text().splitlines():
+        line = line.split('#', 1)[0].strip()
+        if line:
+            name, _, version = line.partition('==')
+            assert version, f'{path.name}: {line!r} is not pinned with =='
+            pins[name.lower().replace('_', '-')] = version
+    return pins
+
+
+def test_every_requirement_is_pinned_and_agrees_with_the_constraints():
+    reqs = _pins(ROOT / 'requirements' / 'requirements.txt')
+    cons = _pins(ROOT / 'requirements' / 'constraints.txt')
+    assert 'ros-jazzy-rclpy' in reqs and 'ros-jazzy-common-interfaces' in reqs
+    for name, version in reqs.items():
+        assert cons.get(name) == version, name
