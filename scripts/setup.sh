@@ -17,6 +17,11 @@ step=""
 fail() { echo "flexcart setup: FAILED at step '$step'${1:+: $1}" >&2; exit 1; }
 trap 'fail' ERR
 say() { echo "flexcart setup: $*"; }
+# pip, quiet, without the noise of this machine's find-links that do not exist; its own status.
+quiet_pip() {
+  { "$PY" -m pip --disable-pip-version-check -q "$@" 2>&1 | grep -v "^WARNING: Location 'file:"; \
+    return "${PIPESTATUS[0]}"; }
+}
 hash_of() { cat "$@" | sha256sum | cut -d' ' -f1; }
 
 step="find python3.11"
@@ -36,13 +41,12 @@ step="install pinned wheels"
 REQ_HASH=$(hash_of requirements/requirements.txt requirements/constraints.txt)
 if [ "$(cat "$VENV/.stamp-requirements" 2>/dev/null)" != "$REQ_HASH" ]; then
   say "installing pinned wheels (requirements/requirements.txt, constraints.txt) ..."
-  "$PY" -m pip install --disable-pip-version-check -q \
-      -c requirements/constraints.txt -r requirements/requirements.txt 2>&1 \
-    | grep -v "^WARNING: Location 'file:" || true
-  # pip's status is lost in the pipe above: check the result explicitly.
+  if ! quiet_pip install -c requirements/constraints.txt -r requirements/requirements.txt; then
+    fail "pip install failed (is the package index reachable?)"
+  fi
   "$PY" -m pip check >/dev/null || fail "pip check reports broken requirements"
-  "$PY" -c 'import numpy, scipy, control, rosbags, yaml, matplotlib, sympy, catkin_pkg' \
-    || fail "pinned packages did not install (is the package index reachable?)"
+  "$PY" -c 'import numpy, scipy, control, rosbags, yaml, matplotlib, sympy, catkin_pkg' 2>/dev/null \
+    || fail "pinned packages are not importable after pip install"
   rm -f "$VENV/.stamp-cmake-fix" "$VENV/.stamp-tools"
   echo "$REQ_HASH" > "$VENV/.stamp-requirements"
 fi
@@ -66,9 +70,8 @@ step="install the flexcart tool"
 TOOLS_HASH=$(hash_of tools/pyproject.toml)
 if [ "$(cat "$VENV/.stamp-tools" 2>/dev/null)" != "$TOOLS_HASH" ]; then
   say "installing tools/ (editable; console script .venv/bin/flexcart)"
-  "$PY" -m pip install --disable-pip-version-check -q --no-deps --no-build-isolation -e tools 2>&1 \
-    | grep -v "^WARNING: Location 'file:" || true
-  [ -x "$VENV/bin/flexcart" ] || fail ".venv/bin/flexcart was not installed"
+  quiet_pip install --no-deps --no-build-isolation -e tools && [ -x "$VENV/bin/flexcart" ] \
+    || fail ".venv/bin/flexcart was not installed"
   echo "$TOOLS_HASH" > "$VENV/.stamp-tools"
 fi
 
