@@ -182,7 +182,8 @@ def load_params(path: str | os.PathLike | None = None, n_carts: int | None = Non
 
 def with_n_carts(params: RigParams, n_carts: int) -> RigParams:
     """A chain of n_carts: extra carts copy the last cart, extra couplings the last coupling."""
-    if not isinstance(n_carts, int) or n_carts < 1:
+    # bool is an int subclass: True would silently mean a 1-cart chain.
+    if isinstance(n_carts, bool) or not isinstance(n_carts, int) or n_carts < 1:
         raise ParamsError(f'carts: must be an integer >= 1, got {n_carts!r}')
     n = params.n_carts
     if n_carts == n:
