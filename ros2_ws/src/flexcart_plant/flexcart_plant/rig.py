@@ -262,11 +262,20 @@ class Rig:
         n = self.n_carts
         return float(self._A[n + k] @ x + self._B[n + k, 0] * u)
 
+    def _pull(self, x: np.ndarray, u: float, k: int, side: float) -> float:
+        """How hard cart k is pulled away from its stop on `side` (m/s^2; > 0 releases it).
+
+        Forces that cancel (a chain at rest against a stop) leave round-off of either sign; a
+        pull below 1e-9 of the size of the terms is treated as none, so resting carts stay put.
+        """
+        n = self.n_carts
+        scale = float(np.abs(self._A[n + k]) @ np.abs(x) + abs(self._B[n + k, 0] * u))
+        return -side * self._acceleration(x, u, k) - 1e-9 * scale
+
     def _release_pulled(self, x: np.ndarray, u: float) -> None:
         """Free the held carts whose net force now pulls them away from their stop."""
         for k in sorted(self._held):
-            side = math.copysign(1.0, x[k])
-            if side * self._acceleration(x, u, k) < 0.0:
+            if self._pull(x, u, k, math.copysign(1.0, x[k])) > 0.0:
                 self._held = self._held - {k}
 
     def _solution(self, x0: np.ndarray, u: float, held: frozenset, h: float) -> np.ndarray:
@@ -283,8 +292,7 @@ class Rig:
         events = []
         for k in range(n):
             if k in held:
-                side = math.copysign(1.0, x_end[k])
-                if side * self._acceleration(x_end, u, k) < 0.0:
+                if self._pull(x_end, u, k, math.copysign(1.0, x_end[k])) > 0.0:
                     events.append(('release', k))
             elif abs(x_end[k]) > self.stop:
                 events.append(('hit', k))
@@ -295,7 +303,7 @@ class Rig:
             x = self._solution(x0, u, held, h) if h > 0 else x0
             if kind == 'hit':
                 return abs(x[k]) - self.stop
-            return -side * self._acceleration(x, u, k)
+            return self._pull(x, u, k, side)
         return g
 
     def _advance(self, u: float) -> None:
