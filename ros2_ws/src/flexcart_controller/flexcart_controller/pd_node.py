@@ -1,0 +1,275 @@
+"""The PD controller node: non-collocated PD on the last (passive) cart's encoder.
+
+A thin ROS shell around `flexcart_controller.pd.DiscretePD` (ramp-invariant discretization of
+the filtered PD, saturated at +-voltage_limit): EncoderCounts in, MotorCommand out.
+
+Topics (relative): subscribes `encoder` (flexcart_msgs/EncoderCounts), publishes
+`motor_command` (flexcart_msgs/MotorCommand).
+
+Modes:
+    realtime  a wall timer at `rate` computes u from the latest encoder sample; no sample for
+              `encoder_timeout` (s) -> 0 V, logged once (and again when samples come back).
+    lockstep  every encoder sample k with k % D == 0 (D = plant_rate / rate) is answered with
+              MotorCommand.sample = k, computed from that sample's counts: exactly the offline loop
+              `if k % D == 0: u = pd.update(r, counts[-1] * resolution)`. A duplicate of a sample
+              already answered is answered again with the same voltage (no second PD update), so
+              the plant may re-publish a pending sample safely.
+Run-time changes (validated, the old value kept on refusal): kp, kd, setpoint.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from flexcart_msgs.msg import EncoderCounts, MotorCommand
+
+from .pd import DERIVATIVE_ON, PD_FORMS, DiscretePD
+
+ENCODER_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+COMMAND_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+MODES = ('lockstep', 'realtime')
+RUNTIME_PARAMETERS = ('kp', 'kd', 'setpoint')
+# Declared ranges (also the run-time validation).
+KP_RANGE = (-1000.0, 1000.0)     # V/m
+KD_RANGE = (-100.0, 100.0)       # V*s/m
+SETPOINT_RANGE = (-0.5, 0.5)     # m (the travel is 0.814 m)
+
+
+class NodeConfigError(Exception):
+    """A parameter is invalid at start-up; the message is one line naming it."""
+
+
+def _default_resolution() -> tuple[float, int]:
+    """(encoder_resolution m/count, n_carts) from the shipped params file, if it can be found."""
+    try:
+        from flexcart_plant.params import load_params
+        p = load_params()
+        return p.encoder_resolution, p.n_carts
+    except Exception:  # no flexcart_plant on the path: the rig's values
+        return 2.275e-5, 2
+
+
+class PDControllerNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__('flexcart_pd_controller', **kwargs)
+        try:
+            self._declare_all()
+        except rclpy.exceptions.ParameterException as exc:
+            raise NodeConfigError(str(exc)) from None
+        try:
+            self.pd = DiscretePD(self.kp, self.kd, tau=self.tau, dt=1.0 / self.rate, form=self.pd_form,
+                                 voltage_limit=self.voltage_limit, derivative_on=self.derivative_on)
+        except ValueError as exc:
+            raise NodeConfigError(str(exc)) from None
+
+        self.pub = self.create_publisher(MotorCommand, 'motor_command', COMMAND_QOS)
+        self.sub = self.create_subscription(EncoderCounts, 'encoder', self._on_encoder, ENCODER_QOS)
+        self.wall = Clock(clock_type=ClockType.STEADY_TIME)
+
+        self.latest_counts = None          # counts of the latest encoder sample (realtime)
+        self.latest_sample = 0
+        self.latest_wall = None            # time.monotonic() of its arrival
+        self.encoder_lost = False          # commanding 0 V for lack of samples (logged once)
+        self.rejected = 0                  # EncoderCounts with the wrong number of carts
+        self._rejecting = False
+        self.answered_sample = None        # lockstep: last sample answered, and its command
+        self.answered_voltage = 0.0
+        self.deferred = []                 # lockstep: commands waiting for subscribers
+        self.commands_sent = 0
+
+        if self.mode == 'realtime':
+            self.timer = self.create_timer(1.0 / self.rate, self._on_timer, clock=self.wall)
+        else:
+            self.timer = self.create_timer(0.005, self._flush_deferred, clock=self.wall)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.get_logger().info(
+            f'PD up: kp {self.kp:g} V/m, kd {self.kd:g} V*s/m, tau {self.tau:g} s, {self.pd_form}, '
+            f'setpoint {self.setpoint:g} m, {self.rate:g} Hz, mode {self.mode}'
+            + (f' (D = {self.decimation})' if self.mode == 'lockstep' else ''))
+
+    # ---------------------------------------------------------------- parameters
+    def _declare(self, name, default, description, *, floats=None, ints=None, read_only=True,
+                 choices=None):
+        desc = ParameterDescriptor(description=description, read_only=read_only)
+        if floats is not None:
+            desc.floating_point_range = [FloatingPointRange(from_value=float(floats[0]),
+                                                            to_value=float(floats[1]), step=0.0)]
+        if ints is not None:
+            desc.integer_range = [IntegerRange(from_value=ints[0], to_value=ints[1], step=1)]
+        if choices is not None:
+            desc.additional_constraints = 'one of: ' + ', '.join(choices)
+        value = self.declare_parameter(name, default, desc).value
+        if isinstance(value, float) and not math.isfinite(value):
+            raise NodeConfigError(f'parameter {name}: must be finite, got {value!r}')
+        if choices is not None and value not in choices:
+            raise NodeConfigError(f'parameter {name}: must be one of {", ".join(choices)}, got {value!r}')
+        return value
+
+    def _declare_all(self) -> None:
+        res, n_carts = _default_resolution()
+        self.kp = self._declare('kp', 20.0, 'proportional gain (V/m)', floats=KP_RANGE, read_only=False)
+        self.kd = self._declare('kd', 1.0, 'derivative gain (V*s/m)', floats=KD_RANGE, read_only=False)
+        self.tau = self._declare('tau', 0.005, 'derivative filter time constant (s)', floats=(1e-5, 10.0))
+        self.pd_form = self._declare('pd_form', 'filtered-derivative',
+                                     'filtered-derivative: Kp + Kd s/(tau s + 1); '
+                                     'filtered-pd: (Kp + Kd s)/(tau s + 1)', choices=PD_FORMS)
+        self.setpoint = self._declare('setpoint', 0.0, 'reference position of the last cart, from its '
+                                      'start-up position (m)', floats=SETPOINT_RANGE, read_only=False)
+        self.rate = self._declare('rate', 500.0, 'controller rate (Hz)', floats=(1.0, 100000.0))
+        self.voltage_limit = self._declare('voltage_limit', 5.0, 'output saturation +-voltage_limit (V)',
+                                           floats=(1e-3, 100.0))
+        self.derivative_on = self._declare('derivative_on', 'error', "derivative on the 'error' or the "
+                                           "'measurement' (no derivative kick)", choices=DERIVATIVE_ON)
+        self.encoder_timeout = self._declare('encoder_timeout', 0.1, 'no encoder sample for this long '
+                                             '-> 0 V (s, realtime)', floats=(1e-4, 3600.0))
+        self.encoder_resolution = self._declare('encoder_resolution', float(res),
+                                                'encoder resolution (m/count)', floats=(1e-12, 1.0))
+        self.n_carts = self._declare('n_carts', int(n_carts), 'expected number of carts in EncoderCounts; '
+                                     'the last one is controlled', ints=(1, 100))
+        self.mode = self._declare('mode', 'lockstep', "'lockstep' (answer the plant's samples) or "
+                                  "'realtime' (wall timer)", choices=MODES)
+        self.plant_rate = self._declare('plant_rate', 1000.0, 'plant step rate (Hz); lockstep D = '
+                                        'plant_rate / rate', floats=(1.0, 1e6))
+        ratio = self.plant_rate / self.rate
+        if self.mode == 'lockstep' and (abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1):
+            raise NodeConfigError(f'parameter rate: plant_rate / rate must be a positive integer, got '
+                                  f'{self.plant_rate:g} / {self.rate:g} = {ratio:g}')
+        self.decimation = max(1, int(round(ratio)))
+        self.wait_subscribers = self._declare(
+            'wait_subscribers', 1, 'lockstep: hold commands until motor_command has this many '
+            'subscribers (plant [+ recorder])', ints=(0, 100))
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        changes = {}
+        for p in params:
+            if p.name not in RUNTIME_PARAMETERS:
+                if p.name == 'use_sim_time':
+                    continue
+                return SetParametersResult(successful=False, reason=f'{p.name} is fixed at start-up; '
+                                           f'only {", ".join(RUNTIME_PARAMETERS)} change at run time')
+            v = p.value
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                return SetParametersResult(successful=False, reason=f'{p.name} must be a number, got {v!r}')
+            v = float(v)
+            lo, hi = {'kp': KP_RANGE, 'kd': KD_RANGE, 'setpoint': SETPOINT_RANGE}[p.name]
+            if not math.isfinite(v) or not lo <= v <= hi:
+                return SetParametersResult(successful=False,
+                                           reason=f'{p.name} must be finite and within [{lo:g}, {hi:g}], got {v!r}')
+            changes[p.name] = v
+        if 'kp' in changes or 'kd' in changes:
+            self.pd.set_gains(kp=changes.get('kp'), kd=changes.get('kd'))
+            self.kp, self.kd = self.pd.kp, self.pd.kd
+        if 'setpoint' in changes:
+            self.setpoint = changes['setpoint']
+        if changes:
+            self.get_logger().info('set ' + ', '.join(f'{k} = {v:g}' for k, v in changes.items()))
+        return SetParametersResult(successful=True)
+
+    # ---------------------------------------------------------------- encoder samples
+    def _accept(self, msg: EncoderCounts) -> bool:
+        if len(msg.counts) != self.n_carts:
+            self.rejected += 1
+            if not self._rejecting:
+                self.get_logger().warning(f'rejected EncoderCounts with {len(msg.counts)} carts (expected '
+                                          f'{self.n_carts}); {self.rejected} rejected so far')
+                self._rejecting = True
+            return False
+        self._rejecting = False
+        return True
+
+    def _on_encoder(self, msg: EncoderCounts) -> None:
+        if not self._accept(msg):
+            return
+        if self.mode == 'realtime':
+            self.latest_counts = msg.counts
+            self.latest_sample = msg.sample
+            self.latest_wall = time.monotonic()
+            return
+        k = msg.sample
+        if k % self.decimation != 0:
+            return
+        if self.answered_sample is not None and k <= self.answered_sample:
+            if k == self.answered_sample:
+                self._send(k, self.answered_voltage, msg.header.stamp)   # duplicate: same answer
+                return
+            if k != 0:
+                return                                                    # stale duplicate
+            self.pd.reset()                                               # a new run started
+            self.get_logger().info('sample 0 again: a new plant run, controller reset')
+        u = self.pd.update(self.setpoint, msg.counts[-1] * self.encoder_resolution)
+        self.answered_sample, self.answered_voltage = k, u
+        self._send(k, u, msg.header.stamp)
+
+    def _send(self, sample: int, voltage: float, stamp) -> None:
+        cmd = MotorCommand()
+        cmd.header.stamp = stamp
+        cmd.voltage = float(voltage)
+        cmd.sample = int(sample)
+        if self.deferred or (self.wait_subscribers > 0
+                             and self.pub.get_subscription_count() < self.wait_subscribers):
+            self.deferred.append(cmd)
+            return
+        self.pub.publish(cmd)
+        self.commands_sent += 1
+
+    def _flush_deferred(self) -> None:
+        if self.deferred and self.pub.get_subscription_count() >= self.wait_subscribers:
+            for cmd in self.deferred:
+                self.pub.publish(cmd)
+                self.commands_sent += 1
+            self.deferred = []
+
+    # ---------------------------------------------------------------- realtime
+    def _on_timer(self) -> None:
+        now = time.monotonic()
+        stale = self.latest_wall is None or now - self.latest_wall > self.encoder_timeout
+        if stale:
+            if not self.encoder_lost:
+                self.get_logger().warning(
+                    f'no encoder sample for {self.encoder_timeout:g} s: commanding 0 V')
+                self.encoder_lost = True
+            u = 0.0
+        else:
+            if self.encoder_lost:
+                self.get_logger().info('encoder samples again: control resumes')
+                self.encoder_lost = False
+            u = self.pd.update(self.setpoint, self.latest_counts[-1] * self.encoder_resolution)
+        cmd = MotorCommand()
+        cmd.header.stamp = self.get_clock().now().to_msg()
+        cmd.voltage = float(u)
+        cmd.sample = int(self.latest_sample)
+        self.pub.publish(cmd)
+        self.commands_sent += 1
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        try:
+            node = PDControllerNode()
+        except NodeConfigError as exc:
+            print(f'pd_controller: error: {exc}', file=sys.stderr, flush=True)
+            return 2
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

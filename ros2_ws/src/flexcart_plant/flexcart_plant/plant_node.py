@@ -1,0 +1,445 @@
+"""The plant node: the simulated Quanser IP02 + LFJ rig on the wire.
+
+A thin ROS shell around `flexcart_plant.rig.Rig` (the same discrete model `flexcart simulate
+--fidelity rig` runs): it translates MotorCommand messages into `Rig.step()` calls and the rig's
+state into EncoderCounts (what the Q4 counters count) and PlantState (ground truth).
+
+Topics (relative, so `--ros-args -r __ns:=/rig2` runs a second rig):
+    encoder (flexcart_msgs/EncoderCounts)   published every plant step (1 kHz default)
+    plant_state (flexcart_msgs/PlantState)  published every plant step
+    /clock (rosgraph_msgs/Clock)            lockstep only: the plant owns time
+    motor_command (flexcart_msgs/MotorCommand)  subscribed
+
+Modes:
+    realtime  a wall-clock timer at `rate` steps the rig with the latest command; a command older
+              than `command_timeout` (s) drives the amplifier to 0 V, as the real rig does.
+    lockstep  sample k = state after k plant steps. At each controller tick (k % D == 0,
+              D = rate / controller_rate) the plant publishes sample k and waits for the
+              MotorCommand with .sample == k, then applies it for the next D steps (publishing
+              every new sample). Nothing depends on wall time while the controller answers, so a
+              run is deterministic. The pending sample is re-published every `republish_period`
+              wall seconds while unanswered (messages can be lost during discovery). If no answer
+              comes for `lockstep_timeout` wall seconds the controller is taken as lost: the
+              plant applies 0 V for that tick (PlantState.command_timed_out) and from then on waits
+              only `command_timeout` wall seconds per tick until the controller answers again.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
+
+from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
+from rosgraph_msgs.msg import Clock
+
+from .params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
+from .rig import Rig
+
+# Reliable, deep keep-last: a recorder that falls behind by a few hundred samples loses nothing;
+# the plant additionally waits for acknowledgements every ACK_EVERY steps (lockstep).
+DATA_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+COMMAND_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+ACK_EVERY = 200          # plant steps between wait_for_all_acked() in lockstep
+ACK_TIMEOUT = 2.0        # s wall; a subscriber that does not ack by then is not waited for
+PROGRESS_PERIOD = 0.5    # s wall between progress lines on stdout (parameter progress)
+
+MODES = ('lockstep', 'realtime')
+
+
+class NodeConfigError(Exception):
+    """A parameter is invalid at start-up; the message is one line naming it."""
+
+
+def _float_range(lo: float, hi: float) -> list[FloatingPointRange]:
+    return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+
+
+def _int_range(lo: int, hi: int) -> list[IntegerRange]:
+    return [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+
+
+# RigParams field -> description (units). Ranges are checked by params_from_dict (> 0 / >= 0).
+_RIG_FIELD_DOCS = {
+    'masses': 'cart masses, index 0 active cart (kg)',
+    'cart_friction': 'viscous friction of each cart (N*s/m)',
+    'spring_stiffness': 'stiffness of each coupling spring (N/m)',
+    'spring_damping': 'viscous damping of each coupling (N*s/m)',
+    'pinion_radius': 'motor pinion radius rg (m)',
+    'gear_ratio': 'planetary gearbox ratio N (-)',
+    'torque_constant': 'motor torque constant Kt (N*m/A)',
+    'backemf_constant': 'back-EMF constant Kb (V*s/rad)',
+    'armature_resistance': 'armature resistance Ra (ohm)',
+    'armature_inductance': 'armature inductance La (H)',
+    'motor_friction': 'motor shaft viscous friction Bm (N*m*s/rad)',
+    'motor_inertia': 'rotor inertia Jm (kg*m^2)',
+    'travel': 'cart travel between the end stops, centred on x = 0 (m)',
+    'encoder_resolution': 'cart encoder resolution (m/count)',
+    'encoder_bits': 'encoder counter width (bit, counts wrap signed)',
+    'dac_bits': 'D/A resolution (bit)',
+    'dac_range': 'D/A full scale +-dac_range (V)',
+    'amplifier_gain': 'power amplifier gain (V/V)',
+    'voltage_limit': 'amplifier supply limit +-voltage_limit at the motor (V)',
+    'max_current': 'recommended maximum motor current (A)',
+}
+
+
+class PlantNode(Node):
+    """The rig. Raises NodeConfigError (one line, naming the parameter) on bad parameters."""
+
+    def __init__(self, **kwargs):
+        super().__init__('flexcart_plant', **kwargs)
+        try:
+            self._declare_all()
+        except rclpy.exceptions.ParameterException as exc:
+            raise NodeConfigError(str(exc)) from None
+        except ParamsError as exc:
+            raise NodeConfigError(str(exc)) from None
+
+        p = self.rig_params
+        self.dt = 1.0 / self.rate
+        initial = self.initial_positions if self.initial_positions else self.initial_position
+        self.rig = Rig(p, dt=self.dt, initial_position=initial, encoder_noise=self.encoder_noise,
+                       rng_seed=self.rng_seed)
+        self.drop_rng = np.random.default_rng(self.rng_seed + 7919)
+        self.n_steps_total = int(round(self.duration * self.rate)) if self.duration > 0 else 0
+
+        self.pub_encoder = self.create_publisher(EncoderCounts, 'encoder', DATA_QOS)
+        self.pub_state = self.create_publisher(PlantState, 'plant_state', DATA_QOS)
+        self.pub_clock = (self.create_publisher(Clock, '/clock', DATA_QOS)
+                          if self.mode == 'lockstep' else None)
+        self.sub_command = self.create_subscription(MotorCommand, 'motor_command', self._on_command,
+                                                    COMMAND_QOS)
+
+        # Command state.
+        self.command = 0.0                 # last accepted command (V), before D/A
+        self.command_wall = None           # time.monotonic() of its arrival (realtime age)
+        self.timed_out = True              # amplifier held at 0 V (no command yet)
+        self.rejected = 0                  # MotorCommands rejected (NaN/inf)
+        self._rejecting = False            # inside a burst of rejected commands (log once)
+        self.dropped = 0                   # encoder samples not published (drop_probability)
+        self.last_published_counts = None  # what the controller saw last (lockstep drop = hold)
+
+        self.started = False
+        self.finished: Future = Future()
+        self._progress_wall = 0.0
+        self.wall_start = None
+
+        # Lockstep handshake state.
+        self.pending = None                # sample index awaiting its command
+        self.pending_since = 0.0           # wall time it was (re)published first
+        self.pending_republished = 0.0
+        self.controller_lost = False
+        self.republished = 0
+
+        self.declared_subscriber_wait = self.wait_subscribers
+        if self.mode == 'realtime':
+            self.timer = self.create_timer(self.dt, self._on_realtime_tick)
+        else:
+            self.timer = self.create_timer(min(self.republish_period, 0.01), self._on_lockstep_watchdog)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.get_logger().info(
+            f'plant up: {p.n_carts} carts, mode {self.mode}, {self.rate:g} Hz'
+            + (f', controller {self.controller_rate:g} Hz (D = {self.decimation})' if self.mode == 'lockstep' else '')
+            + (f', duration {self.duration:g} s' if self.duration > 0 else ''))
+
+    # ---------------------------------------------------------------- parameters
+    def _declare(self, name, default, description, *, floats=None, ints=None, read_only=True,
+                 choices=None):
+        desc = ParameterDescriptor(description=description, read_only=read_only)
+        if floats is not None:
+            desc.floating_point_range = _float_range(*floats)
+        if ints is not None:
+            desc.integer_range = _int_range(*ints)
+        if choices is not None:
+            desc.additional_constraints = 'one of: ' + ', '.join(choices)
+        value = self.declare_parameter(name, default, desc).value
+        if isinstance(value, float) and not math.isfinite(value):
+            raise NodeConfigError(f'parameter {name}: must be finite, got {value!r}')
+        if choices is not None and value not in choices:
+            raise NodeConfigError(f'parameter {name}: must be one of {", ".join(choices)}, got {value!r}')
+        return value
+
+    def _declare_all(self) -> None:
+        params_file = self._declare('params_file', str(default_params_path()),
+                                    'rig parameters YAML (default: the installed config/rig.yaml)')
+        file_params = load_params(params_file)
+        n_carts = self._declare('n_carts', file_params.n_carts, 'number of carts in the chain',
+                                ints=(1, 20))
+        base = with_n_carts(file_params, n_carts)
+        values = {}
+        for name, value in base.as_dict().items():
+            default = [float(v) for v in value] if isinstance(value, list) else value
+            values[name] = self._declare(name, default, _RIG_FIELD_DOCS[name])
+        try:
+            self.rig_params: RigParams = base.replace(**values)
+        except ParamsError as exc:
+            raise NodeConfigError(str(exc)) from None
+
+        self.initial_position = self._declare(
+            'initial_position', 0.0, 'initial position of every cart (m, from the travel centre)',
+            floats=(-base.travel / 2, base.travel / 2))
+        desc = ParameterDescriptor(description='per-cart initial positions (m); unset = initial_position '
+                                               'for every cart', read_only=True)
+        per_cart = self.declare_parameter('initial_positions', Parameter.Type.DOUBLE_ARRAY, desc).value
+        self.initial_positions = [] if per_cart is None else [float(x) for x in per_cart]
+        if not self.initial_positions:
+            pass
+        elif len(self.initial_positions) != n_carts:
+            raise NodeConfigError(f'parameter initial_positions: needs {n_carts} values, '
+                                  f'got {len(self.initial_positions)}')
+        elif any(not math.isfinite(x) or abs(x) > base.travel / 2 for x in self.initial_positions):
+            raise NodeConfigError('parameter initial_positions: every value must be finite and within '
+                                  f'+-{base.travel / 2:g} m')
+        self.encoder_noise = self._declare('encoder_noise', 0.0, 'encoder noise std dev (counts)',
+                                           floats=(0.0, 1e4))
+        self.rng_seed = self._declare('rng_seed', 0, 'seed of encoder noise and drops', ints=(0, 2**31 - 1))
+        self.drop_probability = self._declare(
+            'drop_probability', 0.0, 'probability that an encoder sample is not published (seeded)',
+            floats=(0.0, 1.0))
+        self.rate = self._declare('rate', 1000.0, 'plant step rate (Hz)', floats=(1.0, 100000.0))
+        self.mode = self._declare('mode', 'lockstep', "'lockstep' (plant owns time) or 'realtime'",
+                                  choices=MODES)
+        self.controller_rate = self._declare('controller_rate', 500.0,
+                                             'controller rate (Hz); lockstep decimation D = rate/controller_rate',
+                                             floats=(0.001, 100000.0))
+        ratio = self.rate / self.controller_rate
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise NodeConfigError(f'parameter controller_rate: rate / controller_rate must be a positive '
+                                  f'integer, got {self.rate:g} / {self.controller_rate:g} = {ratio:g}')
+        self.decimation = int(round(ratio))
+        self.command_timeout = self._declare(
+            'command_timeout', 0.05, 'a command older than this drives the amplifier to 0 V (s)',
+            floats=(1e-4, 3600.0))
+        self.duration = self._declare('duration', 0.0, 'simulated run length (s); 0 = run forever',
+                                      floats=(0.0, 1e7))
+        self.wait_subscribers = self._declare(
+            'wait_subscribers', 1,
+            'start only when encoder has this many subscribers (controller [+ recorder]); '
+            'plant_state and /clock then need wait_subscribers - 1', ints=(0, 100))
+        self.republish_period = self._declare(
+            'republish_period', 0.1, 'lockstep: re-publish an unanswered sample after this long (s wall)',
+            floats=(1e-3, 60.0))
+        self.lockstep_timeout = self._declare(
+            'lockstep_timeout', 1.0, 'lockstep: wall time without an answer before the controller is '
+            'taken as lost and the tick runs at 0 V (s)', floats=(1e-3, 3600.0))
+        self.progress = self._declare('progress', False, 'print "progress <sim s>" lines on stdout')
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        # Every plant parameter is fixed once the rig runs (declared read_only); refuse with a reason.
+        return SetParametersResult(successful=False,
+                                   reason='plant parameters are fixed at start-up; restart the plant')
+
+    # ---------------------------------------------------------------- commands
+    def _on_command(self, msg: MotorCommand) -> None:
+        v = msg.voltage
+        if not math.isfinite(v):
+            self.rejected += 1
+            if not self._rejecting:
+                self.get_logger().warning(f'rejected MotorCommand with voltage {v!r} (sample {msg.sample}); '
+                                          f'{self.rejected} rejected so far')
+                self._rejecting = True
+            return
+        if self._rejecting:
+            self.get_logger().info(f'valid commands again after rejecting; {self.rejected} rejected so far')
+            self._rejecting = False
+        if self.mode == 'realtime':
+            self.command = v
+            self.command_wall = time.monotonic()
+            return
+        if self.pending is None or msg.sample != self.pending:
+            return  # a duplicate answer, or one for a sample already done
+        self.command = v
+        self.timed_out = False
+        if self.controller_lost:
+            self.get_logger().info(f'controller answers again at sample {msg.sample}')
+            self.controller_lost = False
+        self._advance_lockstep()
+
+    # ---------------------------------------------------------------- publishing
+    def _ready(self) -> bool:
+        w = self.wait_subscribers
+        if w <= 0:
+            return True
+        return (self.pub_encoder.get_subscription_count() >= w
+                and self.pub_state.get_subscription_count() >= w - 1
+                and (self.pub_clock is None or self.pub_clock.get_subscription_count() >= w - 1))
+
+    def _publish_sample(self, *, controller_tick: bool) -> None:
+        s = self.rig.state()
+        if self.mode == 'lockstep':
+            # Sim time of sample k is exactly k / rate (integer nanoseconds): deterministic stamps.
+            stamp_sec, stamp_nsec = divmod(int(round(self.rig.sample * 1e9 / self.rate)), 1_000_000_000)
+        else:
+            stamp = self.get_clock().now().to_msg()
+            stamp_sec, stamp_nsec = stamp.sec, stamp.nanosec
+        if self.pub_clock is not None:
+            clk = Clock()
+            clk.clock.sec, clk.clock.nanosec = stamp_sec, stamp_nsec
+            self.pub_clock.publish(clk)
+
+        st = PlantState()
+        st.header.stamp.sec, st.header.stamp.nanosec = stamp_sec, stamp_nsec
+        st.sample = int(s.sample)
+        st.position = np.asarray(s.position, float).tolist()
+        st.velocity = np.asarray(s.velocity, float).tolist()
+        st.current = float(s.current)
+        st.voltage = float(s.voltage)
+        st.power = float(s.power)
+        st.commanded_voltage = float(s.commanded_voltage)
+        st.at_end_stop = [bool(b) for b in np.asarray(s.at_end_stop).ravel()]
+        st.command_timed_out = bool(self.timed_out)
+        st.rejected_commands = int(self.rejected)
+        self.pub_state.publish(st)
+
+        counts = [int(c) for c in np.asarray(self.rig.encoder_counts()).ravel()]
+        drop = self.drop_probability > 0 and self.drop_rng.random() < self.drop_probability
+        if drop:
+            self.dropped += 1
+            if self.mode == 'realtime' or not controller_tick:
+                return
+            # Lockstep needs the tick sample as the handshake: the controller gets what it would
+            # hold after a lost sample, the last counts it received.
+            if self.last_published_counts is not None:
+                counts = self.last_published_counts
+        enc = EncoderCounts()
+        enc.header.stamp.sec, enc.header.stamp.nanosec = stamp_sec, stamp_nsec
+        enc.sample = int(s.sample)
+        enc.counts = counts
+        self.pub_encoder.publish(enc)
+        self.last_published_counts = counts
+        self._last_encoder_msg = enc
+
+    def _report_progress(self) -> None:
+        if not self.progress:
+            return
+        now = time.monotonic()
+        if now - self._progress_wall >= PROGRESS_PERIOD:
+            self._progress_wall = now
+            print(f'progress {self.rig.time:.3f}', flush=True)
+
+    def _finish(self) -> None:
+        # Make sure subscribers (the recorder) have every sample before this process goes away.
+        for pub in (self.pub_encoder, self.pub_state, self.pub_clock):
+            if pub is not None:
+                pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
+        if self.progress:
+            print(f'progress {self.rig.time:.3f}', flush=True)
+        self.get_logger().info(f'plant done: {self.rig.sample} samples ({self.rig.time:.3f} s), '
+                               f'{self.rejected} commands rejected, {self.dropped} encoder samples dropped')
+        if not self.finished.done():
+            self.finished.set_result(0)
+
+    # ---------------------------------------------------------------- lockstep
+    def _on_lockstep_watchdog(self) -> None:
+        if self.finished.done():
+            return
+        now = time.monotonic()
+        if not self.started:
+            if not self._ready():
+                return
+            self.started = True
+            self.wall_start = now
+            self._publish_sample(controller_tick=True)
+            self._await(0, now)
+            return
+        self._report_progress()
+        waited = now - self.pending_since
+        limit = self.command_timeout if self.controller_lost else self.lockstep_timeout
+        if waited >= limit:
+            if not self.controller_lost:
+                self.get_logger().warning(
+                    f'no command for sample {self.pending} within {limit:g} s (wall): controller lost, '
+                    'applying 0 V')
+                self.controller_lost = True
+            self.command = 0.0
+            self.timed_out = True
+            self._advance_lockstep()
+        elif now - self.pending_republished >= self.republish_period:
+            self.pub_encoder.publish(self._last_encoder_msg)
+            self.pending_republished = now
+            self.republished += 1
+
+    def _await(self, sample: int, now: float) -> None:
+        self.pending = sample
+        self.pending_since = now
+        self.pending_republished = now
+
+    def _advance_lockstep(self) -> None:
+        """Apply the held command for D steps, publishing each new sample."""
+        u = 0.0 if self.timed_out else self.command
+        for j in range(self.decimation):
+            self.rig.step(u)
+            k = self.rig.sample
+            if self.n_steps_total and k >= self.n_steps_total:
+                self._publish_sample(controller_tick=False)
+                self.pending = None
+                self._finish()
+                return
+            if k % ACK_EVERY == 0:
+                for pub in (self.pub_encoder, self.pub_state, self.pub_clock):
+                    pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
+            self._publish_sample(controller_tick=(j == self.decimation - 1))
+        self._await(self.rig.sample, time.monotonic())
+        self._report_progress()
+
+    # ---------------------------------------------------------------- realtime
+    def _on_realtime_tick(self) -> None:
+        if self.finished.done():
+            return
+        now = time.monotonic()
+        if not self.started:
+            if not self._ready():
+                return
+            self.started = True
+            self.wall_start = now
+            self._publish_sample(controller_tick=True)
+            return
+        fresh = self.command_wall is not None and now - self.command_wall <= self.command_timeout
+        if not fresh and not self.timed_out:
+            self.get_logger().warning(f'no command for {self.command_timeout:g} s: amplifier to 0 V')
+        elif fresh and self.timed_out and self.command_wall is not None:
+            self.get_logger().info('commands arriving: amplifier follows the controller')
+        self.timed_out = not fresh
+        self.rig.step(self.command if fresh else 0.0)
+        self._publish_sample(controller_tick=True)
+        self._report_progress()
+        if self.n_steps_total and self.rig.sample >= self.n_steps_total:
+            self._finish()
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        try:
+            node = PlantNode()
+        except NodeConfigError as exc:
+            print(f'plant_node: error: {exc}', file=sys.stderr, flush=True)
+            return 2
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin_until_future_complete(node.finished)
+        code = int(node.finished.result() or 0) if node.finished.done() else 0
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())
