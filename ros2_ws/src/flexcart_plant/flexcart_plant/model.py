@@ -289,6 +289,10 @@ def roots_of(poly) -> np.ndarray:
         poly = poly[:-1]
         k += 1
     r = np.concatenate([np.zeros(k, dtype=complex), np.roots(poly).astype(complex)])
+    # A repeated real root (the chain's (Bf s + Kf)^(N-1) zeros) comes back split by ~sqrt(eps)
+    # into a complex pair; put it back on the real axis.
+    split = np.abs(r.imag) < 1e-6 * np.abs(r)
+    r[split] = r[split].real
     return np.array(sorted(r, key=lambda z: (-z.real, -z.imag)))
 
 
