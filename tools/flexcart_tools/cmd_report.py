@@ -1,0 +1,52 @@
+"""`flexcart report`: write the self-contained HTML design report (Part 1 and Part 2)."""
+from __future__ import annotations
+
+import math
+
+from .errors import FlexcartError
+
+
+def register(sub) -> None:
+    p = sub.add_parser('report', help='write the HTML design report (Part 1 and Part 2 answered with figures)',
+                       description='Write one self-contained HTML page (figures embedded) answering the '
+                                   'questions of Part 1 (open loop) and Part 2 (PD closed loop) from the current '
+                                   'parameters.')
+    p.add_argument('--out', metavar='DIR', default='report', help='output folder (default: ./report)')
+    p.add_argument('--params', metavar='FILE', help='rig parameters YAML (default: the shipped rig.yaml)')
+    p.add_argument('--carts', type=int, metavar='N', help='number of carts (default: as in the parameters file)')
+    p.add_argument('--kp', type=float, help='proportional gain Kp (V/m) of the design shown; with --kd')
+    p.add_argument('--kd', type=float, help='derivative gain Kd (V*s/m) of the design shown; with --kp')
+    p.add_argument('--tau', type=float, default=0.005, help='derivative filter time constant (s, default 0.005)')
+    p.add_argument('--form', choices=['filtered-derivative', 'filtered-pd'], default='filtered-derivative',
+                   help='PD form (default filtered-derivative: Kp + Kd s/(tau s + 1))')
+    p.add_argument('--step', type=float, default=0.1, help='reference step of the closed-loop simulation (m, default 0.1)')
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from flexcart_plant.params import ParamsError, load_params
+    from . import report
+    if (args.kp is None) != (args.kd is None):
+        raise FlexcartError('--kp and --kd go together')
+    for name in ('kp', 'kd', 'tau', 'step'):
+        v = getattr(args, name)
+        if v is not None and not math.isfinite(v):
+            raise FlexcartError(f'--{name} must be a finite number, got {v}')
+    if args.tau <= 0:
+        raise FlexcartError(f'--tau must be > 0 s, got {args.tau}')
+    if args.carts is not None and args.carts < 1:
+        raise FlexcartError(f'--carts must be >= 1, got {args.carts}')
+    try:
+        params = load_params(args.params, n_carts=args.carts)
+    except ParamsError as exc:
+        raise FlexcartError(str(exc)) from None
+    if not 0 < abs(args.step) < params.travel / 2:
+        raise FlexcartError(f'--step must be non-zero and within the half travel {params.travel / 2} m, got {args.step}')
+    ctx = report.ReportContext(params, kp=args.kp, kd=args.kd, tau=args.tau, form=args.form, step_size=args.step)
+    try:
+        path = report.write_report(args.out, ctx)
+    except OSError as exc:
+        raise FlexcartError(f'cannot write the report to {args.out}: {exc.strerror}') from None
+    missing = ctx.cache.get('missing_sections', [])
+    print(f'wrote {path}' + (f' (sections not available in this build: {", ".join(missing)})' if missing else ''))
+    return 0

@@ -1,0 +1,528 @@
+"""The design report: one self-contained HTML page answering Part 1 and Part 2 of the assignment
+from the current parameters (figures embedded as base64 PNG, no external files or URLs).
+
+The page is a list of sections (`SECTIONS`), each a function `ReportContext -> html fragment`.
+Later work (the N-cart reflection Q5, the ladder) appends its own with `add_section`. A section
+whose module is not available says so in the page (`SectionUnavailable`); it never shows
+placeholder numbers.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+
+class SectionUnavailable(Exception):
+    """A section cannot be produced in this build (a module it needs is missing)."""
+
+
+@dataclass
+class ReportContext:
+    """What every section works from. Units: SI; gains Kp (V/m), Kd (V*s/m), tau (s)."""
+    params: object                      # RigParams
+    kp: float | None = None             # chosen PD gains (None: the section that needs them picks)
+    kd: float | None = None
+    tau: float = 0.005
+    form: str = 'filtered-derivative'
+    step_size: float = 0.1              # m, reference step of the closed-loop simulation
+    cache: dict = field(default_factory=dict)   # results shared between sections (scan, gains)
+
+    @property
+    def g1(self) -> tuple[np.ndarray, np.ndarray]:
+        if 'g1' not in self.cache:
+            from flexcart_plant import model
+            self.cache['g1'] = model.g1_coefficients(self.params)
+        return self.cache['g1']
+
+    @property
+    def g2(self) -> tuple[np.ndarray, np.ndarray]:
+        num, den = self.g1
+        return num, den[:-1]
+
+    @property
+    def facts(self) -> dict:
+        if 'facts' not in self.cache:
+            from .cmd_model import model_facts
+            num, den = self.g1
+            self.cache['facts'] = model_facts(num, den, self.params)
+        return self.cache['facts']
+
+
+@dataclass
+class Section:
+    key: str
+    title: str
+    render: Callable[[ReportContext], str]
+
+
+SECTIONS: list[Section] = []
+
+
+def add_section(key: str, title: str, render: Callable[[ReportContext], str], after: str | None = None) -> None:
+    """Register a section; `after` = key of the section it follows (default: at the end)."""
+    section = Section(key, title, render)
+    if any(s.key == key for s in SECTIONS):
+        SECTIONS[:] = [section if s.key == key else s for s in SECTIONS]
+        return
+    if after is None:
+        SECTIONS.append(section)
+    else:
+        index = next(i for i, s in enumerate(SECTIONS) if s.key == after)
+        SECTIONS.insert(index + 1, section)
+
+
+def section(key: str, title: str):
+    """Decorator form of add_section."""
+    def wrap(fn):
+        add_section(key, title, fn)
+        return fn
+    return wrap
+
+
+# ---------------------------------------------------------------------------------------------
+# HTML helpers
+
+def esc(text) -> str:
+    return html.escape(str(text))
+
+
+def fmt(value, digits: int = 5) -> str:
+    if value is None:
+        return 'NaN'
+    if isinstance(value, (complex, np.complexfloating)):
+        value = complex(value)
+        if value.imag == 0:
+            return fmt(value.real, digits)
+        return f'{value.real:.{digits}g} {"+" if value.imag > 0 else "&minus;"} {abs(value.imag):.{digits}g}j'
+    if isinstance(value, (list, tuple)) and len(value) == 2:
+        return fmt(complex(value[0], value[1]), digits)
+    value = float(value)
+    if math.isnan(value):
+        return 'NaN'
+    if math.isinf(value):
+        return '&infin;' if value > 0 else '&minus;&infin;'
+    return f'{value:.{digits}g}'
+
+
+def table(header: list[str], rows: list[list], cls: str = '') -> str:
+    head = ''.join(f'<th>{h}</th>' for h in header)   # headers are literal HTML of this module
+    body = ''.join('<tr>' + ''.join(f'<td>{c}</td>' for c in r) + '</tr>' for r in rows)
+    return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+
+
+def figure_html(fig, caption: str) -> str:
+    """The matplotlib figure as an embedded PNG (the figure is closed)."""
+    import matplotlib.pyplot as plt
+    buf = io.BytesIO()
+    fig.savefig(buf, format='png', dpi=110, bbox_inches='tight')
+    plt.close(fig)
+    data = base64.b64encode(buf.getvalue()).decode('ascii')
+    return (f'<figure><img alt="{esc(caption)}" src="data:image/png;base64,{data}">'
+            f'<figcaption>{esc(caption)}</figcaption></figure>')
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def poly_html(coeffs, var: str = 's') -> str:
+    """A polynomial, highest power first, as HTML."""
+    c = list(coeffs)
+    n = len(c) - 1
+    terms = []
+    for i, a in enumerate(c):
+        p = n - i
+        if a == 0:
+            continue
+        power = '' if p == 0 else (var if p == 1 else f'{var}<sup>{p}</sup>')
+        coeff = '' if (a == 1 and power) else fmt(a, 9)
+        terms.append(f'{coeff}{" " if coeff and power else ""}{power}')
+    return ' + '.join(terms).replace('+ -', '&minus; ')
+
+
+# ---------------------------------------------------------------------------------------------
+# Part 1: the open loop
+
+@section('p1-model', 'Part 1 &mdash; the open-loop transfer functions G1 and G2')
+def section_model(ctx: ReportContext) -> str:
+    from flexcart_plant import model
+    p = ctx.params
+    num, den = ctx.g1
+    me, be, force = model.reflected_motor(p)
+    rows = [[esc(k), esc(v)] for k, v in p.as_dict().items()]
+    return (
+        f'<p>Derived from the equations of motion (armature KVL, back-EMF, rotor moments, both carts, '
+        f'rolling contact x1 = rg&theta;g). Eliminating the rack force puts the reflected rotor inertia '
+        f'Jm N&sup2;/rg&sup2; = {fmt(me)} kg and friction Bm N&sup2;/rg&sup2; = {fmt(be)} N&middot;s/m on the active '
+        f'cart; the motor pushes N Kt/rg = {fmt(force)} N per ampere.</p>'
+        f'<p><b>G1(s) = X{p.n_carts}(s)/Va(s)</b> (m/V) = ({poly_html(num)}) / ({poly_html(den)})</p>'
+        f'<p><b>G2(s) = s G1(s)</b> ((m/s)/V) = ({poly_html(num)}) / ({poly_html(den[:-1])})</p>'
+        '<details><summary>Parameters used (SI)</summary>' + table(['parameter', 'value'], rows) + '</details>')
+
+
+def _pole_zero_figure(ctx: ReportContext) -> str:
+    plt = _plt()
+    f = ctx.facts
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, zoom in zip(axes, (False, True)):
+        for key, marker, label in (('poles_G1', 'x', 'poles of G1 (G2: same, without 0)'), ('zeros_G1', 'o', 'zeros of G1 and G2')):
+            pts = np.array(f[key]) if f[key] else np.zeros((0, 2))
+            if zoom:
+                pts = pts[np.abs(pts[:, 0]) < 200] if pts.size else pts
+            ax.scatter(pts[:, 0] if pts.size else [], pts[:, 1] if pts.size else [], marker=marker, s=70,
+                       facecolors='none' if marker == 'o' else None, edgecolors='C1' if marker == 'o' else None,
+                       color='C0' if marker == 'x' else None, label=label)
+        ax.axvline(0, color='k', lw=0.6)
+        ax.axhline(0, color='k', lw=0.6)
+        ax.set_xlabel('Re (1/s)')
+        ax.set_ylabel('Im (rad/s)')
+        ax.grid(alpha=0.3)
+        ax.set_title('near the origin (|Re| < 200)' if zoom else 'all poles and zeros (symmetric log axis)')
+        if not zoom:
+            ax.set_xscale('symlog', linthresh=10.0)
+    axes[0].legend(fontsize=8)
+    return figure_html(fig, 'Pole-zero map of G1 and G2 (x: poles, o: zeros)')
+
+
+@section('p1-poles', 'Q1 &mdash; poles and zeros of G1 and G2')
+def section_poles(ctx: ReportContext) -> str:
+    f = ctx.facts
+    rows = []
+    for r in f['pole_details_G1']:
+        in_g2 = 'no (cancelled by s)' if r['role'] == 'rigid-body' else 'yes'
+        rows.append([fmt(r['pole'], 7), esc(r['role']), in_g2,
+                     '&mdash;' if r['role'] == 'rigid-body' else fmt(r['time_constant'], 4),
+                     fmt(r['natural_frequency'], 5), '&mdash;' if r['role'] == 'rigid-body' else fmt(r['damping_ratio'], 3)])
+    zeros = ', '.join(fmt(z, 7) for z in f['zeros_G1']) or 'none'
+    return (table(['pole', 'kind', 'pole of G2?', '1/|Re| (s)', '|p| (rad/s)', 'damping ratio'], rows, 'num')
+            + f'<p>Zeros (G1 and G2 share the numerator): <b>{zeros}</b> (= &minus;Kf/Bf: the spring-damper '
+              f'path from the active to the passive cart). G2 = s&middot;G1 has the poles of G1 except the one '
+              f'at s = 0, which the s cancels.</p>' + _pole_zero_figure(ctx))
+
+
+@section('p1-shape', 'Q1 &mdash; how the poles shape the velocity step response')
+def section_shape(ctx: ReportContext) -> str:
+    f = ctx.facts
+    poles = [complex(*p) for p in f['poles_G2']]
+    fast = min(poles, key=lambda p: p.real)
+    oscillatory = [p for p in poles if p.imag > 0]
+    real_slow = [p for p in poles if p.imag == 0 and p is not fast]
+    parts = [f'<p>The velocity step response of G2 is a sum of one exponential mode per pole plus the final value '
+             f'G2(0) = {fmt(f["G2_dc_gain"])} m/s per volt. The poles set the shape of each mode:</p><ul>']
+    parts.append(f'<li><b>{fmt(fast)}</b>: the electrical (armature L/R) pole, time constant '
+                 f'{fmt(1 / abs(fast.real), 3)} s; it is over within a millisecond and only rounds the very start '
+                 f'(the current builds up almost instantly).</li>')
+    for p in real_slow:
+        parts.append(f'<li><b>{fmt(p)}</b>: a real, non-oscillating mode, time constant {fmt(1 / abs(p.real), 3)} s '
+                     f'(the motor&rsquo;s back-EMF and viscous damping bringing the whole chain to its terminal speed).</li>')
+    for p in oscillatory:
+        zeta = -p.real / abs(p)
+        parts.append(f'<li><b>{fmt(p)}</b> and its conjugate: the spring mode, the carts oscillating against each '
+                     f'other at {fmt(p.imag, 4)} rad/s ({fmt(p.imag / 2 / math.pi, 3)} Hz) with damping ratio '
+                     f'{fmt(zeta, 3)}; its envelope decays as exp({fmt(p.real, 4)} t), time constant '
+                     f'{fmt(1 / abs(p.real), 3)} s. This mode gives the overshoot and ripple.</li>')
+    parts.append('</ul><p>All poles are in the open left half plane, so the velocity settles to a constant: the '
+                 'position (G1 = G2/s) then ramps, which is the free integrator of G1.</p>')
+    return ''.join(parts)
+
+
+def velocity_step_responses(ctx: ReportContext, t_end: float = 2.0, n: int = 2001) -> dict:
+    """Unit-volt velocity step of the passive cart three ways (m/s): analytic (partial fractions),
+    numerical integration of the state-space model (scipy Radau), and the discrete rig (1 kHz,
+    exact ZOH, 12-bit D/A), the latter scaled to 1 V by the voltage the D/A actually applied."""
+    from scipy import signal
+    from scipy.integrate import solve_ivp
+    from flexcart_plant import model
+    num, den = ctx.g2
+    t = np.linspace(0.0, t_end, n)
+    # Analytic: Y(s) = G2(s)/s = sum r_i/(s - p_i) -> y(t) = sum r_i exp(p_i t).
+    r, p, k = signal.residue(num, np.polymul(den, [1.0, 0.0]))
+    analytic = np.real(sum(ri * np.exp(pi * t) for ri, pi in zip(r, p)))
+    A, B = model.plant_matrices(ctx.params)
+    nc = ctx.params.n_carts
+    sol = solve_ivp(lambda _t, x: A @ x + B[:, 0], (0.0, t_end), np.zeros(A.shape[0]), method='Radau',
+                    t_eval=t, rtol=1e-10, atol=1e-12, jac=lambda _t, x: A)
+    simulated = sol.y[2 * nc - 1]
+    out = {'t': t, 'analytic': analytic, 'simulated': simulated, 'rig': None}
+    try:
+        from flexcart_plant.rig import Rig
+    except ImportError:
+        return out
+    start = -0.45 * ctx.params.travel
+    rig = Rig(ctx.params, dt=0.001, initial_position=start)
+    steps = int(round(t_end / rig.dt))
+    tr, vr = [0.0], [0.0]
+    applied = None
+    for _ in range(steps):
+        rig.step(1.0)
+        st = rig.state()
+        applied = st.voltage
+        if st.at_end_stop.any():
+            break
+        tr.append(st.time)
+        vr.append(st.velocity[-1])
+    out['rig'] = (np.array(tr), np.array(vr) / applied, applied)
+    return out
+
+
+def step_modes(num, den) -> list[dict]:
+    """The modes of the unit step response of num/den (den without a pole at 0): for each pole
+    (conjugate pairs once), its relative amplitude |coefficient|/|final value| and the time its
+    term needs to stay below 2 % of the final value, ln(amplitude/0.02)/|Re p| (s)."""
+    from scipy import signal
+    r, p, _ = signal.residue(num, np.polymul(den, [1.0, 0.0]))
+    final = float(num[-1] / den[-1])
+    modes = []
+    for ri, pi in zip(r, p):
+        if abs(pi) < 1e-9 * max(1.0, np.max(np.abs(p))) or pi.imag < 0:
+            continue
+        amplitude = (2.0 if pi.imag > 0 else 1.0) * abs(ri) / abs(final)
+        below = math.log(amplitude / 0.02) / abs(pi.real) if amplitude > 0.02 else 0.0
+        modes.append({'pole': complex(pi), 'amplitude': amplitude, 'time_constant': 1.0 / abs(pi.real),
+                      'time_below_2pct': below})
+    return sorted(modes, key=lambda m: -m['time_below_2pct'])
+
+
+@section('p1-stepinfo', 'Q2 &mdash; stepinfo of the velocity step response, and the pole that sets the settling time')
+def section_stepinfo(ctx: ReportContext) -> str:
+    f = ctx.facts
+    si = f['G2_stepinfo']
+    d = f['dominant_pole']
+    units = {'RiseTime': 's', 'SettlingTime': 's', 'SettlingMin': 'm/s', 'SettlingMax': 'm/s', 'Overshoot': '%',
+             'Undershoot': '%', 'Peak': 'm/s', 'PeakTime': 's'}
+    rows = [[k, fmt(si[k]), units[k]] for k in units]
+    modes = step_modes(*ctx.g2)
+    mrows = [[fmt(m['pole'], 6) + (' (&plusmn;j pair)' if m['pole'].imag else ''), fmt(m['amplitude'], 4),
+              fmt(m['time_constant'], 4), fmt(m['time_below_2pct'], 4)] for m in modes]
+    setter = modes[0]
+    return (f'<p>Unit step of Va (1 V), output the passive-cart velocity (G2), MATLAB stepinfo conventions '
+            f'(2 % band, 10&ndash;90 % rise).</p>' + table(['metric', 'value', 'unit'], rows, 'num') +
+            f'<p><b>Dominant pole: {fmt(d["pole"])}</b> (and its conjugate) &mdash; of the poles of G2 it has the '
+            f'smallest |Re|, so its envelope exp(Re&middot;t) is the last to decay: time constant 1/|Re| = '
+            f'{fmt(d["time_constant"], 4)} s; 4/|Re| = {fmt(d["settling_time_2pct_estimate"], 4)} s is when an '
+            f'envelope of full amplitude would fall below 2 %. Each mode&rsquo;s actual amplitude (its residue in '
+            f'the step response, relative to the final value) refines this:</p>'
+            + table(['pole', 'amplitude / final value', '1/|Re| (s)', 'below 2 % after (s)'], mrows, 'num') +
+            f'<p>The mode of <b>{fmt(setter["pole"])}</b> is the last to fall inside the 2 % band '
+            f'(its envelope after {fmt(setter["time_below_2pct"], 4)} s): it sets the settling time. The measured '
+            f'settling time, {fmt(si["SettlingTime"], 4)} s, is the last time a crest of that oscillation leaves the '
+            f'band, a little before its envelope does. The other modes are inside the band earlier.</p>')
+
+
+@section('p1-simulation', 'Q3 &mdash; velocity step response: simulated vs analytic')
+def section_simulation(ctx: ReportContext) -> str:
+    plt = _plt()
+    resp = velocity_step_responses(ctx)
+    t, ya, ys = resp['t'], resp['analytic'], resp['simulated']
+    diff = float(np.max(np.abs(ys - ya)))
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, gridspec_kw={'height_ratios': [3, 1]})
+    ax.plot(t, ya, lw=2.5, label='analytic (partial fractions of G2/s)')
+    ax.plot(t, ys, '--', lw=1.5, label='simulated (state space, Radau ODE solver)')
+    text = ''
+    if resp['rig'] is not None:
+        tr, vr, applied = resp['rig']
+        ax.plot(tr, vr, ':', lw=1.5, label=f'discrete rig, 1 kHz ZOH (D/A gave {applied:.5f} V, scaled to 1 V)')
+        ya_r = np.interp(tr, t, ya)
+        text = (f' The discrete rig (flexcart_plant.rig: exact ZOH at 1 kHz, 12-bit D/A, scaled by the voltage the D/A '
+                f'applied) differs from the analytic curve by at most {fmt(np.max(np.abs(vr - ya_r)), 3)} m/s '
+                f'over {fmt(tr[-1], 3)} s.')
+    si = ctx.facts['G2_stepinfo']
+    ax.axhline(ctx.facts['G2_dc_gain'], color='k', lw=0.5)
+    ax.axvline(si['SettlingTime'], color='gray', lw=0.8, ls='-.', label=f'settling time {si["SettlingTime"]:.3f} s')
+    ax.set_ylabel('passive cart velocity (m/s)')
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax2.plot(t, ys - ya)
+    ax2.set_ylabel('simulated &minus; analytic'.replace('&minus;', '-'))
+    ax2.set_xlabel('time (s)')
+    ax2.grid(alpha=0.3)
+    return (f'<p>Both curves are a 1 V step of Va. Largest difference between the numerical simulation and the '
+            f'analytic solution: <b>{fmt(diff, 3)} m/s</b> (final value {fmt(ctx.facts["G2_dc_gain"])} m/s).{text}</p>'
+            + figure_html(fig, 'Passive-cart velocity for a 1 V step'))
+
+
+@section('p1-energy', 'Q4 &mdash; do the poles dissipate energy?')
+def section_energy(ctx: ReportContext) -> str:
+    f = ctx.facts
+    e = f['energy']
+    rows = [[fmt(r['pole'], 6), esc(r['role']), '&mdash;' if r['role'] == 'rigid-body' else fmt(2 * r['pole'][0], 5)]
+            for r in f['pole_details_G1']]
+    verdict = ('Yes: every pole except the one at s = 0 has a negative real part' if e['dissipative_except_rigid_body']
+               else f'No: {e["unstable_poles"]} pole(s) have Re &ge; 0')
+    return (f'<p><b>{verdict}.</b> A mode exp(p t) carries energy proportional to |exp(p t)|&sup2; = exp(2 Re(p) t): '
+            f'with Re(p) &lt; 0 the friction (B1, B2, Bf, Bm) and the armature resistance take energy out of it. '
+            f'The pole at 0 of G1 is the rigid-body translation of the whole chain (the integrator from velocity to '
+            f'position): no spring ties the carts to the ground, so a displaced chain stores no energy; that mode '
+            f'is marginal &mdash; neither stores nor dissipates. It is cancelled in G2.</p>'
+            + table(['pole of G1', 'kind', 'energy decay rate 2&middot;Re(p) (1/s)'], rows, 'num'))
+
+
+@section('p1-bonus', 'Bonus &mdash; G1 and G2 derived symbolically, and the comparison with the seed')
+def section_bonus(ctx: ReportContext) -> str:
+    from flexcart_plant import model, symbolic
+    p = ctx.params
+    parts = []
+    if p.n_carts <= 3:
+        text = symbolic.formula_text(p.n_carts)
+        num_s, den_s = symbolic.numeric_coefficients(p)
+        num, den = ctx.g1
+        agreement = max(np.max(np.abs(np.array(num_s) / num - 1)),
+                        np.max(np.abs(np.array(den_s[:-1]) / den[:-1] - 1)))
+        parts.append('<p>sympy solves the Laplace-domain equations (unknowns Ia, &Theta;g, Fc, X1..Xn) by Cramer&rsquo;s '
+                     'rule. Substituting the parameters reproduces the numerical G1 to a relative '
+                     f'{fmt(agreement, 2)}.</p><pre>{esc(text)}</pre>')
+    if p.n_carts == 2:
+        cmp = model.seed_comparison(p)
+        rows = [[k, fmt(c['derived'], 10), fmt(c['seed'], 10), f'{c["rel_error"]:+.2e}', f'{c["print_resolution"]:.1e}']
+                for k, c in cmp['coefficients'].items()]
+        parts.append('<h3>Against the seed&rsquo;s printed G1</h3>'
+                     f'<p>Physical derivation (every term kept): max relative coefficient error '
+                     f'<b>{cmp["max_rel_error"]:.3e}</b>. The numerator matches to print precision; the denominator '
+                     f'does not.</p>' + table(['coefficient', 'derived', 'seed', 'relative error',
+                                              'print resolution (0.005/|seed|)'], rows, 'num'))
+        trows = []
+        for r in model.seed_interpretation_table(p):
+            errs = ' '.join(f'{k} {c["rel_error"]:+.1e}' for k, c in r['coefficients'].items())
+            trows.append([esc(r['interpretation']), esc(r['description']), f'{r["max_rel_error"]:.2e}',
+                          'yes' if r['within_print_precision'] else 'no', esc(errs)])
+        best = model.seed_interpretation_table(p)[0]
+        parts.append('<p>Readings of the parameters tried (each a change of the parameters in the same derivation), '
+                     f'best first. <b>{esc(best["interpretation"])}</b>: {esc(best["description"])} &mdash; every '
+                     f'coefficient within half a unit of the seed&rsquo;s last printed digit '
+                     f'(max {best["max_rel_error"]:.1e}). The seed&rsquo;s G1 therefore omits the passive '
+                     f'cart&rsquo;s viscous friction; this report keeps it.</p>'
+                     + table(['reading', 'what it changes', 'max rel. error', 'within print precision',
+                              'per-coefficient errors'], trows, 'num'))
+    return ''.join(parts)
+
+
+# ---------------------------------------------------------------------------------------------
+# Part 2: the closed loop (closedloop.py, scan.py: helper B; simulate.py: helper C)
+
+def _require(module: str):
+    import importlib
+    try:
+        return importlib.import_module(f'flexcart_tools.{module}')
+    except ModuleNotFoundError as exc:
+        if exc.name == f'flexcart_tools.{module}':
+            raise SectionUnavailable(f'needs flexcart_tools.{module}, which is not in this build') from None
+        raise
+
+
+def chosen_gains(ctx: ReportContext) -> tuple[float, float, str]:
+    """(Kp, Kd, how they were chosen): the user's, else the scan's best feasible pair."""
+    if ctx.kp is not None and ctx.kd is not None:
+        return ctx.kp, ctx.kd, 'given on the command line'
+    pick = ctx.cache.get('scan_pick')
+    if pick is not None:
+        return pick[0], pick[1], 'the feasible gain pair of the scan with the shortest settling time'
+    raise SectionUnavailable('no gains: pass --kp and --kd (the gain-plane scan that would pick them is not available)')
+
+
+def closed_loop_for(ctx: ReportContext, kp: float, kd: float):
+    from .closedloop import closed_loop
+    key = ('cl', kp, kd, ctx.tau, ctx.form)
+    if key not in ctx.cache:
+        num, den = ctx.g1
+        ctx.cache[key] = closed_loop(num, den, kp, kd, tau=ctx.tau, form=ctx.form)
+    return ctx.cache[key]
+
+
+def _controller_html(ctx: ReportContext) -> str:
+    if ctx.form == 'filtered-derivative':
+        return f'C(s) = Kp + Kd s/(&tau; s + 1), &tau; = {fmt(ctx.tau)} s'
+    return f'C(s) = (Kp + Kd s)/(&tau; s + 1), &tau; = {fmt(ctx.tau)} s'
+
+
+@section('p2-closed-loop', 'Part 2 &mdash; the closed-loop transfer function with the PD')
+def section_closed_loop(ctx: ReportContext) -> str:
+    _require('closedloop')
+    from .closedloop import controller_coefficients
+    kp, kd, how = chosen_gains(ctx)
+    cl = closed_loop_for(ctx, kp, kd)
+    cn, cd = controller_coefficients(kp, kd, ctx.tau, ctx.form)
+    gn, gd = ctx.g1
+    poles = sorted(cl.poles, key=lambda p: (-p.real, -p.imag))
+    rows = [[fmt(p, 7), fmt(1 / abs(p.real), 4) if p.real != 0 else '&infin;', fmt(abs(p), 5),
+             fmt(-p.real / abs(p), 3) if p != 0 else '&mdash;'] for p in poles]
+    return (f'<p>Unity feedback on the passive-cart position (H = 1), {_controller_html(ctx)}. With '
+            f'C = Cn/Cd and G1 = Gn/Gd the closed loop is</p>'
+            f'<p><b>T(s) = Y(s)/R(s) = C G1/(1 + C G1) = Cn Gn / (Cd Gd + Cn Gn)</b></p>'
+            f'<p>Gains ({esc(how)}): <b>Kp = {fmt(kp)} V/m, Kd = {fmt(kd)} V&middot;s/m</b>. '
+            f'Cn = {poly_html(cn)}, Cd = {poly_html(cd)}.</p>'
+            f'<p>T(s) = ({poly_html(cl.num)}) / ({poly_html(cl.den)})</p>'
+            f'<p>Closed-loop poles ({"all in the left half plane: stable" if cl.stable else "NOT all in the left half plane: unstable"}):</p>'
+            + table(['pole', '1/|Re| (s)', '|p| (rad/s)', 'damping ratio'], rows, 'num'))
+
+
+@section('p2-sse', 'Part 2 &mdash; steady-state error by the final value theorem')
+def section_sse(ctx: ReportContext) -> str:
+    _require('closedloop')
+    kp, kd, how = chosen_gains(ctx)
+    cl = closed_loop_for(ctx, kp, kd)
+    gn, gd = ctx.g1
+    return (f'<p>For a unit step R(s) = 1/s the error is E(s) = R(s)/(1 + C(s) G1(s)), so by the final value theorem '
+            f'(valid because the closed loop is stable) e<sub>ss</sub> = lim<sub>s&rarr;0</sub> s E(s) = '
+            f'Cd(0) Gd(0) / (Cd(0) Gd(0) + Cn(0) Gn(0)). G1 has the free integrator of the rigid-body mode: '
+            f'Gd(0) = {fmt(gd[-1])} exactly, while Cn(0) Gn(0) = Kp &middot; b0 = {fmt(kp)} &times; {fmt(gn[-1])} '
+            f'&ne; 0. Hence <b>e<sub>ss</sub> = 0</b> for every stabilizing gain pair with Kp &ne; 0 (the plant is '
+            f'type 1; the PD adds no pole at 0 and needs none). For the chosen gains the closed-loop computation '
+            + (f'gives e<sub>ss</sub> = 1 &minus; T(0) = <b>{fmt(cl.sse)}</b>, inside the 5 % requirement.</p>'
+               if cl.stable else 'is <b>unstable</b>: the final value theorem does not apply and there is no '
+                                 'steady state.</p>'))
+
+
+# ---------------------------------------------------------------------------------------------
+# Building the page
+
+CSS = """body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.45;color:#222}
+table{border-collapse:collapse;margin:0.6em 0}td,th{border:1px solid #bbb;padding:3px 8px}
+table.num td{font-family:monospace;text-align:right}th{background:#eee}
+pre{background:#f6f6f6;padding:0.8em;overflow-x:auto;font-size:85%;white-space:pre-wrap}
+figure{margin:1em 0}img{max-width:100%}figcaption{font-size:90%;color:#555}
+.missing{background:#fff3e0;border-left:4px solid #e65100;padding:0.5em 1em}h2{border-bottom:1px solid #ccc}"""
+
+
+def build_html(ctx: ReportContext, sections: list[Section] | None = None) -> str:
+    """The whole page. Sections that cannot be produced say why in the page (no numbers)."""
+    from flexcart_plant import model
+    sections = SECTIONS if sections is None else sections
+    body, toc, missing = [], [], []
+    for s in sections:
+        try:
+            content = s.render(ctx)
+        except SectionUnavailable as exc:
+            content = f'<p class="missing">Not available in this build: {esc(exc)}.</p>'
+            missing.append(s.key)
+        toc.append(f'<li><a href="#{s.key}">{s.title}</a></li>')
+        body.append(f'<section id="{s.key}"><h2>{s.title}</h2>{content}</section>')
+    ctx.cache['missing_sections'] = missing
+    n = ctx.params.n_carts
+    head = (f'<h1>flexcart design report</h1><p>Quanser IP02 + Linear Flexible Joint, {n} carts, model: '
+            f'{esc(model.SEED_INTERPRETATIONS["physical"][0])}. Controller form: {esc(ctx.form)}, '
+            f'&tau; = {fmt(ctx.tau)} s. Requirements on the passive cart&rsquo;s step response: settling time '
+            f'&lt; 5 s, overshoot &lt; 10 %, steady-state error &lt; 5 %.</p>')
+    return ('<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>flexcart design report</title>'
+            f'<style>{CSS}</style></head><body>{head}<nav><ol>{"".join(toc)}</ol></nav>{"".join(body)}</body></html>')
+
+
+REPORT_NAME = 'flexcart_report.html'
+
+
+def write_report(out_dir, ctx: ReportContext) -> Path:
+    """Write the page to out_dir/flexcart_report.html (out_dir created) and return its path."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / REPORT_NAME
+    path.write_text(build_html(ctx), encoding='utf-8')
+    return path
