@@ -476,10 +476,114 @@ def section_sse(ctx: ReportContext) -> str:
             f'Cd(0) Gd(0) / (Cd(0) Gd(0) + Cn(0) Gn(0)). G1 has the free integrator of the rigid-body mode: '
             f'Gd(0) = {fmt(gd[-1])} exactly, while Cn(0) Gn(0) = Kp &middot; b0 = {fmt(kp)} &times; {fmt(gn[-1])} '
             f'&ne; 0. Hence <b>e<sub>ss</sub> = 0</b> for every stabilizing gain pair with Kp &ne; 0 (the plant is '
-            f'type 1; the PD adds no pole at 0 and needs none). For the chosen gains the closed-loop computation '
+            f'type 1; the PD adds no pole at 0 and needs none). For the chosen gains the closed loop '
             + (f'gives e<sub>ss</sub> = 1 &minus; T(0) = <b>{fmt(cl.sse)}</b>, inside the 5 % requirement.</p>'
                if cl.stable else 'is <b>unstable</b>: the final value theorem does not apply and there is no '
                                  'steady state.</p>'))
+
+
+def simulations_for(ctx: ReportContext, kp: float, kd: float, duration: float = 10.0) -> dict:
+    """{'linear': SimResult, 'rig': SimResult} of a ctx.step_size step with the chosen gains."""
+    simulate = _require('simulate')
+    key = ('sim', kp, kd, ctx.tau, ctx.form, ctx.step_size, duration)
+    if key not in ctx.cache:
+        ctx.cache[key] = {fid: simulate.simulate(ctx.params, kp, kd, setpoint=ctx.step_size, duration=duration,
+                                                 fidelity=fid, tau=ctx.tau, pd_form=ctx.form)
+                          for fid in ('linear', 'rig')}
+    return ctx.cache[key]
+
+
+def _spec_row(name: str, info: dict, sse: float) -> list:
+    from .closedloop import SPEC_OVERSHOOT, SPEC_SETTLING_TIME, SPEC_SSE
+    ts, os_ = info['SettlingTime'], info['Overshoot']
+    ok = (math.isfinite(ts) and ts < SPEC_SETTLING_TIME, math.isfinite(os_) and os_ < SPEC_OVERSHOOT,
+          math.isfinite(sse) and abs(sse) < SPEC_SSE)
+    mark = lambda good: '<b style="color:#1b5e20">meets</b>' if good else '<b style="color:#b71c1c">fails</b>'
+    return [name, f'{fmt(ts, 4)} s ({mark(ok[0])})', f'{fmt(os_, 4)} % ({mark(ok[1])})',
+            f'{fmt(100 * sse, 3)} % ({mark(ok[2])})', 'yes' if all(ok) else 'no']
+
+
+@section('p2-simulation', 'Part 2 &mdash; the chosen gains meet the requirements (simulation)')
+def section_simulation_closed(ctx: ReportContext) -> str:
+    _require('closedloop')
+    kp, kd, how = chosen_gains(ctx)
+    cl = closed_loop_for(ctx, kp, kd)
+    sims = simulations_for(ctx, kp, kd)
+    lin, rig = sims['linear'], sims['rig']
+    rows = [_spec_row('closed-loop TF (exact stepinfo, final value theorem)', cl.stepinfo, cl.sse if cl.stable else math.nan),
+            _spec_row(f'linear loop simulation (continuous PD, no saturation), {fmt(ctx.step_size)} m step',
+                      lin.stepinfo(), lin.sse),
+            _spec_row('rig simulation (500 Hz discrete PD, 12-bit D/A, &plusmn;5 V clamp, encoder counts)',
+                      rig.stepinfo(), rig.sse)]
+    rig_notes = []
+    if rig.saturated:
+        rig_notes.append(f'the PD asks for up to {fmt(rig.peak_command, 4)} V, more than the &plusmn;'
+                         f'{fmt(rig.voltage_limit)} V the amplifier delivers, so the rig run saturates')
+    if rig.over_current:
+        rig_notes.append(f'the motor current peaks at {fmt(rig.peak_current, 3)} A, above the recommended '
+                         f'{fmt(rig.max_current)} A')
+    if rig.reached_end_stop:
+        rig_notes.append('a cart reached an end stop')
+    notes = ('<p>On the rig: ' + '; '.join(rig_notes) + '.</p>') if rig_notes else \
+        '<p>On the rig the voltage stays within its limit and the current within its recommended maximum.</p>'
+    return (f'<p>Kp = {fmt(kp)} V/m, Kd = {fmt(kd)} V&middot;s/m ({esc(how)}), {_controller_html(ctx)}; '
+            f'step of {fmt(ctx.step_size)} m on the passive cart from rest at the centre, 10 s. Requirements: '
+            f'settling time &lt; 5 s, overshoot &lt; 10 %, steady-state error &lt; 5 %.</p>'
+            + table(['model', 'settling time', 'overshoot', 'steady-state error', 'all met'], rows) + notes)
+
+
+def _signals_figure(result, title: str) -> str:
+    plt = _plt()
+    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    t = result.t
+    n = result.position.shape[1]
+    for i in range(n):
+        label = 'active cart' if i == 0 else ('passive cart (controlled)' if i == n - 1 else f'cart {i}')
+        axes[0].plot(t, result.position[:, i], label=label)
+    axes[0].axhline(result.target, color='k', ls=':', lw=0.8, label='target')
+    axes[0].set_ylabel('position (m)')
+    style = dict(drawstyle='steps-pre') if result.fidelity == 'rig' else {}
+    if result.unsaturated_command is not None:
+        axes[1].plot(t, result.unsaturated_command, color='0.6', lw=0.8, drawstyle='steps-post',
+                     label='PD output before the clamp')
+    axes[1].plot(t, result.voltage, label='motor voltage', **style)
+    for sign in (1, -1):
+        axes[1].axhline(sign * result.voltage_limit, color='r', ls='--', lw=0.8)
+        axes[2].axhline(sign * result.max_current, color='r', ls='--', lw=0.8)
+    lim = min(max(1.2 * result.voltage_limit, 1.1 * result.peak_voltage), 3 * result.voltage_limit)
+    axes[1].set_ylim(-lim, lim)
+    axes[1].set_ylabel('voltage (V)')
+    axes[2].plot(t, result.current)
+    axes[2].set_ylabel('current (A)')
+    axes[3].plot(t, result.power)
+    axes[3].set_ylabel('power (W)')
+    axes[3].set_xlabel('time (s)')
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    axes[1].legend(fontsize=8)
+    ts = result.stepinfo()['SettlingTime']
+    # The interesting part is the transient: show about three settling times of it.
+    axes[0].set_xlim(0.0, float(min(t[-1], max(2.0, 3.0 * ts))) if math.isfinite(ts) else float(t[-1]))
+    fig.suptitle(title)
+    fig.tight_layout()
+    return figure_html(fig, title)
+
+
+@section('p2-signals', 'Part 2 &mdash; control voltage, motor current and motor power')
+def section_signals(ctx: ReportContext) -> str:
+    kp, kd, _ = chosen_gains(ctx)
+    sims = simulations_for(ctx, kp, kd)
+    rows = []
+    for name, r in (('linear loop', sims['linear']), ('rig', sims['rig'])):
+        energy = float(np.sum(0.5 * (r.power[1:] + r.power[:-1]) * np.diff(r.t)))
+        rows.append([name, fmt(r.peak_voltage, 4), fmt(r.peak_current, 4), fmt(r.peak_power, 4), fmt(energy, 4)])
+    return ('<p>Motor power = voltage &times; current (W) at the motor terminals. The linear loop has no voltage '
+            'limit (it shows what the PD asks for); the rig clamps at &plusmn;' + fmt(ctx.params.voltage_limit)
+            + ' V.</p>' + table(['model', 'peak |voltage| (V)', 'peak |current| (A)', 'peak |power| (W)',
+                                 'electrical energy delivered (J)'], rows, 'num')
+            + _signals_figure(sims['rig'], f'Rig simulation: Kp = {kp:g} V/m, Kd = {kd:g} V s/m, {ctx.step_size:g} m step')
+            + _signals_figure(sims['linear'], f'Linear loop: Kp = {kp:g} V/m, Kd = {kd:g} V s/m, {ctx.step_size:g} m step'))
 
 
 # ---------------------------------------------------------------------------------------------
