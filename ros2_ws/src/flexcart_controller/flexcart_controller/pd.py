@@ -69,7 +69,9 @@ class DiscretePD:
         self.kd = _finite('kd', kd)
         self.tau = _finite('tau', tau, positive=True)
         self.dt = _finite('dt', dt, positive=True)
-        self.voltage_limit = _finite('voltage_limit', voltage_limit, positive=True)
+        # math.inf is allowed: no saturation (the ladder's unsaturated rungs).
+        self.voltage_limit = (math.inf if voltage_limit == math.inf
+                              else _finite('voltage_limit', voltage_limit, positive=True))
         self.form = form
         self.derivative_on = derivative_on
         self._discretize()

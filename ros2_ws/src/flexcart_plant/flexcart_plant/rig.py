@@ -180,10 +180,15 @@ class Rig:
     params: RigParams; dt: plant period (s); initial_position: start position of every cart (m,
     a float for all or one per cart), within +-travel/2; encoder_noise: Gaussian std (counts);
     rng_seed: seed of the noise generator.
+    The keyword-only switches take parts of the hardware out, for the ladder of fidelity
+    (`flexcart ladder`): dac_quantization=False applies the commanded volts times the amplifier
+    gain unquantized, saturation=False drops the +-voltage_limit clamp (and the D/A range),
+    end_stops=False lets the carts run through the stops. The rig and the plant node use all.
     """
 
     def __init__(self, params: RigParams, dt: float = 0.001, initial_position=0.0,
-                 encoder_noise: float = 0.0, rng_seed=None):
+                 encoder_noise: float = 0.0, rng_seed=None, *, dac_quantization: bool = True,
+                 saturation: bool = True, end_stops: bool = True):
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
             raise ValueError(f'dt must be a positive finite number of seconds, got {dt!r}')
         if not (math.isfinite(encoder_noise) and encoder_noise >= 0):
@@ -200,13 +205,16 @@ class Rig:
             raise ValueError(f'initial_position must lie within +-travel/2 = +-{self.stop} m, got {start.tolist()}')
         self.initial_position = start
         self.encoder_noise = float(encoder_noise)
+        self.dac_quantization = bool(dac_quantization)
+        self.saturation = bool(saturation)
+        self.end_stops = bool(end_stops)
         self._rng = np.random.default_rng(rng_seed)
         self._A, self._B = plant_matrices(params)
         self._A.setflags(write=False)
         self._x = np.zeros(2 * n + 1)
         self._x[:n] = start
         # A cart that starts against a stop rests there (held); the release test frees it.
-        self._held = frozenset(k for k in range(n) if abs(start[k]) >= self.stop)
+        self._held = frozenset(k for k in range(n) if abs(start[k]) >= self.stop) if end_stops else frozenset()
         self.sample = 0
         self._voltage = 0.0
         self._commanded = 0.0
@@ -225,8 +233,15 @@ class Rig:
         v = float(commanded_voltage)
         if not math.isfinite(v):
             raise ValueError(f'commanded voltage must be finite, got {commanded_voltage!r}')
-        self._code = dac_code(v, self.params)
-        u = dac_output(v, self.params)
+        p = self.params
+        self._code = dac_code(v, p)
+        if self.dac_quantization and self.saturation:
+            u = dac_output(v, p)
+        else:
+            lsb = dac_lsb(p)
+            u = (float(np.rint(v / lsb)) * lsb if self.dac_quantization else v) * p.amplifier_gain
+            if self.saturation:
+                u = min(max(u, -p.voltage_limit), p.voltage_limit)
         self._commanded = v
         self._voltage = u
         self._advance(u)
@@ -308,6 +323,9 @@ class Rig:
 
     def _advance(self, u: float) -> None:
         x = self._x
+        if not self.end_stops:
+            self._x = self._solution(x, u, frozenset(), self.dt)
+            return
         self._release_pulled(x, u)
         remaining = self.dt
         for _ in range(_MAX_EVENTS_PER_STEP):
