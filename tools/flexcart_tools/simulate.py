@@ -373,17 +373,26 @@ def simulate_rig(params: RigParams, kp: float, kd: float, setpoint: float = 0.1,
     res = params.encoder_resolution
     last = n - 1
 
-    def record(k):
-        s = rig.state()
-        position[k] = s.position
-        velocity[k] = s.velocity
-        current[k] = s.current
-        voltage[k] = s.voltage
-        power[k] = s.power
-        stops[k] = s.at_end_stop
-        codes[k] = s.dac_code
-        counts[k] = rig.encoder_counts()
+    no_stop = np.zeros(n, dtype=bool)
 
+    def record(k):
+        x = rig.state_vector()
+        position[k] = x[:n]
+        velocity[k] = x[n:2 * n]
+        current[k] = x[2 * n]
+        v = rig.applied_voltage
+        voltage[k] = v
+        power[k] = v * x[2 * n]
+        held = rig.held_carts
+        if held:
+            stops[k] = [i in held for i in range(n)]
+        else:
+            stops[k] = no_stop
+        counts[k] = rig.encoder_counts()
+        codes[k] = last_code[0]
+
+    from flexcart_plant.rig import dac_code
+    last_code = [0]
     record(0)
     u = u_raw = r_k = 0.0
     for k in range(steps + 1):
@@ -401,6 +410,7 @@ def simulate_rig(params: RigParams, kp: float, kd: float, setpoint: float = 0.1,
         if k == steps:
             break
         rig.step(u)
+        last_code[0] = dac_code(u, params)
         record(k + 1)
     return SimResult(
         fidelity='rig', t=np.arange(T) * dt, position=position, velocity=velocity, current=current,

@@ -72,7 +72,8 @@ def dac_code(commanded_voltage: float, params: RigParams) -> int:
     if not math.isfinite(v):
         raise ValueError(f'commanded voltage must be finite, got {v!r}')
     half = 1 << (params.dac_bits - 1)
-    return int(min(max(np.rint(v / dac_lsb(params)), -half), half - 1))
+    # Python's round() on a float rounds ties to even, like numpy's rint.
+    return min(max(round(v / dac_lsb(params)), -half), half - 1)
 
 
 def dac_output(commanded_voltage: float, params: RigParams) -> float:
@@ -209,6 +210,10 @@ class Rig:
         self.saturation = bool(saturation)
         self.end_stops = bool(end_stops)
         self._rng = np.random.default_rng(rng_seed)
+        self._lsb = dac_lsb(params)
+        self._half_code = 1 << (params.dac_bits - 1)
+        self._count_half = 1 << (params.encoder_bits - 1)
+        self._count_modulus = 1 << params.encoder_bits
         self._A, self._B = plant_matrices(params)
         self._A.setflags(write=False)
         self._x = np.zeros(2 * n + 1)
@@ -234,14 +239,15 @@ class Rig:
         if not math.isfinite(v):
             raise ValueError(f'commanded voltage must be finite, got {commanded_voltage!r}')
         p = self.params
-        self._code = dac_code(v, p)
-        if self.dac_quantization and self.saturation:
-            u = dac_output(v, p)
+        lsb = self._lsb
+        code = round(v / lsb)                      # ties to even, as dac_code()
+        self._code = min(max(code, -self._half_code), self._half_code - 1)
+        if self.dac_quantization:
+            u = (self._code if self.saturation else code) * lsb * p.amplifier_gain
         else:
-            lsb = dac_lsb(p)
-            u = (float(np.rint(v / lsb)) * lsb if self.dac_quantization else v) * p.amplifier_gain
-            if self.saturation:
-                u = min(max(u, -p.voltage_limit), p.voltage_limit)
+            u = v * p.amplifier_gain
+        if self.saturation:
+            u = min(max(u, -p.voltage_limit), p.voltage_limit)
         self._commanded = v
         self._voltage = u
         self._advance(u)
@@ -269,8 +275,23 @@ class Rig:
     # -- internals -----------------------------------------------------------------------------
 
     def _read_encoders(self) -> np.ndarray:
-        noise = self._rng.normal(0.0, self.encoder_noise, self.n_carts) if self.encoder_noise > 0 else 0.0
-        return position_to_counts(self._x[:self.n_carts] - self.initial_position, self.params, noise)
+        # position_to_counts() per cart in plain floats (this runs every plant step).
+        n = self.n_carts
+        res = self.params.encoder_resolution
+        noise = self._rng.normal(0.0, self.encoder_noise, n) if self.encoder_noise > 0 else (0.0,) * n
+        half, modulus = self._count_half, self._count_modulus
+        x, x0 = self._x, self.initial_position
+        return np.array([(math.floor((float(x[k]) - float(x0[k])) / res + 0.5 + float(noise[k])) + half) % modulus
+                         - half for k in range(n)], dtype=np.int64)
+
+    def state_vector(self) -> np.ndarray:
+        """A copy of the state x = [positions (m), velocities (m/s), current (A)] of this sample."""
+        return self._x.copy()
+
+    @property
+    def applied_voltage(self) -> float:
+        """Motor voltage applied during the last step (V)."""
+        return self._voltage
 
     def _acceleration(self, x: np.ndarray, u: float, k: int) -> float:
         """Unconstrained acceleration of cart k (m/s^2) in state x: the sign says where it is pushed."""
@@ -328,6 +349,13 @@ class Rig:
             return
         self._release_pulled(x, u)
         remaining = self.dt
+        if not self._held:
+            # Fast path (no cart at a stop): one cached exact step unless a stop is crossed.
+            Ad, Bd = _step_matrices(self.params, self.dt, frozenset())
+            x_end = Ad @ x + Bd * u
+            if float(np.max(np.abs(x_end[:self.n_carts]))) <= self.stop:
+                self._x = x_end
+                return
         for _ in range(_MAX_EVENTS_PER_STEP):
             held = self._held
             x_end = self._solution(x, u, held, remaining)
