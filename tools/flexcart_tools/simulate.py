@@ -91,7 +91,11 @@ class SimResult:
 
     @property
     def saturated(self) -> bool:
-        """True if the PD asked for more than +-voltage_limit at any sample."""
+        """True if the PD asked for more than +-voltage_limit at any sample.
+
+        For recorded graph runs only the clamped command is known: at the limit counts."""
+        if self.unsaturated_command is None and self.fidelity == 'graph':
+            return self.peak_command >= self.voltage_limit
         return self.peak_command > self.voltage_limit
 
     @property
