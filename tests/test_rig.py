@@ -239,3 +239,38 @@ def test_three_cart_chain_runs_and_respects_stops():
     s = rig.state()
     assert s.position.tolist() == [STOP] * 3
     assert rig.encoder_counts().shape == (3,)
+
+
+def test_release_inside_a_step_is_located_exactly(params):
+    # Cart 0 pinned at the + stop by 3.125 V, then the voltage reverses: the armature current
+    # (time constant La/Ra = 69 us) reverses the force within the first step, so the release
+    # falls inside it. Reference: pinned ODE until the push on the stop reaches 0, then free ODE.
+    V, x0 = 3.125, STOP - 0.005
+    rig = Rig(params, dt=0.001, initial_position=x0)
+    for _ in range(60):
+        rig.step(V)
+    s0 = rig.state()
+    assert s0.at_end_stop.tolist() == [True, False]
+    r = NG / RG
+    f_held, *_ = chain_rhs(-V, held0=True)
+    f_free, *_ = chain_rhs(-V)
+
+    def push(t, s):
+        return KT * r * s[4] - KF * (s[0] - s[1]) - BF * (0 - s[3])
+    push.terminal, push.direction = True, -1
+    start = np.r_[s0.position, s0.velocity, s0.current]
+    held = solve_ivp(f_held, (0, 0.001), start, method='Radau', rtol=1e-12, atol=1e-15, events=push)
+    t_rel = held.t_events[0][0]
+    assert 0 < t_rel < 0.001                       # inside the first step
+    free = solve_ivp(f_free, (t_rel, 0.005), held.y_events[0][0], method='Radau', rtol=1e-12, atol=1e-15)
+    for _ in range(5):
+        rig.step(-V)
+    s = rig.state()
+    assert s.at_end_stop.tolist() == [False, False]
+    assert s.position == pytest.approx(free.y[:2, -1], abs=1e-10)
+    assert s.velocity == pytest.approx(free.y[2:4, -1], abs=1e-8)
+    assert s.current == pytest.approx(free.y[4, -1], rel=1e-7)
+    # Released at the step boundary instead (no root finding), cart 0 would lag measurably.
+    held_to_boundary = solve_ivp(f_held, (0, 0.001), start, method='Radau', rtol=1e-12, atol=1e-15)
+    late = solve_ivp(f_free, (0.001, 0.005), held_to_boundary.y[:, -1], method='Radau', rtol=1e-12, atol=1e-15)
+    assert abs(late.y[0, -1] - free.y[0, -1]) > 100 * 1e-10
