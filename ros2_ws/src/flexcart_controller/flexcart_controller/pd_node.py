@@ -186,6 +186,17 @@ class PDControllerNode(Node):
         return True
 
     def _on_encoder(self, msg: EncoderCounts) -> None:
+        self._handle_encoder(msg)
+        # Take what else is already queued without a round through the executor (its
+        # per-callback cost dominates the lockstep round trip); same order, same handling.
+        for _ in range(64):
+            with self.sub.handle:
+                got = self.sub.handle.take_message(EncoderCounts, False)
+            if got is None:
+                break
+            self._handle_encoder(got[0])
+
+    def _handle_encoder(self, msg: EncoderCounts) -> None:
         if not self._accept(msg):
             return
         if self.mode == 'realtime':

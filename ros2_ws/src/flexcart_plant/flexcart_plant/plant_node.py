@@ -46,12 +46,13 @@ from rosgraph_msgs.msg import Clock
 from .params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
 from .rig import Rig
 
-# Reliable, deep keep-last: a recorder that falls behind by a few hundred samples loses nothing;
-# the plant additionally waits for acknowledgements every ACK_EVERY steps (lockstep).
+# Reliable, deep keep-last: a recorder that falls behind by a few hundred samples loses nothing
+# (the recorder's reader is keep-all, so what reached it stays until it is taken).
 DATA_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 COMMAND_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
-ACK_EVERY = 200          # plant steps between wait_for_all_acked() in lockstep
-ACK_TIMEOUT = 2.0        # s wall; a subscriber that does not ack by then is not waited for
+# s wall the plant waits at the end for subscribers to acknowledge every sample. Fast DDS
+# acknowledges on its heartbeat period, so this is a bound, not the usual wait.
+ACK_TIMEOUT = 0.5
 PROGRESS_PERIOD = 0.5    # s wall between progress lines on stdout (parameter progress)
 
 MODES = ('lockstep', 'realtime')
@@ -129,6 +130,7 @@ class PlantNode(Node):
         self._rejecting = False            # inside a burst of rejected commands (log once)
         self.dropped = 0                   # encoder samples not published (drop_probability)
         self.last_published_counts = None  # what the controller saw last (lockstep drop = hold)
+        self._held_encoder = []
 
         self.started = False
         self.finished: Future = Future()
@@ -275,7 +277,12 @@ class PlantNode(Node):
                 and self.pub_state.get_subscription_count() >= w - 1
                 and (self.pub_clock is None or self.pub_clock.get_subscription_count() >= w - 1))
 
-    def _publish_sample(self, *, controller_tick: bool) -> None:
+    def _publish_sample(self, *, controller_tick: bool, hold_encoder: bool = False) -> None:
+        """Publish /clock (lockstep), plant_state and encoder of the current sample.
+
+        hold_encoder: queue the EncoderCounts in self._held_encoder instead (lockstep publishes a
+        tick's encoder samples back to back, so the controller takes them in one wake-up).
+        """
         s = self.rig.state()
         if self.mode == 'lockstep':
             # Sim time of sample k is exactly k / rate (integer nanoseconds): deterministic stamps.
@@ -316,9 +323,12 @@ class PlantNode(Node):
         enc.header.stamp.sec, enc.header.stamp.nanosec = stamp_sec, stamp_nsec
         enc.sample = int(s.sample)
         enc.counts = counts
-        self.pub_encoder.publish(enc)
         self.last_published_counts = counts
         self._last_encoder_msg = enc
+        if hold_encoder:
+            self._held_encoder.append(enc)
+        else:
+            self.pub_encoder.publish(enc)
 
     def _report_progress(self) -> None:
         if not self.progress:
@@ -370,6 +380,11 @@ class PlantNode(Node):
             self.pending_republished = now
             self.republished += 1
 
+    def _publish_held_encoder(self) -> None:
+        for enc in self._held_encoder:
+            self.pub_encoder.publish(enc)
+        self._held_encoder = []
+
     def _await(self, sample: int, now: float) -> None:
         self.pending = sample
         self.pending_since = now
@@ -378,18 +393,18 @@ class PlantNode(Node):
     def _advance_lockstep(self) -> None:
         """Apply the held command for D steps, publishing each new sample."""
         u = 0.0 if self.timed_out else self.command
+        self._held_encoder = []
         for j in range(self.decimation):
             self.rig.step(u)
             k = self.rig.sample
             if self.n_steps_total and k >= self.n_steps_total:
-                self._publish_sample(controller_tick=False)
+                self._publish_sample(controller_tick=False, hold_encoder=True)
+                self._publish_held_encoder()
                 self.pending = None
                 self._finish()
                 return
-            if k % ACK_EVERY == 0:
-                for pub in (self.pub_encoder, self.pub_state, self.pub_clock):
-                    pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
-            self._publish_sample(controller_tick=(j == self.decimation - 1))
+            self._publish_sample(controller_tick=(j == self.decimation - 1), hold_encoder=True)
+        self._publish_held_encoder()
         self._await(self.rig.sample, time.monotonic())
         self._report_progress()
 

@@ -1,0 +1,294 @@
+"""Start the rig graph as separate processes, wait for the run, stop it cleanly.
+
+`run_graph(...)` is the one entry point (the `flexcart run` command, the demo and the ladder
+call it). Processes: the recorder (if a bag is asked for), the PD controller and the plant,
+each the installed executable with `--ros-args -p name:=value ...`, in the environment of
+`rosenv.child_environment()` on an isolated ROS domain unless one is given.
+
+Order: recorder first (it prints `recorder: ready`), then controller, then plant. The plant
+waits until its topics have the expected subscribers (`wait_subscribers`), the controller until
+`motor_command` has them, so no sample is published before every reader is matched.
+The plant ends the run itself after `duration` (lockstep and realtime); then the controller and
+the recorder are stopped with SIGINT, then SIGTERM, then SIGKILL if they do not go.
+"""
+from __future__ import annotations
+
+import math
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import rosenv
+from .errors import FlexcartError
+
+PLANT_EXE = rosenv.WS_INSTALL / 'flexcart_plant' / 'lib' / 'flexcart_plant' / 'plant_node'
+CONTROLLER_EXE = rosenv.WS_INSTALL / 'flexcart_controller' / 'lib' / 'flexcart_controller' / 'pd_controller'
+# Domain ids the launcher picks from: within the range Fast DDS maps to ports below the Linux
+# ephemeral range (domain <= 101), away from 0 (the default everybody else uses).
+DOMAIN_RANGE = (20, 101)
+STOP_TIMEOUTS = (5.0, 3.0)     # s after SIGINT, then after SIGTERM, before SIGKILL
+READY_TIMEOUT = 30.0           # s for the recorder to subscribe
+
+
+@dataclass
+class RunResult:
+    """What a graph run left behind. returncodes: node name -> exit status."""
+    bag_path: Path | None
+    returncodes: dict[str, int]
+    domain_id: int
+    mode: str
+    duration: float            # simulated s asked for
+    sim_time: float            # simulated s reached (last progress line of the plant)
+    wall_time: float           # s from the plant's start to its exit
+    log_dir: Path
+    failed: str | None = None  # name of the node that failed, if any
+    message: str = ''
+
+    @property
+    def ok(self) -> bool:
+        return self.failed is None
+
+
+def pick_domain_id() -> int:
+    """A free-ish ROS_DOMAIN_ID: random in DOMAIN_RANGE (collisions between runs are unlikely)."""
+    return random.Random(os.getpid() ^ time.time_ns()).randint(*DOMAIN_RANGE)
+
+
+def format_param(name: str, value) -> str:
+    """`name:=value` for --ros-args -p, keeping floats floats (1.0, not 1) and lists as YAML."""
+    if isinstance(value, bool):
+        text = 'true' if value else 'false'
+    elif isinstance(value, float):
+        text = repr(float(value)) if math.isfinite(value) else ('.nan' if math.isnan(value) else
+                                                              ('.inf' if value > 0 else '-.inf'))
+    elif isinstance(value, (list, tuple)):
+        text = '[' + ', '.join(format_param('x', v).split(':=', 1)[1] for v in value) + ']'
+    else:
+        text = str(value)
+    return f'{name}:={text}'
+
+
+def parse_plant_arg(item: str) -> tuple[str, str]:
+    name, sep, value = item.partition(':=')
+    if not sep or not name:
+        raise FlexcartError(f'--plant-arg expects name:=value, got {item!r}')
+    return name, value
+
+
+class _Proc:
+    """A child process with its output logged to a file and scanned for progress."""
+
+    def __init__(self, name: str, argv: list[str], env: dict, log_dir: Path):
+        self.name = name
+        self.log_path = log_dir / f'{name}.log'
+        self.log = open(self.log_path, 'w')
+        self.progress = 0.0
+        self.ready = threading.Event()
+        self.popen = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                      text=True, bufsize=1, start_new_session=True)
+        self.thread = threading.Thread(target=self._pump, daemon=True)
+        self.thread.start()
+
+    def _pump(self) -> None:
+        for line in self.popen.stdout:
+            if line.startswith('progress '):
+                try:
+                    self.progress = float(line.split()[1])
+                except (IndexError, ValueError):
+                    pass
+                continue
+            if line.startswith('recorder: ready'):
+                self.ready.set()
+            self.log.write(line)
+            self.log.flush()
+
+    def poll(self):
+        return self.popen.poll()
+
+    def stop(self) -> int:
+        """SIGINT, then SIGTERM, then SIGKILL; the exit status (negative: killed by a signal)."""
+        for sig, timeout in ((signal.SIGINT, STOP_TIMEOUTS[0]), (signal.SIGTERM, STOP_TIMEOUTS[1]),
+                             (signal.SIGKILL, 5.0)):
+            if self.popen.poll() is not None:
+                break
+            try:
+                self.popen.send_signal(sig)
+            except ProcessLookupError:
+                break
+            try:
+                self.popen.wait(timeout)
+            except subprocess.TimeoutExpired:
+                continue
+        code = self.popen.wait()
+        self.thread.join(timeout=2.0)
+        self.log.close()
+        return code
+
+    def last_line(self) -> str:
+        try:
+            lines = [ln.strip() for ln in self.log_path.read_text().splitlines() if ln.strip()]
+        except OSError:
+            return ''
+        errors = [ln for ln in lines if 'error' in ln.lower() or 'Traceback' in ln or 'Error' in ln]
+        return (errors[-1] if errors else lines[-1]) if lines else ''
+
+
+def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: str = 'lockstep',
+              bag: str | os.PathLike | None = None, domain_id: int | None = None,
+              params_file: str | os.PathLike | None = None, n_carts: int | None = None,
+              tau: float = 0.005, pd_form: str = 'filtered-derivative', derivative_on: str = 'error',
+              plant_rate: float = 1000.0, controller_rate: float = 500.0,
+              plant_args: dict | list | tuple = (), controller_args: dict | list | tuple = (),
+              progress: bool | None = None, timeout: float | None = None,
+              log_dir: str | os.PathLike | None = None, namespace: str = '') -> RunResult:
+    """Run plant + PD controller (+ recorder) as separate processes for `duration` simulated s.
+
+    kp (V/m), kd (V*s/m), setpoint (m, last cart, from its start position), duration (s > 0).
+    plant_args / controller_args: extra node parameters, a dict or 'name:=value' strings.
+    Raises FlexcartError on bad arguments or when a node fails (naming it); returns RunResult.
+    """
+    for name, value in (('kp', kp), ('kd', kd), ('setpoint', setpoint), ('duration', duration),
+                        ('tau', tau)):
+        if not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise FlexcartError(f'{name} must be a finite number, got {value!r}')
+    if not duration > 0:
+        raise FlexcartError(f'duration must be > 0 s, got {duration}')
+    if mode not in ('lockstep', 'realtime'):
+        raise FlexcartError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
+    if domain_id is None:
+        domain_id = pick_domain_id()
+    if not (isinstance(domain_id, int) and 0 <= domain_id <= 232):
+        raise FlexcartError(f'domain id must be an integer in 0..232, got {domain_id!r}')
+    for exe in (PLANT_EXE, CONTROLLER_EXE):
+        if not os.access(exe, os.X_OK):
+            raise FlexcartError(f'{exe} is not installed; run make setup')
+    if params_file is not None and not Path(params_file).is_file():
+        raise FlexcartError(f'parameters file {params_file} does not exist')
+    bag_path = Path(bag).resolve() if bag is not None else None
+    if bag_path is not None:
+        if bag_path.exists():
+            raise FlexcartError(f'bag {bag_path} exists already; choose a new directory')
+        if not bag_path.parent.is_dir():
+            raise FlexcartError(f'directory {bag_path.parent} for the bag does not exist')
+    log_dir = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix='flexcart-run-'))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    if progress is None:
+        progress = sys.stderr.isatty()
+
+    def extra(items):
+        if isinstance(items, dict):
+            return [format_param(k, v) for k, v in items.items()]
+        return [f'{n}:={v}' for n, v in map(parse_plant_arg, items)]
+
+    from flexcart_plant.params import load_params
+    params = load_params(params_file, n_carts=n_carts)
+    recording = bag_path is not None
+    waiters = 2 if recording else 1
+    common = {'mode': mode}
+    plant_params = dict(common, rate=float(plant_rate), controller_rate=float(controller_rate),
+                        duration=float(duration), wait_subscribers=waiters, progress=True,
+                        n_carts=params.n_carts)
+    if params_file is not None:
+        plant_params['params_file'] = str(Path(params_file).resolve())
+    ctl_params = dict(common, kp=float(kp), kd=float(kd), tau=float(tau), pd_form=pd_form,
+                      derivative_on=derivative_on, setpoint=float(setpoint), rate=float(controller_rate),
+                      plant_rate=float(plant_rate), voltage_limit=float(params.voltage_limit),
+                      encoder_resolution=float(params.encoder_resolution), n_carts=params.n_carts,
+                      wait_subscribers=waiters, use_sim_time=(mode == 'lockstep'))
+
+    def ros_args(values: dict, more: list[str]) -> list[str]:
+        out = ['--ros-args']
+        for k, v in values.items():
+            out += ['-p', format_param(k, v)]
+        for item in more:
+            out += ['-p', item]
+        if namespace:
+            out += ['-r', f'__ns:={namespace}']
+        return out
+
+    env = rosenv.child_environment(ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED='1')
+    procs: dict[str, _Proc] = {}
+    codes: dict[str, int] = {}
+    failed, message = None, ''
+    sim_time, wall_time = 0.0, 0.0
+    deadline_extra = timeout if timeout is not None else max(120.0, 20.0 * duration + 60.0)
+    if progress:
+        print(f'flexcart run: {mode}, ROS_DOMAIN_ID={domain_id}, logs in {log_dir}', file=sys.stderr)
+    try:
+        if recording:
+            meta = {'kp': kp, 'kd': kd, 'tau': tau, 'pd_form': pd_form, 'derivative_on': derivative_on,
+                    'setpoint': setpoint, 'duration': duration, 'mode': mode, 'plant_rate': plant_rate,
+                    'controller_rate': controller_rate, 'n_carts': params.n_carts,
+                    'encoder_resolution': params.encoder_resolution,
+                    'params_file': str(Path(params_file).resolve()) if params_file else '',
+                    'plant_args': ' '.join(extra(plant_args)), 'controller_args': ' '.join(extra(controller_args))}
+            argv = [sys.executable, '-m', 'flexcart_tools.recorder', '--bag', str(bag_path)]
+            for k, v in meta.items():
+                argv += ['--meta', f'{k}={v!r}' if isinstance(v, float) else f'{k}={v}']
+            if namespace:
+                argv += ['--namespace', namespace]
+            procs['recorder'] = _Proc('recorder', argv, env, log_dir)
+            t0 = time.monotonic()
+            while not procs['recorder'].ready.wait(0.1):
+                if procs['recorder'].poll() is not None or time.monotonic() - t0 > READY_TIMEOUT:
+                    failed = 'recorder'
+                    message = procs['recorder'].last_line() or 'did not get ready'
+                    raise _Abort()
+        procs['controller'] = _Proc('controller', [str(CONTROLLER_EXE)] + ros_args(ctl_params, extra(controller_args)),
+                                    env, log_dir)
+        procs['plant'] = _Proc('plant', [str(PLANT_EXE)] + ros_args(plant_params, extra(plant_args)), env, log_dir)
+        plant = procs['plant']
+        t_start = time.monotonic()
+        last_print = 0.0
+        while True:
+            code = plant.poll()
+            if code is not None:
+                break
+            for name in ('controller', 'recorder'):
+                if name in procs and procs[name].poll() is not None:
+                    failed = name
+                    message = procs[name].last_line() or f'exited with status {procs[name].poll()}'
+                    raise _Abort()
+            now = time.monotonic()
+            if now - t_start > deadline_extra:
+                failed, message = 'plant', f'no end after {deadline_extra:.0f} s wall (stalled?)'
+                raise _Abort()
+            if progress and now - last_print >= 0.5:
+                last_print = now
+                print(f'\r  sim {plant.progress:7.2f} / {duration:g} s   wall {now - t_start:6.1f} s',
+                      end='', file=sys.stderr, flush=True)
+            time.sleep(0.05)
+        wall_time = time.monotonic() - t_start
+        plant.thread.join(timeout=2.0)
+        sim_time = plant.progress
+        if progress:
+            print(f'\r  sim {sim_time:7.2f} / {duration:g} s   wall {wall_time:6.1f} s', file=sys.stderr)
+        if code != 0:
+            failed, message = 'plant', plant.last_line() or f'exited with status {code}'
+    except _Abort:
+        pass
+    finally:
+        # Plant first (it may still run on an abort), then the controller, the recorder last so
+        # that it drains everything the others sent.
+        for name in ('plant', 'controller', 'recorder'):
+            if name in procs:
+                codes[name] = procs[name].stop()
+    if failed is None:
+        for name in ('controller', 'recorder'):
+            if codes.get(name, 0) != 0:
+                failed, message = name, procs[name].last_line() or f'exited with status {codes[name]}'
+                break
+    result = RunResult(bag_path, codes, domain_id, mode, float(duration), sim_time, wall_time, log_dir,
+                       failed, message)
+    return result
+
+
+class _Abort(Exception):
+    pass
