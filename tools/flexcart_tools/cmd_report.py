@@ -20,6 +20,8 @@ def register(sub) -> None:
     p.add_argument('--form', choices=['filtered-derivative', 'filtered-pd'], default='filtered-derivative',
                    help='PD form (default filtered-derivative: Kp + Kd s/(tau s + 1))')
     p.add_argument('--step', type=float, default=0.1, help='reference step of the closed-loop simulation (m, default 0.1)')
+    p.add_argument('--scan-points', type=int, nargs=2, metavar=('NKP', 'NKD'), default=(81, 81),
+                   help='grid of the gain-plane scan over Kp in [-200, 200] x Kd in [-10, 10] (default 81 81)')
     p.set_defaults(func=run)
 
 
@@ -42,7 +44,10 @@ def run(args) -> int:
         raise FlexcartError(str(exc)) from None
     if not 0 < abs(args.step) < params.travel / 2:
         raise FlexcartError(f'--step must be non-zero and within the half travel {params.travel / 2} m, got {args.step}')
-    ctx = report.ReportContext(params, kp=args.kp, kd=args.kd, tau=args.tau, form=args.form, step_size=args.step)
+    if min(args.scan_points) < 2:
+        raise FlexcartError(f'--scan-points needs at least 2 points per axis, got {args.scan_points}')
+    ctx = report.ReportContext(params, kp=args.kp, kd=args.kd, tau=args.tau, form=args.form, step_size=args.step,
+                               scan_kp=(-200.0, 200.0, args.scan_points[0]), scan_kd=(-10.0, 10.0, args.scan_points[1]))
     try:
         path = report.write_report(args.out, ctx)
     except OSError as exc:

@@ -32,6 +32,8 @@ class ReportContext:
     tau: float = 0.005
     form: str = 'filtered-derivative'
     step_size: float = 0.1              # m, reference step of the closed-loop simulation
+    scan_kp: tuple = (-200.0, 200.0, 81)   # (min, max, points) of the gain-plane scan, V/m
+    scan_kd: tuple = (-10.0, 10.0, 81)     # (min, max, points), V*s/m
     cache: dict = field(default_factory=dict)   # results shared between sections (scan, gains)
 
     @property
@@ -423,10 +425,153 @@ def chosen_gains(ctx: ReportContext) -> tuple[float, float, str]:
     """(Kp, Kd, how they were chosen): the user's, else the scan's best feasible pair."""
     if ctx.kp is not None and ctx.kd is not None:
         return ctx.kp, ctx.kd, 'given on the command line'
-    pick = ctx.cache.get('scan_pick')
-    if pick is not None:
-        return pick[0], pick[1], 'the feasible gain pair of the scan with the shortest settling time'
-    raise SectionUnavailable('no gains: pass --kp and --kd (the gain-plane scan that would pick them is not available)')
+    try:
+        result = scan_result(ctx)
+    except SectionUnavailable:
+        raise SectionUnavailable('no gains: pass --kp and --kd (the gain-plane scan that would pick them is '
+                                 'not in this build)') from None
+    best = result.best_feasible()
+    if best is None:
+        raise SectionUnavailable('no gains: the scan found no feasible pair; pass --kp and --kd')
+    return best[0], best[1], 'the feasible pair of the scan with the shortest settling time'
+
+
+def scan_result(ctx: ReportContext):
+    """The gain-plane scan (flexcart_tools.scan) over ctx.scan_kp x ctx.scan_kd, computed once."""
+    scan = _require('scan')
+    if 'scan' not in ctx.cache:
+        num, den = ctx.g1
+        ctx.cache['scan'] = scan.scan_gain_plane(num, den, np.linspace(*ctx.scan_kp[:2], int(ctx.scan_kp[2])),
+                                                 np.linspace(*ctx.scan_kd[:2], int(ctx.scan_kd[2])),
+                                                 tau=ctx.tau, form=ctx.form)
+    return ctx.cache['scan']
+
+
+def _grid_text(r) -> str:
+    return (f'Kp &isin; [{fmt(r.kp_values[0])}, {fmt(r.kp_values[-1])}] V/m &times; Kd &isin; '
+            f'[{fmt(r.kd_values[0])}, {fmt(r.kd_values[-1])}] V&middot;s/m, {r.kp_values.size} &times; '
+            f'{r.kd_values.size} = {r.stable.size} points (steps {fmt(r.kp_values[1] - r.kp_values[0], 4)} V/m, '
+            f'{fmt(r.kd_values[1] - r.kd_values[0], 4)} V&middot;s/m)')
+
+
+def _map_figure(r, code, colors, labels, title, mark=None) -> str:
+    plt = _plt()
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+    fig, ax = plt.subplots(figsize=(8, 4.8))
+    dkp = (r.kp_values[1] - r.kp_values[0]) / 2
+    dkd = (r.kd_values[1] - r.kd_values[0]) / 2
+    extent = [r.kp_values[0] - dkp, r.kp_values[-1] + dkp, r.kd_values[0] - dkd, r.kd_values[-1] + dkd]
+    ax.imshow(code.T, origin='lower', extent=extent, aspect='auto', interpolation='nearest',
+              cmap=ListedColormap(colors), vmin=0, vmax=len(colors) - 1)
+    handles = [Patch(color=c, label=l) for c, l in zip(colors, labels)]
+    if mark is not None:
+        handles += ax.plot(mark[0], mark[1], 'r*', ms=14, label=mark[2])
+    ax.legend(handles=handles, loc='upper left', fontsize=8)
+    ax.set_xlabel('Kp (V/m)')
+    ax.set_ylabel('Kd (V s/m)')
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.2)
+    return figure_html(fig, title)
+
+
+def _region_extent(mask, r) -> str:
+    if not mask.any():
+        return 'none'
+    i, j = np.nonzero(mask)
+    return (f'Kp from {fmt(r.kp_values[i].min())} to {fmt(r.kp_values[i].max())} V/m, Kd from '
+            f'{fmt(r.kd_values[j].min())} to {fmt(r.kd_values[j].max())} V&middot;s/m')
+
+
+@section('p2-stability', 'Part 2 &mdash; stability over the gain plane')
+def section_stability(ctx: ReportContext) -> str:
+    r = scan_result(ctx)
+    stable = r.stable
+    kp_stable = r.kp_values[np.any(stable, axis=1)]
+    kp_note = ''
+    if kp_stable.size:
+        kp_note = (f' Every stable point has Kp &gt; 0 (smallest stable Kp on the grid: {fmt(kp_stable.min())} V/m): '
+                   f'the constant term of the characteristic polynomial is Kp&middot;b0, and a Hurwitz polynomial '
+                   f'needs every coefficient positive; with Kp = 0 the free integrator of G1 stays a closed-loop '
+                   f'pole at 0.') if kp_stable.min() > 0 else ''
+    return (f'<p>Scan of {_grid_text(r)}, {esc(r.form)} PD, &tau; = {fmt(r.tau)} s. A point is stable when every '
+            f'closed-loop pole has Re &lt; 0. <b>{r.stable_count} of {r.stable.size} points are stable</b> '
+            f'({fmt(100 * r.stable_count / r.stable.size, 3)} %), spanning {_region_extent(stable, r)}.{kp_note}</p>'
+            + _map_figure(r, stable.astype(int), ['#d9d9d9', '#41ab5d'], ['unstable', 'stable'],
+                          f'Closed-loop stability: {r.stable_count} of {r.stable.size} points stable'))
+
+
+def _surface_figure(r, values, zlabel, title, clip) -> str:
+    plt = _plt()
+    KP, KD = np.meshgrid(r.kp_values, r.kd_values, indexing='ij')
+    v = np.where(r.stable, values, np.nan)
+    v = np.where(v > clip, np.nan, v)
+    if r.stable.any():
+        # Crop to the stable region's bounding box (plus one grid line) so the surface fills the axes.
+        i, j = np.nonzero(r.stable)
+        si = slice(max(i.min() - 1, 0), i.max() + 2)
+        sj = slice(max(j.min() - 1, 0), j.max() + 2)
+        KP, KD, v = KP[si, sj], KD[si, sj], v[si, sj]
+    fig = plt.figure(figsize=(8, 5.8))
+    ax = fig.add_subplot(projection='3d')
+    ax.plot_surface(KP, KD, np.ma.masked_invalid(v), cmap='viridis', linewidth=0, antialiased=False,
+                    vmin=np.nanmin(v) if np.isfinite(v).any() else 0, vmax=np.nanmax(v) if np.isfinite(v).any() else 1)
+    ax.set_xlabel('Kp (V/m)')
+    ax.set_ylabel('Kd (V s/m)')
+    ax.set_zlabel(zlabel)
+    ax.set_title(title, fontsize=10)
+    ax.view_init(elev=28, azim=-125)
+    return figure_html(fig, title)
+
+
+@section('p2-surfaces', 'Part 2 &mdash; settling time and overshoot over the stable region (3-D)')
+def section_surfaces(ctx: ReportContext) -> str:
+    r = scan_result(ctx)
+    ts = np.where(r.stable, r.settling_time, np.nan)
+    os_ = np.where(r.stable, r.overshoot, np.nan)
+    i_ts = np.unravel_index(int(np.nanargmin(ts)), ts.shape) if np.isfinite(ts).any() else None
+    facts = ''
+    if i_ts is not None:
+        facts = (f'<p>Over the stable points: settling time from {fmt(np.nanmin(ts), 4)} s (at Kp = '
+                 f'{fmt(r.kp_values[i_ts[0]])}, Kd = {fmt(r.kd_values[i_ts[1]])}) to {fmt(np.nanmax(ts), 4)} s; '
+                 f'overshoot from {fmt(np.nanmin(os_), 4)} % to {fmt(np.nanmax(os_), 4)} %. Near the stability boundary '
+                 f'a closed-loop pole approaches the imaginary axis, so both grow without bound there; the plots clip '
+                 f'them (settling time at 20 s, overshoot at 100 %) to keep the useful region readable. Exact metrics '
+                 f'(MATLAB stepinfo definitions) at every point; {r.fallback_count} point(s) needed the per-point '
+                 f'exact stepinfo instead of the batched evaluation.</p>')
+    return (facts + _surface_figure(r, r.settling_time, 'settling time (s)',
+                                    'Settling time (2 % band) over the stable region, clipped at 20 s', 20.0)
+            + _surface_figure(r, r.overshoot, 'overshoot (%)', 'Overshoot over the stable region, clipped at 100 %', 100.0))
+
+
+@section('p2-feasible', 'Part 2 &mdash; the feasible region (all three requirements)')
+def section_feasible(ctx: ReportContext) -> str:
+    r = scan_result(ctx)
+    code = np.where(r.feasible, 3, np.where(r.stable, 1, 0))
+    # Split the stable-but-infeasible points by the first failing requirement, for the map.
+    from .closedloop import SPEC_OVERSHOOT, SPEC_SETTLING_TIME
+    slow = r.stable & ~r.feasible & ~(r.settling_time < SPEC_SETTLING_TIME)
+    high = r.stable & ~r.feasible & ~slow & ~(r.overshoot < SPEC_OVERSHOOT)
+    code = np.where(slow, 1, np.where(high, 2, code))
+    best = r.best_feasible()
+    try:
+        kp, kd, how = chosen_gains(ctx)
+        mark = (kp, kd, f'chosen: Kp = {kp:g}, Kd = {kd:g}')
+    except SectionUnavailable:
+        mark = None
+    n_slow, n_high = int(slow.sum()), int(high.sum())
+    text = (f'<p>Feasible = stable, settling time &lt; 5 s, overshoot &lt; 10 % and |e<sub>ss</sub>| &lt; 5 %. The '
+            f'steady-state error is 0 at every stable point (final value theorem, above), so the feasible region is '
+            f'the stable region minus the points that settle too slowly ({n_slow}) or overshoot too much '
+            f'({n_high} more). <b>{r.feasible_count} of {r.stable.size} points are feasible</b>: '
+            f'{_region_extent(r.feasible, r)}.')
+    if best is not None:
+        text += (f' Shortest settling time among them: Kp = {fmt(best[0])} V/m, Kd = {fmt(best[1])} V&middot;s/m '
+                 f'(settling {fmt(best[2], 4)} s, overshoot {fmt(best[3], 4)} %).')
+    text += '</p>'
+    return text + _map_figure(r, code, ['#d9d9d9', '#fdae6b', '#9ecae1', '#238b45'],
+                              ['unstable', 'stable, settling time >= 5 s', 'stable, overshoot >= 10 %', 'feasible'],
+                              f'Feasible region: {r.feasible_count} points', mark)
 
 
 def closed_loop_for(ctx: ReportContext, kp: float, kd: float):
@@ -584,6 +729,13 @@ def section_signals(ctx: ReportContext) -> str:
                                  'electrical energy delivered (J)'], rows, 'num')
             + _signals_figure(sims['rig'], f'Rig simulation: Kp = {kp:g} V/m, Kd = {kd:g} V s/m, {ctx.step_size:g} m step')
             + _signals_figure(sims['linear'], f'Linear loop: Kp = {kp:g} V/m, Kd = {kd:g} V s/m, {ctx.step_size:g} m step'))
+
+
+# The assignment's order: closed-loop TF, stability scan, surfaces, SSE, feasible region,
+# chosen gains by simulation, signals.
+_ORDER = ['p1-model', 'p1-poles', 'p1-shape', 'p1-stepinfo', 'p1-simulation', 'p1-energy', 'p1-bonus',
+          'p2-closed-loop', 'p2-stability', 'p2-surfaces', 'p2-sse', 'p2-feasible', 'p2-simulation', 'p2-signals']
+SECTIONS.sort(key=lambda s: _ORDER.index(s.key) if s.key in _ORDER else len(_ORDER))
 
 
 # ---------------------------------------------------------------------------------------------
