@@ -145,6 +145,8 @@ def print_table(doc: dict) -> None:
             flags.append('==rung4' if g['equals_offline_rig'] else
                          f"!=rung4 (dx {g['max_position_diff_vs_rung4']:.2g} m, "
                          f"{g.get('command_timed_out_samples', 0)} timed-out samples)")
+        if g.get('command_start_time'):
+            flags.append(f"t=0 at first command (+{g['command_start_time']:.3f} s)")
         if 'matches_offline_rig' in g:
             flags.append(f"dx vs rung4 {g['max_position_diff_vs_rung4']:.2g} m")
         print(f"{g['variant']:12s} {g['setpoint']:7.3g} {g['rung']:1d} {g['name']:38s} "

@@ -200,11 +200,36 @@ def _graph_rung(number, params, kp, kd, setpoint, duration, common, variant, bag
         return Rung(number, name, variant, setpoint, 'failed', note=f'{run.failed}: {run.message}', wall_time=wall)
     settings = dict(common, kp=kp, kd=kd, mode=mode, bag=str(bag))
     result = load_graph_run(bag, params, setpoint, common['plant_rate'], settings)
+    start = _first_command_time(result)
+    if mode == 'realtime' and start:
+        # In realtime the plant runs (at 0 V, carts at rest) until the controller's first command
+        # arrives; the step starts then. Put t = 0 there so stepinfo compares with rungs 1-5.
+        result = _from_sample(result, int(np.flatnonzero(result.command != 0.0)[0]))
     return Rung(number, name, variant, setpoint, 'ok', result=result, wall_time=wall,
                 extra={'bag': str(bag), 'sim_wall_ratio': run.sim_time / run.wall_time if run.wall_time else None,
                        'samples_lost': result.settings['samples_lost'],
+                       # when the first non-zero command reached the motor (s): the controller's start-up
+                       # delay in realtime; 0 in lockstep
+                       'command_start_time': start,
                        # samples the plant ran at 0 V because no command came in time (it should be 0)
                        'command_timed_out_samples': result.settings['command_timed_out_samples']})
+
+
+def _from_sample(result: SimResult, k0: int) -> SimResult:
+    """The run from sample k0 on, with t shifted so that t = 0 at k0."""
+    import dataclasses
+    cut = {}
+    for f in dataclasses.fields(result):
+        v = getattr(result, f.name)
+        if isinstance(v, np.ndarray) and v.shape[:1] == result.t.shape and f.name != 'initial_position':
+            cut[f.name] = v[k0:]
+    cut['t'] = result.t[k0:] - result.t[k0]
+    return dataclasses.replace(result, **cut)
+
+
+def _first_command_time(result: SimResult) -> float | None:
+    nz = np.flatnonzero(result.command != 0.0)
+    return float(result.t[nz[0]]) if nz.size else None
 
 
 def compare_runs(a: SimResult, b: SimResult) -> dict:

@@ -21,7 +21,9 @@ filtered derivative g (tau g' + g = q') and the filtered error h (tau h' + h = p
 and u_k = Kp p_k + Kd g_k ('filtered-derivative') or u_k = Kp h_k + Kd g_k ('filtered-pd').
 The states are gain-independent, so set_gains keeps them consistent.
 After reset() the law starts from rest: previous inputs 0 and g = h = 0 (a setpoint step at t = 0
-is seen as a step of e from 0, as in the continuous loop).
+is seen as a step of e from 0, as in the continuous loop). Ramp invariance spreads a step over
+the sample before it, so the first derivative kick is Kd (1 - a)/dt = 164.8 Kd per metre of step
+instead of the continuous Kd/tau = 200 Kd at t = 0+ (which lasts far less than a sample).
 
 Saturation: the output is clamped at +-voltage_limit; `last_unsaturated` keeps the law's value.
 There is no integrator, and the filter state depends only on the inputs, so saturation
