@@ -1,0 +1,129 @@
+"""`flexcart report`: one self-contained HTML page carrying the numbers of Part 1 and Part 2."""
+import re
+
+import numpy as np
+import pytest
+
+from flexcart_plant.params import load_params
+from flexcart_tools import cli, report
+
+# Appendix A values (copied; tests never read the seed).
+M1, M2, RG, NG, KT, KB, RA, LA = 0.96, 0.47, 0.00635, 3.71, 0.00767, 0.00767, 2.6, 180e-6
+KF, BF, B1, B2, BM, JM = 142.0, 2.2, 0.002, 0.002, 0.000018, 3.90e-7
+
+
+def hand_g1():
+    """G1 of the rig by hand elimination (see test_model), unnormalized."""
+    r2 = (NG / RG) ** 2
+    me, be, f, ke = M1 + JM * r2, B1 + BM * r2, NG * KT / RG, NG * KB / RG
+    c2 = me * (B2 + BF) + M2 * (be + BF)
+    c1 = (me + M2) * KF + (be + BF) * (B2 + BF) - BF ** 2
+    c0 = KF * (be + B2)
+    den = [LA * me * M2, LA * c2 + RA * me * M2, LA * c1 + RA * c2 + ke * f * M2,
+           LA * c0 + RA * c1 + ke * f * (B2 + BF), RA * c0 + ke * f * KF, 0.0]
+    return f * np.array([BF, KF]), np.array(den)
+
+
+@pytest.fixture(scope='module')
+def page(tmp_path_factory):
+    out = tmp_path_factory.mktemp('report')
+    code = cli.main(['report', '--out', str(out), '--kp', '30', '--kd', '2', '--scan-points', '11', '11'])
+    assert code == 0
+    path = out / report.REPORT_NAME
+    assert path.is_file()
+    return path.read_text(encoding='utf-8')
+
+
+def test_page_is_self_contained(page):
+    assert page.startswith('<!DOCTYPE html>')
+    sources = re.findall(r'src="([^"]*)"', page)
+    assert sources, 'figures are embedded'
+    assert all(s.startswith('data:image/png;base64,') for s in sources)
+    assert not re.search(r'(href|src)="(https?:)?//', page)
+    assert '<link' not in page and '<script' not in page
+
+
+def test_page_shows_g1_poles_and_zero_computed_independently(page):
+    num, den = hand_g1()
+    poles = np.roots(den[:-1])
+    for p in poles:
+        assert f'{p.real:.7g}' in page, p
+        if p.imag:
+            assert f'{abs(p.imag):.7g}j' in page, p
+    assert f'{-KF / BF:.7g}' in page          # the zero -Kf/Bf = -64.54545
+
+
+def test_page_shows_velocity_step_metrics(page):
+    from scipy import signal
+    num, den = hand_g1()
+    t = np.linspace(0, 3, 300001)
+    _, y = signal.step((num, den[:-1]), T=t)
+    final = num[-1] / den[-2]
+    outside = np.flatnonzero(np.abs(y - final) > 0.02 * final)
+    settling = t[outside[-1] + 1]
+    overshoot = 100 * (y.max() - final) / final
+    # Settling time and overshoot as printed (5 significant digits) agree with the dense simulation.
+    ts_printed = float(re.search(r'<td>SettlingTime</td><td>([0-9.]+)</td>', page).group(1))
+    os_printed = float(re.search(r'<td>Overshoot</td><td>([0-9.]+)</td>', page).group(1))
+    assert ts_printed == pytest.approx(settling, abs=2e-5)
+    assert os_printed == pytest.approx(overshoot, rel=1e-4)
+
+
+def test_page_answers_every_question(page):
+    for key in ('p1-model', 'p1-poles', 'p1-shape', 'p1-stepinfo', 'p1-simulation', 'p1-energy', 'p1-bonus',
+                'p2-closed-loop', 'p2-stability', 'p2-surfaces', 'p2-sse', 'p2-feasible', 'p2-simulation',
+                'p2-signals'):
+        assert f'<section id="{key}">' in page, key
+    assert 'Not available in this build' not in page
+    # pole-zero map, velocity step, stability map, 2 surfaces, feasible map, rig and linear signals
+    assert page.count('data:image/png;base64,') == 8
+    # The seed finding and the chosen gains appear with their numbers.
+    assert 'passive cart viscous friction B2 left out' in page
+    assert 'Kp = 30 V/m, Kd = 2 V&middot;s/m' in page
+    assert '<b>e<sub>ss</sub> = 0</b>' in page
+
+
+def test_page_stability_count_matches_routh_hurwitz(page):
+    # Count the stable points of the 11 x 11 grid with an independent criterion: the closed-loop
+    # characteristic polynomial's roots via numpy, built here from the hand G1.
+    num, den = hand_g1()
+    tau = 0.005
+    stable = 0
+    for kp in np.linspace(-200, 200, 11):
+        for kd in np.linspace(-10, 10, 11):
+            char = np.polyadd(np.polymul([tau, 1.0], den), np.polymul([kp * tau + kd, kp], num))
+            stable += bool(np.all(np.roots(char).real < 0))
+    assert f'<b>{stable} of 121 points are stable</b>' in page
+
+
+def test_missing_module_section_says_so_without_numbers():
+    ctx = report.ReportContext(load_params(), kp=30.0, kd=2.0)
+
+    def needs_absent_module(ctx):
+        report._require('module_that_does_not_exist')
+        return '<p>42.0</p>'
+    html = report.build_html(ctx, [report.Section('x-missing', 'Missing', needs_absent_module)])
+    assert 'Not available in this build' in html and 'module_that_does_not_exist' in html
+    assert '42.0' not in html
+    assert ctx.cache['missing_sections'] == ['x-missing']
+
+
+def test_sections_can_be_appended_by_later_work():
+    before = list(report.SECTIONS)
+    try:
+        report.add_section('q5-chain', 'Q5 &mdash; more carts', lambda ctx: f'<p>{ctx.params.n_carts} carts</p>')
+        assert report.SECTIONS[-1].key == 'q5-chain'
+        report.add_section('q5-after-model', 'inserted', lambda ctx: '<p>x</p>', after='p1-model')
+        assert [s.key for s in report.SECTIONS].index('q5-after-model') == 1
+        html = report.build_html(report.ReportContext(load_params()), [report.SECTIONS[-1]])
+        assert '<p>2 carts</p>' in html
+    finally:
+        report.SECTIONS[:] = before
+
+
+def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
+    assert cli.main(['report', '--out', str(tmp_path), '--kp', '30']) == 2
+    assert 'flexcart: error: --kp and --kd go together' in capsys.readouterr().err
+    assert cli.main(['report', '--out', str(tmp_path), '--params', str(tmp_path / 'none.yaml')]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith('flexcart: error:') and 'does not exist' in err and err.count('\n') == 1
