@@ -161,3 +161,24 @@ def test_cli_bad_input_is_one_line_error():
     p = _cli('simulate', '--kp', '20', '--kd', '1', '--duration', '-1')
     assert p.returncode == 2
     assert p.stderr.strip().startswith('flexcart: error:') and len(p.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize('form,derivative_on', [('filtered-pd', 'error'), ('filtered-derivative', 'measurement'),
+                                                ('filtered-pd', 'measurement')])
+def test_sampled_loop_of_every_pd_variant_approaches_its_continuous_loop(params, form, derivative_on):
+    lin = simulate(params, KP, KD, setpoint=0.01, duration=4.0, fidelity='linear', pd_form=form,
+                   derivative_on=derivative_on)
+    only_sampled = simulate_rig(params, KP, KD, setpoint=0.01, duration=4.0, pd_form=form,
+                                derivative_on=derivative_on, dac_quantization=False, saturation=False,
+                                end_stops=False, encoder_quantization=False)
+    assert np.max(np.abs(only_sampled.position[:, -1] - lin.position[:, -1])) < 2e-3 * 0.01
+
+
+def test_three_cart_linear_loop_matches_python_control(params):
+    from flexcart_plant.params import with_n_carts
+    p3 = with_n_carts(params, 3)
+    res = simulate(p3, KP, KD, setpoint=0.01, duration=4.0, fidelity='linear')
+    T = control.feedback(_pd_tf('filtered-derivative') * g1(p3), 1)
+    y = control.forced_response(T, res.t, np.full(res.t.size, 0.01)).outputs
+    assert res.position.shape[1] == 3
+    assert np.max(np.abs(res.position[:, -1] - y)) < 1e-6 * 0.01
