@@ -235,3 +235,61 @@ def test_symbolic_with_b2_zero_gives_seed_coefficients(rig):
     num, den = symbolic.numeric_coefficients(rig.replace(cart_friction=[B1, 0.0]))
     assert np.all(np.abs(np.array(num) - SEED_NUM) <= 0.005)
     assert np.all(np.abs(np.array(den) - SEED_DEN) <= 0.005)
+
+
+# --- flexcart model (the command) ----------------------------------------------------------------
+
+def run_model(capsys, *argv):
+    import json
+    from flexcart_tools import cli
+    code = cli.main(['model', *argv])
+    out = capsys.readouterr()
+    return code, (json.loads(out.out) if '--json' in argv and code == 0 else out.out), out.err
+
+
+def test_model_command_json_carries_poles_stepinfo_and_seed_error(capsys):
+    from scipy import signal
+    code, facts, _ = run_model(capsys, '--json')
+    assert code == 0
+    assert facts['G1']['den'][0] == 1.0 and facts['G1']['den'][-1] == 0.0
+    assert facts['G2']['den'] == facts['G1']['den'][:-1]
+    poles = np.array([complex(*p) for p in facts['poles_G1']])
+    # Independent: the roots of the hand-derived rig denominator (seed rounding aside, 1e-3).
+    assert np.allclose(np.sort_complex(poles), np.sort_complex(np.roots(SEED_DEN)), rtol=1e-3, atol=1e-9)
+    assert len(facts['poles_G2']) == 4 and all(p[0] < 0 for p in facts['poles_G2'])
+    assert facts['zeros_G1'] == [[pytest.approx(-KF / BF, rel=1e-12), 0.0]]
+    assert facts['seed_G1_rel_error'] == pytest.approx(2.193e-4, rel=1e-3)
+    assert facts['seed_G1_coefficient_errors']['a3'] == pytest.approx(2.193e-4, rel=1e-3)
+    assert facts['energy']['dissipative_except_rigid_body'] and facts['energy']['rigid_body_poles'] == 1
+    assert facts['dominant_pole']['pole'][0] == pytest.approx(-4.8722, rel=1e-4)
+    # G2 step metrics against a dense simulation of the seed's rounded G2 (differs by ~1e-4).
+    t = np.linspace(0, 3, 300001)
+    _, y = signal.step((SEED_NUM, SEED_DEN[:-1]), T=t)
+    final = SEED_NUM[-1] / SEED_DEN[-2]
+    si = facts['G2_stepinfo']
+    assert si['Overshoot'] == pytest.approx(100 * (y.max() - final) / final, rel=2e-3)
+    assert si['PeakTime'] == pytest.approx(t[np.argmax(y)], abs=1e-3)
+    assert facts['seed_interpretations'][0]['interpretation'] == 'seed'
+
+
+def test_model_command_seed_plant_and_seed_reading(capsys):
+    code, facts, _ = run_model(capsys, '--json', '--plant', 'seed')
+    assert code == 0 and facts['seed_G1_rel_error'] == 0.0
+    code, facts, _ = run_model(capsys, '--json', '--interpretation', 'seed')
+    assert code == 0 and facts['seed_G1_rel_error'] < 1e-7
+
+
+def test_model_command_other_chain_lengths_and_text(capsys):
+    code, facts, _ = run_model(capsys, '--json', '--carts', '3')
+    assert code == 0 and facts['n_carts'] == 3 and len(facts['poles_G1']) == 7   # 2N + 1 states
+    assert facts['seed_G1_rel_error'] is None
+    code, text, _ = run_model(capsys)
+    assert code == 0
+    assert 'Dominant pole' in text and '-4.87221 + 19.3344j' in text and 'seed' in text
+
+
+def test_model_command_bad_input_is_one_line(capsys):
+    code, _, err = run_model(capsys, '--carts', '0')
+    assert code == 2 and err.startswith('flexcart: error:') and err.count('\n') == 1
+    code, _, err = run_model(capsys, '--plant', 'seed', '--carts', '3')
+    assert code == 2 and 'seed' in err and err.count('\n') == 1
