@@ -127,7 +127,8 @@ def _poly_text(c) -> str:
 
 def summary_text(f: dict) -> str:
     src = f['plant'] + (f" ({f['interpretation']})" if f['interpretation'] not in (None, 'physical') else '')
-    lines = [f"Open-loop model, {f['n_carts']} carts, plant: {src}",
+    carts = f"{f['n_carts']} cart{'s' if f['n_carts'] != 1 else ''}"
+    lines = [f"Open-loop model, {carts}, plant: {src}",
              f"G1 = X{f['n_carts']}/Va (m/V):   num {_poly_text(f['G1']['num'])}",
              f"                       den {_poly_text(f['G1']['den'])}",
              f"G2 = s*G1 ((m/s)/V):  den {_poly_text(f['G2']['den'])}  (same numerator)",

@@ -764,7 +764,7 @@ def build_html(ctx: ReportContext, sections: list[Section] | None = None) -> str
         body.append(f'<section id="{s.key}"><h2>{s.title}</h2>{content}</section>')
     ctx.cache['missing_sections'] = missing
     n = ctx.params.n_carts
-    head = (f'<h1>flexcart design report</h1><p>Quanser IP02 + Linear Flexible Joint, {n} carts, model: '
+    head = (f'<h1>flexcart design report</h1><p>Quanser IP02 + Linear Flexible Joint, {n} cart{"s" if n != 1 else ""}, model: '
             f'{esc(model.SEED_INTERPRETATIONS["physical"][0])}. Controller form: {esc(ctx.form)}, '
             f'&tau; = {fmt(ctx.tau)} s. Requirements on the passive cart&rsquo;s step response: settling time '
             f'&lt; 5 s, overshoot &lt; 10 %, steady-state error &lt; 5 %.</p>')

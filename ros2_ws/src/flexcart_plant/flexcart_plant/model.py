@@ -12,6 +12,14 @@ Equations (seed, restated in ../PROBLEM.md):
     M_k x_k'' + B_k x_k' + coupling forces = 0                  (passive carts)
 Eliminating fc with theta_g = x_0 / rg puts the reflected rotor inertia Jm N^2/rg^2 and
 friction Bm N^2/rg^2 on cart 0, and the motor force N Kt / rg per ampere.
+
+Transfer functions come from exact polynomial arithmetic on the chain (g1_polynomials), not from
+the state-space matrices, so their coefficients carry no eigenvalue round-off; plant_matrices is
+the same physics in state-space form (the rig simulation uses it; tests check both agree).
+
+Against the seed's printed G1 (seed_comparison): the physical derivation matches the numerator
+to print precision and the denominator to 2.2e-4; leaving out the passive cart's friction B2
+(interpretation 'seed') reproduces every printed coefficient to its last digit.
 """
 from __future__ import annotations
 
