@@ -117,3 +117,16 @@ def test_cli_rejects_a_zero_step():
     p = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'ladder', '--kp', '20', '--kd', '1', '--setpoint', '0'],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and p.stderr.startswith('flexcart: error:')
+
+
+def test_lockstep_graph_with_the_remedy_equals_the_offline_rig(params, tmp_path):
+    # Derivative on the measurement + rate limit run by the controller node (SetpointShaper).
+    remedy = {'derivative_on': 'measurement', 'rate_limit': 0.2}
+    rungs = run_ladder(params, KP, KD, setpoints=(0.1,), duration=1.0, graph='lockstep', bag_dir=tmp_path,
+                       remedy=remedy, include_designed=False)
+    g5 = _by(rungs, 5, 'remedy')
+    assert g5.status == 'ok', g5.note
+    offline = simulate(params, KP, KD, setpoint=0.1, duration=1.0, fidelity='rig', **remedy)
+    assert np.array_equal(g5.result.position, offline.position)
+    assert np.array_equal(g5.result.command[:-1], offline.command[:-1])
+    assert g5.result.command[0] == pytest.approx(KP * 0.2 * 0.002)
