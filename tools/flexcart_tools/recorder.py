@@ -149,6 +149,8 @@ class BagRecorder:
         self.flushed = self.written
 
     def close(self) -> None:
+        # Marks a bag closed by the recorder (the snapshots written at each flush do not say it).
+        self.writer.set_custom_data('recording', 'complete')
         self.writer.close()
 
 

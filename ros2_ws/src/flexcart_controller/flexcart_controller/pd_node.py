@@ -31,7 +31,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from flexcart_msgs.msg import EncoderCounts, MotorCommand
 
-from .pd import DERIVATIVE_ON, PD_FORMS, DiscretePD
+from .pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper
 
 ENCODER_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 COMMAND_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
@@ -69,6 +69,9 @@ class PDControllerNode(Node):
                                  voltage_limit=self.voltage_limit, derivative_on=self.derivative_on)
         except ValueError as exc:
             raise NodeConfigError(str(exc)) from None
+        # Reference shaping (0 = off): the setpoint the PD sees, updated once per controller tick.
+        self.shaper = SetpointShaper(rate_limit=self.rate_limit or None, prefilter_tau=self.prefilter_tau or None,
+                                     dt=1.0 / self.rate)
 
         self.pub = self.create_publisher(MotorCommand, 'motor_command', COMMAND_QOS)
         self.sub = self.create_subscription(EncoderCounts, 'encoder', self._on_encoder, ENCODER_QOS)
@@ -143,6 +146,10 @@ class PDControllerNode(Node):
             raise NodeConfigError(f'parameter rate: plant_rate / rate must be a positive integer, got '
                                   f'{self.plant_rate:g} / {self.rate:g} = {ratio:g}')
         self.decimation = max(1, int(round(ratio)))
+        self.rate_limit = self._declare('rate_limit', 0.0, 'reference slew limit (m/s); 0 = none',
+                                        floats=(0.0, 100.0))
+        self.prefilter_tau = self._declare('prefilter_tau', 0.0, 'reference prefilter 1/(tau s + 1) time '
+                                           'constant (s); 0 = none', floats=(0.0, 100.0))
         self.wait_subscribers = self._declare(
             'wait_subscribers', 1, 'lockstep: hold commands until motor_command has this many '
             'subscribers (plant [+ recorder])', ints=(0, 100))
@@ -214,10 +221,14 @@ class PDControllerNode(Node):
             if k != 0:
                 return                                                    # stale duplicate
             self.pd.reset()                                               # a new run started
+            self.shaper.reset()
             self.get_logger().info('sample 0 again: a new plant run, controller reset')
-        u = self.pd.update(self.setpoint, msg.counts[-1] * self.encoder_resolution)
+        u = self.pd.update(self._reference(), msg.counts[-1] * self.encoder_resolution)
         self.answered_sample, self.answered_voltage = k, u
         self._send(k, u, msg.header.stamp)
+
+    def _reference(self) -> float:
+        return self.shaper.update(self.setpoint) if self.shaper.active else self.setpoint
 
     def _send(self, sample: int, voltage: float, stamp) -> None:
         cmd = MotorCommand()
@@ -252,7 +263,7 @@ class PDControllerNode(Node):
             if self.encoder_lost:
                 self.get_logger().info('encoder samples again: control resumes')
                 self.encoder_lost = False
-            u = self.pd.update(self.setpoint, self.latest_counts[-1] * self.encoder_resolution)
+            u = self.pd.update(self._reference(), self.latest_counts[-1] * self.encoder_resolution)
         cmd = MotorCommand()
         cmd.header.stamp = self.get_clock().now().to_msg()
         cmd.voltage = float(u)

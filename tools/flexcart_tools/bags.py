@@ -1,0 +1,278 @@
+"""Recorded runs: a recorder bag (rosbag2, read with rosbags) as numpy arrays.
+
+Speed: a 10-minute 1 kHz bag holds ~2 million messages; deserializing them one by one in
+Python takes tens of seconds. Every message of a topic has the same CDR layout (same frame_id
+length, same number of carts), so the raw messages are joined into one (n, size) byte array and
+each field is read at its offset with a numpy view. Offsets follow ROS 2 CDR (XCDR1): after the
+4-byte encapsulation header, every primitive is aligned to its size (8-byte types to 8),
+sequences are a uint32 length then the elements. /clock is counted, not decoded.
+
+Errors (missing, empty, unreadable or truncated bags, missing topics) are BagError, a
+FlexcartError: one line, non-zero exit. A bag cut short (recorder killed, run not finished) is
+loaded as far as it goes and the gaps are listed in RunData.problems.
+"""
+from __future__ import annotations
+
+import sqlite3
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FlexcartError
+
+ENCODER = 'flexcart_msgs/msg/EncoderCounts'
+COMMAND = 'flexcart_msgs/msg/MotorCommand'
+STATE = 'flexcart_msgs/msg/PlantState'
+CLOCK = 'rosgraph_msgs/msg/Clock'
+NEEDED = {ENCODER: 'encoder', STATE: 'plant_state', COMMAND: 'motor_command'}
+
+
+class BagError(FlexcartError):
+    """The bag is missing, unreadable, empty or lacks what the analysis needs."""
+
+
+@dataclass
+class RunData:
+    """A recorded run. Times in s from the first sample (header stamps), SI units.
+
+    encoder: t, sample (T,), counts (T, N) int64; state: t, sample, position/velocity (T, N),
+    current, voltage, power, commanded_voltage, timed_out, rejected (T,), at_end_stop (T, N);
+    command: t, sample, voltage (C,). Sorted by sample, duplicates (re-published samples) dropped.
+    """
+    path: Path
+    meta: dict
+    samples: dict                     # topic -> messages in the bag
+    encoder: dict
+    state: dict
+    command: dict
+    complete: bool                    # the recorder closed the bag
+    problems: list = field(default_factory=list)
+
+    def meta_float(self, key: str, default=None):
+        try:
+            return float(self.meta[key])
+        except (KeyError, TypeError, ValueError):
+            return default
+
+
+# ------------------------------------------------------------------------------------- CDR layout
+
+def _align(offset: int, n: int) -> int:
+    return (offset + n - 1) // n * n
+
+
+def _header_end(raw: bytes) -> int:
+    """Offset (in the payload, after the 4-byte encapsulation) just past std_msgs/Header."""
+    strlen = int.from_bytes(raw[4 + 8:4 + 12], 'little')
+    return 12 + strlen
+
+
+def encoder_layout(raw: bytes) -> dict:
+    o = _header_end(raw)
+    sample = _align(o, 8)
+    n_off = _align(sample + 8, 4)
+    n = int.from_bytes(raw[4 + n_off:4 + n_off + 4], 'little')
+    return {'sample': sample, 'counts': n_off + 4, 'n': n, 'size': 4 + n_off + 4 + 4 * n}
+
+
+def command_layout(raw: bytes) -> dict:
+    o = _header_end(raw)
+    voltage = _align(o, 8)
+    sample = voltage + 8
+    return {'voltage': voltage, 'sample': sample, 'size': 4 + sample + 8}
+
+
+def state_layout(raw: bytes) -> dict:
+    def u32(off):
+        return int.from_bytes(raw[4 + off:4 + off + 4], 'little')
+    o = _header_end(raw)
+    lay = {'sample': _align(o, 8)}
+    o = lay['sample'] + 8
+    for name in ('position', 'velocity'):
+        o = _align(o, 4)
+        n = u32(o)
+        o += 4
+        if n:
+            o = _align(o, 8)
+        lay[name], lay['n'] = o, n
+        o += 8 * n
+    o = _align(o, 8)
+    for name in ('current', 'voltage', 'power', 'commanded_voltage'):
+        lay[name] = o
+        o += 8
+    o = _align(o, 4)
+    nb = u32(o)
+    lay['at_end_stop'], lay['nb'] = o + 4, nb
+    o += 4 + nb
+    lay['command_timed_out'] = o
+    o += 1
+    o = _align(o, 4)
+    lay['rejected_commands'] = o
+    lay['size'] = 4 + o + 4
+    return lay
+
+
+def _matrix(raws: list[bytes], size: int) -> np.ndarray:
+    return np.frombuffer(b''.join(raws), dtype=np.uint8).reshape(len(raws), size)
+
+
+def _field(mat: np.ndarray, payload_offset: int, dtype: str, count: int = 1) -> np.ndarray:
+    width = np.dtype(dtype).itemsize * count
+    start = 4 + payload_offset
+    out = np.ascontiguousarray(mat[:, start:start + width]).view(dtype)
+    return out if count > 1 else out[:, 0]
+
+
+def _stamps(mat: np.ndarray) -> np.ndarray:
+    return _field(mat, 0, '<i4').astype(np.int64) * 1_000_000_000 + _field(mat, 4, '<u4').astype(np.int64)
+
+
+def _by_layout(raws: list[bytes], layout_fn) -> tuple[list[bytes], dict, int]:
+    """The raw messages that share the first message's layout (every one, for a recorder bag)."""
+    lay = layout_fn(raws[0])
+    same = [r for r in raws if len(r) == lay['size']]
+    return same, lay, len(raws) - len(same)
+
+
+def _dedup(sample: np.ndarray) -> np.ndarray:
+    """Indices sorting by sample with repeats (re-published samples) dropped, first kept."""
+    _, first = np.unique(sample, return_index=True)
+    return first
+
+
+def decode_encoder(raws: list[bytes]) -> dict:
+    raws, lay, odd = _by_layout(raws, encoder_layout)
+    m = _matrix(raws, lay['size'])
+    sample = _field(m, lay['sample'], '<u8').astype(np.int64)
+    counts = _field(m, lay['counts'], '<i4', lay['n']).reshape(len(raws), lay['n']).astype(np.int64)
+    idx = _dedup(sample)
+    return {'stamp': _stamps(m)[idx], 'sample': sample[idx], 'counts': counts[idx], 'odd': odd}
+
+
+def decode_command(raws: list[bytes]) -> dict:
+    raws, lay, odd = _by_layout(raws, command_layout)
+    m = _matrix(raws, lay['size'])
+    sample = _field(m, lay['sample'], '<u8').astype(np.int64)
+    stamp = _stamps(m)
+    voltage = _field(m, lay['voltage'], '<f8')
+    order = np.argsort(stamp, kind='stable')  # realtime commands repeat samples: keep them all
+    return {'stamp': stamp[order], 'sample': sample[order], 'voltage': voltage[order], 'odd': odd}
+
+
+def decode_state(raws: list[bytes]) -> dict:
+    raws, lay, odd = _by_layout(raws, state_layout)
+    m = _matrix(raws, lay['size'])
+    T, n = len(raws), lay['n']
+    sample = _field(m, lay['sample'], '<u8').astype(np.int64)
+    out = {'stamp': _stamps(m), 'sample': sample,
+           'position': _field(m, lay['position'], '<f8', n).reshape(T, n),
+           'velocity': _field(m, lay['velocity'], '<f8', n).reshape(T, n)}
+    for name in ('current', 'voltage', 'power', 'commanded_voltage'):
+        out[name] = _field(m, lay[name], '<f8')
+    out['at_end_stop'] = _field(m, lay['at_end_stop'], 'u1', lay['nb']).reshape(T, lay['nb']).astype(bool)
+    out['timed_out'] = _field(m, lay['command_timed_out'], 'u1').astype(bool)
+    out['rejected'] = _field(m, lay['rejected_commands'], '<u4').astype(np.int64)
+    idx = _dedup(sample)
+    out = {k: v[idx] for k, v in out.items()}
+    out['odd'] = odd
+    return out
+
+
+# ------------------------------------------------------------------------------------- loading
+
+def load_run(path, need=tuple(NEEDED)) -> RunData:
+    """Load a recorder bag. Raises BagError (one line) when it cannot be analysed."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.rosbag2.errors import ReaderError
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f'bag {path} does not exist')
+    if not path.is_dir():
+        raise BagError(f'{path} is not a rosbag2 bag directory')
+    if not (path / 'metadata.yaml').is_file():
+        dbs = sorted(path.glob('*.db3')) + sorted(path.glob('*.mcap'))
+        hint = (f' ({dbs[0].name} is there: the recorder died before its first flush)' if dbs else '')
+        raise BagError(f'bag {path} has no metadata.yaml{hint}')
+    raws = {}
+    samples = {}
+    meta = _custom_data(path)
+    try:
+        with Reader(path) as reader:
+            conns = {c.msgtype: c for c in reader.connections}
+            for msgtype, conn in conns.items():
+                if msgtype == CLOCK:
+                    continue
+                raws[msgtype] = [raw for _, _, raw in reader.messages(connections=[conn])]
+                samples[conn.topic] = len(raws[msgtype])
+            if CLOCK in conns:
+                samples[conns[CLOCK].topic] = _count(reader, conns[CLOCK])
+    except ReaderError as exc:
+        raise BagError(f'bag {path} cannot be read: {exc}') from None
+    except (sqlite3.DatabaseError, OSError, EOFError, ValueError, KeyError) as exc:
+        raise BagError(f'bag {path} is truncated or corrupt: {type(exc).__name__}: {exc}') from None
+    if not any(samples.values()):
+        raise BagError(f'bag {path} is empty (no messages)')
+    missing = [NEEDED[t] for t in need if not raws.get(t)]
+    if missing:
+        raise BagError(f'bag {path} has no {", ".join(missing)} messages (topics in the bag: '
+                       f'{", ".join(f"{k} ({v})" for k, v in samples.items()) or "none"})')
+    try:
+        encoder = decode_encoder(raws[ENCODER]) if raws.get(ENCODER) else None
+        state = decode_state(raws[STATE]) if raws.get(STATE) else None
+        command = decode_command(raws[COMMAND]) if raws.get(COMMAND) else None
+    except (ValueError, IndexError) as exc:
+        raise BagError(f'bag {path}: messages do not decode as flexcart messages ({exc})') from None
+    complete = meta.get('recording') == 'complete'
+    data = RunData(path, meta, samples, encoder, state, command, complete)
+    _relative_times(data)
+    _find_problems(data)
+    return data
+
+
+def _custom_data(path: Path) -> dict:
+    import yaml
+    try:
+        info = yaml.safe_load((path / 'metadata.yaml').read_text()) or {}
+        return dict(info.get('rosbag2_bagfile_information', {}).get('custom_data') or {})
+    except (OSError, yaml.YAMLError, AttributeError) as exc:
+        raise BagError(f'bag {path}: metadata.yaml unreadable ({type(exc).__name__})') from None
+
+
+def _count(reader, conn) -> int:
+    return sum(1 for _ in reader.messages(connections=[conn]))
+
+
+def _relative_times(data: RunData) -> None:
+    t0 = None
+    for part in (data.state, data.encoder):
+        if part is not None and part['sample'].size and part['sample'][0] == 0:
+            t0 = int(part['stamp'][0])
+            break
+    if t0 is None:
+        stamps = [p['stamp'][0] for p in (data.state, data.encoder, data.command) if p is not None and p['stamp'].size]
+        t0 = int(min(stamps))
+    for part in (data.state, data.encoder, data.command):
+        if part is not None:
+            part['t'] = (part['stamp'] - t0) * 1e-9
+
+
+def _find_problems(data: RunData) -> None:
+    p = data.problems
+    if not data.complete:
+        p.append('the recorder did not close the bag (killed?): data up to its last flush only')
+    rate = data.meta_float('plant_rate', 1000.0)
+    duration = data.meta_float('duration')
+    for name, part in (('encoder', data.encoder), ('plant_state', data.state)):
+        if part is None:
+            continue
+        s = part['sample']
+        if s.size and s[0] != 0:
+            p.append(f'{name}: starts at sample {int(s[0])}, not 0')
+        expected = int(s[-1] - s[0] + 1) if s.size else 0
+        if s.size and expected != s.size:
+            p.append(f'{name}: {expected - s.size} of {expected} samples missing')
+        if part.get('odd'):
+            p.append(f'{name}: {part["odd"]} messages with another layout ignored')
+        if duration and s.size and s[-1] < round(duration * rate):
+            p.append(f'{name}: ends at {s[-1] / rate:.3f} s of the {duration:g} s run')
