@@ -198,15 +198,23 @@ def _pole_zero_figure(ctx: ReportContext) -> str:
 
 @section('p1-poles', 'Q1 &mdash; poles and zeros of G1 and G2')
 def section_poles(ctx: ReportContext) -> str:
+    from flexcart_plant import model
     f = ctx.facts
+    seed_poles = model.roots_of(model.SEED_G1_DEN) if ctx.params.n_carts == 2 else None
     rows = []
-    for r in f['pole_details_G1']:
+    for k, r in enumerate(f['pole_details_G1']):
         in_g2 = 'no (cancelled by s)' if r['role'] == 'rigid-body' else 'yes'
-        rows.append([fmt(r['pole'], 7), esc(r['role']), in_g2,
-                     '&mdash;' if r['role'] == 'rigid-body' else fmt(r['time_constant'], 4),
-                     fmt(r['natural_frequency'], 5), '&mdash;' if r['role'] == 'rigid-body' else fmt(r['damping_ratio'], 3)])
+        row = [fmt(r['pole'], 7), esc(r['role']), in_g2,
+               '&mdash;' if r['role'] == 'rigid-body' else fmt(r['time_constant'], 4),
+               fmt(r['natural_frequency'], 5), '&mdash;' if r['role'] == 'rigid-body' else fmt(r['damping_ratio'], 3)]
+        if seed_poles is not None:
+            row.append(fmt(seed_poles[k], 7))
+        rows.append(row)
     zeros = ', '.join(fmt(z, 7) for z in f['zeros_G1']) or 'none'
-    return (table(['pole', 'kind', 'pole of G2?', '1/|Re| (s)', '|p| (rad/s)', 'damping ratio'], rows, 'num')
+    header = ['pole', 'kind', 'pole of G2?', '1/|Re| (s)', '|p| (rad/s)', 'damping ratio']
+    if seed_poles is not None:
+        header.append('same pole of the seed&rsquo;s printed G1')
+    return (table(header, rows, 'num')
             + f'<p>Zeros (G1 and G2 share the numerator): <b>{zeros}</b> (= &minus;Kf/Bf: the spring-damper '
               f'path from the active to the passive cart). G2 = s&middot;G1 has the poles of G1 except the one '
               f'at s = 0, which the s cancels.</p>' + _pole_zero_figure(ctx))
@@ -229,7 +237,8 @@ def section_shape(ctx: ReportContext) -> str:
                      f'(the motor&rsquo;s back-EMF and viscous damping bringing the whole chain to its terminal speed).</li>')
     for p in oscillatory:
         zeta = -p.real / abs(p)
-        parts.append(f'<li><b>{fmt(p)}</b> and its conjugate: the spring mode, the carts oscillating against each '
+        which = 'the spring mode' if len(oscillatory) == 1 else 'a spring mode'
+        parts.append(f'<li><b>{fmt(p)}</b> and its conjugate: {which}, the carts oscillating against each '
                      f'other at {fmt(p.imag, 4)} rad/s ({fmt(p.imag / 2 / math.pi, 3)} Hz) with damping ratio '
                      f'{fmt(zeta, 3)}; its envelope decays as exp({fmt(p.real, 4)} t), time constant '
                      f'{fmt(1 / abs(p.real), 3)} s. This mode gives the overshoot and ripple.</li>')
@@ -555,7 +564,7 @@ def section_feasible(ctx: ReportContext) -> str:
     code = np.where(slow, 1, np.where(high, 2, code))
     best = r.best_feasible()
     try:
-        kp, kd, how = chosen_gains(ctx)
+        kp, kd, _ = chosen_gains(ctx)
         mark = (kp, kd, f'chosen: Kp = {kp:g}, Kd = {kd:g}')
     except SectionUnavailable:
         mark = None
@@ -596,7 +605,6 @@ def section_closed_loop(ctx: ReportContext) -> str:
     kp, kd, how = chosen_gains(ctx)
     cl = closed_loop_for(ctx, kp, kd)
     cn, cd = controller_coefficients(kp, kd, ctx.tau, ctx.form)
-    gn, gd = ctx.g1
     poles = sorted(cl.poles, key=lambda p: (-p.real, -p.imag))
     rows = [[fmt(p, 7), fmt(1 / abs(p.real), 4) if p.real != 0 else '&infin;', fmt(abs(p), 5),
              fmt(-p.real / abs(p), 3) if p != 0 else '&mdash;'] for p in poles]
@@ -613,7 +621,7 @@ def section_closed_loop(ctx: ReportContext) -> str:
 @section('p2-sse', 'Part 2 &mdash; steady-state error by the final value theorem')
 def section_sse(ctx: ReportContext) -> str:
     _require('closedloop')
-    kp, kd, how = chosen_gains(ctx)
+    kp, kd, _ = chosen_gains(ctx)
     cl = closed_loop_for(ctx, kp, kd)
     gn, gd = ctx.g1
     return (f'<p>For a unit step R(s) = 1/s the error is E(s) = R(s)/(1 + C(s) G1(s)), so by the final value theorem '
