@@ -216,10 +216,10 @@ class PlantNode(Node):
                                              'controller rate (Hz); lockstep decimation D = rate/controller_rate',
                                              floats=(0.001, 100000.0))
         ratio = self.rate / self.controller_rate
-        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        if self.mode == 'lockstep' and (abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1):
             raise NodeConfigError(f'parameter controller_rate: rate / controller_rate must be a positive '
                                   f'integer, got {self.rate:g} / {self.controller_rate:g} = {ratio:g}')
-        self.decimation = int(round(ratio))
+        self.decimation = max(1, int(round(ratio)))
         self.command_timeout = self._declare(
             'command_timeout', 0.05, 'a command older than this drives the amplifier to 0 V (s)',
             floats=(1e-4, 3600.0))

@@ -1,0 +1,313 @@
+"""Node-level tests: the real plant and controller nodes spun in an executor inside the test.
+
+Each test has its own rclpy Context, a SingleThreadedExecutor spinning in a thread (joined before
+shutdown) and a probe node that plays the other side (controller or plant). Expected values are
+hand-derived: D/A codes of the Q4 (20 V / 4096 = 4.8828125 mV per code), P-only law values,
+the rig's 2.275e-5 m/count.
+"""
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
+
+from flexcart_controller.pd_node import PDControllerNode
+from flexcart_plant.plant_node import PlantNode
+
+ROOT = Path(__file__).resolve().parents[1]
+RES = 2.275e-5          # m/count
+LSB = 20.0 / 4096       # V per D/A code
+QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def P(name, value):
+    return Parameter(name, value=value)
+
+
+class Harness:
+    def __init__(self):
+        self.ctx = rclpy.context.Context()
+        rclpy.init(context=self.ctx)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.nodes = []
+        self.thread = None
+        self.probe = self.add(Node('probe', context=self.ctx))
+        self.received = {}
+
+    def add(self, node):
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def listen(self, msg_type, topic):
+        bucket = self.received.setdefault(topic, [])
+        self.probe.create_subscription(msg_type, topic, bucket.append, QOS)
+        return bucket
+
+    def publisher(self, msg_type, topic):
+        return self.probe.create_publisher(msg_type, topic, QOS)
+
+    def start(self):
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def wait_for(self, predicate, timeout=10.0):
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            if predicate():
+                return True
+            time.sleep(0.005)
+        return predicate()
+
+    def close(self):
+        self.executor.shutdown()
+        if self.thread is not None:
+            self.thread.join(timeout=5)
+        for n in self.nodes:
+            n.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+
+
+@pytest.fixture
+def h():
+    harness = Harness()
+    yield harness
+    harness.close()
+
+
+def encoder_msg(sample, counts):
+    m = EncoderCounts()
+    m.sample = sample
+    m.counts = list(counts)
+    return m
+
+
+def command_msg(voltage, sample=0):
+    m = MotorCommand()
+    m.voltage = float(voltage)
+    m.sample = sample
+    return m
+
+
+def lockstep_controller(h, **params):
+    overrides = [P('mode', 'lockstep'), P('kd', 0.0)] + [P(k, v) for k, v in params.items()]
+    node = h.add(PDControllerNode(context=h.ctx, parameter_overrides=overrides))
+    commands = h.listen(MotorCommand, 'motor_command')
+    pub = h.publisher(EncoderCounts, 'encoder')
+    h.start()
+    assert h.wait_for(lambda: pub.get_subscription_count() >= 1 and node.pub.get_subscription_count() >= 1)
+    return node, pub, commands
+
+
+# ----------------------------------------------------------------------------- controller
+
+def test_controller_answers_tick_sample_with_p_law_and_ignores_off_tick_samples(h):
+    node, pub, commands = lockstep_controller(h, kp=20.0, setpoint=0.01)
+    pub.publish(encoder_msg(1, [0, 0]))                # k % 2 != 0: not a controller tick
+    pub.publish(encoder_msg(0, [0, 100]))
+    assert h.wait_for(lambda: len(commands) >= 1)
+    time.sleep(0.1)
+    assert len(commands) == 1
+    assert commands[0].sample == 0
+    # P only: 20 V/m * (0.01 m - 100 counts * 2.275e-5 m/count) = 0.1545 V
+    assert commands[0].voltage == pytest.approx(20.0 * (0.01 - 100 * RES), rel=1e-12)
+
+
+def test_controller_answers_duplicate_sample_with_the_same_voltage_without_a_second_update(h):
+    node, pub, commands = lockstep_controller(h, kp=20.0, kd=1.0, setpoint=0.01)
+    pub.publish(encoder_msg(0, [0, 0]))
+    assert h.wait_for(lambda: len(commands) >= 1)
+    pub.publish(encoder_msg(0, [0, 0]))
+    assert h.wait_for(lambda: len(commands) >= 2)
+    assert commands[1].voltage == commands[0].voltage and commands[1].sample == 0
+    # The filter state advanced once: the next tick with the same counts carries the decayed
+    # derivative kick, exp(-0.002/0.005) of the first one (kp part unchanged).
+    pub.publish(encoder_msg(2, [0, 0]))
+    assert h.wait_for(lambda: len(commands) >= 3)
+    kick0 = commands[0].voltage - 20.0 * 0.01
+    kick1 = commands[2].voltage - 20.0 * 0.01
+    assert kick1 == pytest.approx(kick0 * math.exp(-0.4), rel=1e-9)
+
+
+@pytest.mark.parametrize('setpoint,expected', [(0.1, 5.0), (-0.1, -5.0)])
+def test_controller_saturates_at_plus_minus_5_volts(h, setpoint, expected):
+    node, pub, commands = lockstep_controller(h, kp=200.0, setpoint=setpoint)
+    pub.publish(encoder_msg(0, [0, 0]))                # asks 200 * 0.1 = 20 V
+    assert h.wait_for(lambda: len(commands) >= 1)
+    assert commands[0].voltage == expected
+
+
+def test_controller_rejects_encoder_counts_with_wrong_number_of_carts(h):
+    node, pub, commands = lockstep_controller(h, kp=20.0, setpoint=0.01)
+    pub.publish(encoder_msg(0, [0, 0, 0]))
+    assert h.wait_for(lambda: node.rejected == 1)
+    time.sleep(0.1)
+    assert commands == []
+
+
+def test_controller_parameter_changes_accepted_and_refused_keep_old_value(h):
+    node, pub, commands = lockstep_controller(h, kp=20.0, setpoint=0.01)
+    ok = node.set_parameters([P('setpoint', 0.02)])[0]
+    assert ok.successful
+    for bad in (P('setpoint', float('nan')), P('setpoint', 2.0), P('kp', 5000.0), P('kd', float('inf'))):
+        result = node.set_parameters([bad])[0]
+        assert not result.successful and result.reason
+    assert not node.set_parameters([P('kp', 'fast')])[0].successful   # wrong type
+    assert not node.set_parameters([P('tau', 0.01)])[0].successful   # fixed at start-up
+    assert node.get_parameter('setpoint').value == 0.02
+    assert node.get_parameter('kp').value == 20.0
+    assert node.get_parameter('tau').value == 0.005
+    # The accepted setpoint is the one the law uses: 20 * (0.02 - 0) = 0.4 V.
+    pub.publish(encoder_msg(0, [0, 0]))
+    assert h.wait_for(lambda: len(commands) >= 1)
+    assert commands[0].voltage == pytest.approx(0.4, rel=1e-12)
+
+
+def test_controller_commands_zero_volts_after_encoder_timeout(h):
+    node = h.add(PDControllerNode(context=h.ctx, parameter_overrides=[
+        P('mode', 'realtime'), P('kp', 20.0), P('kd', 0.0), P('setpoint', 0.01), P('rate', 200.0),
+        P('encoder_timeout', 0.05)]))
+    commands = h.listen(MotorCommand, 'motor_command')
+    pub = h.publisher(EncoderCounts, 'encoder')
+    h.start()
+    assert h.wait_for(lambda: pub.get_subscription_count() >= 1)
+    t_end = time.monotonic() + 0.3
+    k = 0
+    while time.monotonic() < t_end:
+        pub.publish(encoder_msg(k, [0, 0]))
+        k += 1
+        time.sleep(0.005)
+    n_fed = len(commands)
+    assert any(c.voltage == pytest.approx(0.2) for c in commands[:n_fed])   # 20 * 0.01
+    time.sleep(0.3)
+    late = commands[n_fed + 15:]     # > 0.05 s after the last sample at 200 Hz
+    assert len(late) > 10
+    assert all(c.voltage == 0.0 for c in late)
+    assert node.encoder_lost
+
+
+# ----------------------------------------------------------------------------- plant
+
+def realtime_plant(h, **params):
+    overrides = [P('mode', 'realtime'), P('rate', 200.0)] + [P(k, v) for k, v in params.items()]
+    node = h.add(PlantNode(context=h.ctx, parameter_overrides=overrides))
+    states = h.listen(PlantState, 'plant_state')
+    h.listen(EncoderCounts, 'encoder')
+    pub = h.publisher(MotorCommand, 'motor_command')
+    h.start()
+    assert h.wait_for(lambda: pub.get_subscription_count() >= 1 and len(states) > 0)
+    return node, pub, states
+
+
+def feed(pub, voltage, seconds, period=0.005):
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        pub.publish(command_msg(voltage))
+        time.sleep(period)
+
+
+def test_plant_applies_dac_quantization_and_saturates_at_5_volts(h):
+    node, pub, states = realtime_plant(h, command_timeout=0.2)
+    feed(pub, 3.0, 0.2)
+    # 3.0 V / 4.8828125 mV = 614.4 -> code 614 -> 2.998046875 V
+    assert states[-1].voltage == 614 * LSB == 2.998046875
+    feed(pub, 12.0, 0.2)
+    assert states[-1].voltage == 5.0 and states[-1].commanded_voltage == 12.0
+    feed(pub, -7.0, 0.2)
+    assert states[-1].voltage == -5.0
+
+
+def test_plant_drives_zero_volts_when_commands_stop_for_command_timeout(h):
+    node, pub, states = realtime_plant(h, command_timeout=0.05)
+    feed(pub, 3.0, 0.3)
+    assert states[-1].voltage == 2.998046875 and not states[-1].command_timed_out
+    n = len(states)
+    time.sleep(0.3)
+    late = states[n + 15:]          # > 0.05 s after the last command at 200 Hz
+    assert len(late) > 10
+    assert all(s.voltage == 0.0 and s.command_timed_out for s in late)
+
+
+def test_plant_rejects_nan_and_inf_commands_without_integrating_them(h):
+    node, pub, states = realtime_plant(h, command_timeout=0.5)
+    feed(pub, 2.0, 0.1)
+    for bad in (float('nan'), float('inf'), float('-inf')):
+        pub.publish(command_msg(bad))
+    assert h.wait_for(lambda: states and states[-1].rejected_commands == 3)
+    time.sleep(0.05)
+    assert all(math.isfinite(s.voltage) and math.isfinite(s.current) for s in states)
+    assert all(math.isfinite(x) for s in states for x in s.position)
+    # The last valid command (2.0 V -> code 410 -> 2.001953125 V) stays in force.
+    assert states[-1].voltage == 410 * LSB
+
+
+def test_plant_encoder_counts_are_integers_quantized_at_2_275e_5_m(h):
+    node = h.add(PlantNode(context=h.ctx, parameter_overrides=[P('mode', 'lockstep'), P('duration', 0.4),
+                                                               P('initial_position', 0.1)]))
+    states = h.listen(PlantState, 'plant_state')
+    encoders = h.listen(EncoderCounts, 'encoder')
+    pub = h.publisher(MotorCommand, 'motor_command')
+
+    def answer(msg):   # a constant 2 V controller
+        if msg.sample % 2 == 0:
+            pub.publish(command_msg(2.0, msg.sample))
+    h.probe.create_subscription(EncoderCounts, 'encoder', answer, QOS)
+    h.start()
+    assert h.wait_for(lambda: node.finished.done(), timeout=30)
+    assert h.wait_for(lambda: len(states) >= 401 and len(encoders) >= 401)
+    truth = {s.sample: s.position for s in states}
+    x0 = truth[0]
+    moved = 0
+    for e in encoders:
+        assert all(isinstance(c, int) for c in e.counts)
+        for cart, c in enumerate(e.counts):
+            displacement = truth[e.sample][cart] - x0[cart]
+            assert abs(c * RES - displacement) <= RES / 2 + 1e-12
+        moved = max(moved, abs(e.counts[-1]))
+    assert moved > 100      # the carts moved over many counts
+    # Quantization is visible: the encoder reading differs from the truth by a fraction of a count.
+    errors = {round((truth[e.sample][-1] - x0[-1]) - e.counts[-1] * RES, 9) for e in encoders[50:]}
+    assert len(errors) > 10
+
+
+def test_plant_lockstep_applies_each_command_for_two_steps_and_waits_for_it(h):
+    node = h.add(PlantNode(context=h.ctx, parameter_overrides=[P('mode', 'lockstep'), P('duration', 0.01)]))
+    states = h.listen(PlantState, 'plant_state')
+    encoders = h.listen(EncoderCounts, 'encoder')
+    pub = h.publisher(MotorCommand, 'motor_command')
+    h.start()
+    assert h.wait_for(lambda: len(encoders) == 1)
+    time.sleep(0.05)
+    assert len(states) == 1 and node.rig.sample == 0        # waits for the answer to sample 0
+    pub.publish(command_msg(1.0, 0))
+    assert h.wait_for(lambda: len(states) == 3)
+    time.sleep(0.05)
+    assert [s.sample for s in states] == [0, 1, 2]
+    assert states[1].commanded_voltage == states[2].commanded_voltage == 1.0
+    pub.publish(command_msg(9.0, 0))                         # a late duplicate: ignored
+    pub.publish(command_msg(-1.0, 2))
+    assert h.wait_for(lambda: len(states) == 5)
+    assert states[3].commanded_voltage == -1.0
+
+
+@pytest.mark.parametrize('arg,name', [('masses:=[0.96, -1.0]', 'masses'), ('rate:=-5.0', 'rate'),
+                                      ('mode:=fast', 'mode'), ('controller_rate:=300.0', 'controller_rate'),
+                                      ('armature_inductance:=0.0', 'armature_inductance')])
+def test_plant_bad_parameter_exits_non_zero_with_one_line_naming_it(arg, name):
+    exe = ROOT / 'ros2_ws' / 'install' / 'flexcart_plant' / 'lib' / 'flexcart_plant' / 'plant_node'
+    proc = subprocess.run([str(exe), '--ros-args', '-p', arg], capture_output=True, text=True, timeout=60,
+                          env={k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'})
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and name in lines[0] and 'Traceback' not in proc.stderr
