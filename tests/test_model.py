@@ -166,14 +166,28 @@ def test_longer_chains_agree_with_lagrangian_assembly(rig, n_carts):
     assert np.allclose(np.sort_complex(model.roots_of(den)), np.sort_complex(np.linalg.eigvals(A)), rtol=1e-7, atol=1e-7)
 
 
-def test_state_space_matrices_agree_with_lagrangian_for_the_rig(rig):
-    A_l, B_l, C_l = lagrangian_state_space([M1, M2], [B1, B2], [KF], [BF])
-    A, B = model.plant_matrices(rig)
-    C = model.output_row(2)
+@pytest.mark.parametrize('n_carts', [2, 3, 4])
+def test_state_space_matrices_agree_with_lagrangian(rig, n_carts):
+    A_l, B_l, C_l = lagrangian_state_space([M1] + [M2] * (n_carts - 1), [B1] + [B2] * (n_carts - 1),
+                                           [KF] * (n_carts - 1), [BF] * (n_carts - 1))
+    A, B = model.plant_matrices(with_n_carts(rig, n_carts))
+    size = 2 * n_carts + 1
+    C = model.output_row(n_carts)
     for s in (1j, 7.0 + 30j, 1e3j):
-        g_model = (C @ np.linalg.solve(s * np.eye(5) - A, B))[0, 0]
-        g_l = (C_l @ np.linalg.solve(s * np.eye(5) - A_l, B_l))[0, 0]
+        g_model = (C @ np.linalg.solve(s * np.eye(size) - A, B))[0, 0]
+        g_l = (C_l @ np.linalg.solve(s * np.eye(size) - A_l, B_l))[0, 0]
         assert g_model == pytest.approx(g_l, rel=1e-10)
+    # Same physics, same eigenvalues (the orderings of the states differ).
+    assert np.allclose(np.sort_complex(np.linalg.eigvals(A)), np.sort_complex(np.linalg.eigvals(A_l)),
+                       rtol=1e-8, atol=1e-8)
+
+
+def test_control_objects_match_coefficients(rig):
+    num, den = model.g1_coefficients(rig)
+    g1, g2 = model.g1(rig), model.g2(rig)
+    for s in (2j, 5.0 + 1j):
+        assert complex(g1(s)) == pytest.approx(np.polyval(num, s) / np.polyval(den, s), rel=1e-12)
+        assert complex(g2(s)) == pytest.approx(s * np.polyval(num, s) / np.polyval(den, s), rel=1e-12)
 
 
 # --- poles -------------------------------------------------------------------------------------
