@@ -2,7 +2,6 @@
 contract, saturation at the D/A code of 5 V, end stops."""
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import control

@@ -25,7 +25,7 @@ import scipy.linalg
 
 from flexcart_plant.model import plant_matrices
 from flexcart_plant.params import RigParams
-from flexcart_plant.rig import Rig, counts_to_position
+from flexcart_plant.rig import Rig, counts_to_position, dac_code
 from flexcart_controller.pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper
 
 from .stepinfo import lti_stepinfo, nan_stepinfo, sampled_stepinfo
@@ -303,7 +303,6 @@ def simulate_linear(params: RigParams, kp: float, kd: float, setpoint: float = 0
         X[k + 1] = Ad @ X[k] + G0 * r[k] + G1 * r[k + 1]
     # At t = 0+ the step is already applied (r(0) = setpoint): u includes the direct feedthrough.
     u = X @ Cu + Du * r
-    ns = 2 * n + 1
     position = X[:, :n] + x0
     velocity = X[:, n:2 * n]
     current = X[:, 2 * n]
@@ -395,7 +394,6 @@ def simulate_rig(params: RigParams, kp: float, kd: float, setpoint: float = 0.1,
         counts[k] = rig.encoder_counts()
         codes[k] = last_code[0]
 
-    from flexcart_plant.rig import dac_code
     last_code = [0]
     record(0)
     u = u_raw = r_k = 0.0
