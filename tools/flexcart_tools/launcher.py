@@ -218,6 +218,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     codes: dict[str, int] = {}
     failed, message = None, ''
     sim_time, wall_time = 0.0, 0.0
+    tty = sys.stderr.isatty()
+    printed = False
     deadline_extra = timeout if timeout is not None else max(120.0, 20.0 * duration + 60.0)
     if progress:
         print(f'flexcart run: {mode}, ROS_DOMAIN_ID={domain_id}, logs in {log_dir}', file=sys.stderr)
@@ -260,21 +262,25 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
             if now - t_start > deadline_extra:
                 failed, message = 'plant', f'no end after {deadline_extra:.0f} s wall (stalled?)'
                 raise _Abort()
-            if progress and now - last_print >= 0.5:
+            if progress and now - last_print >= (0.5 if tty else 5.0):
                 last_print = now
+                printed = True
                 print(f'\r  sim {plant.progress:7.2f} / {duration:g} s   wall {now - t_start:6.1f} s',
-                      end='', file=sys.stderr, flush=True)
+                      end='' if tty else '\n', file=sys.stderr, flush=True)
             time.sleep(0.05)
         wall_time = time.monotonic() - t_start
         plant.thread.join(timeout=2.0)
         sim_time = plant.progress
         if progress:
             print(f'\r  sim {sim_time:7.2f} / {duration:g} s   wall {wall_time:6.1f} s', file=sys.stderr)
+            printed = False
         if code != 0:
             failed, message = 'plant', plant.last_line() or f'exited with status {code}'
     except _Abort:
         pass
     finally:
+        if printed and tty:
+            print(file=sys.stderr)
         # Plant first (it may still run on an abort), then the controller, the recorder last so
         # that it drains everything the others sent.
         for name in ('plant', 'controller', 'recorder'):

@@ -1,0 +1,88 @@
+"""End-to-end: `launcher.run_graph` starts plant, controller and recorder as separate processes.
+
+Gains Kp = 20 V/m, Kd = 1 V*s/m with a 1 cm step: the PD asks at most ~1.9 V (no saturation) and
+the linear loop settles in ~1.3 s without overshoot, well inside the spec (Ts < 5 s, OS < 10 %,
+|sse| < 5 %). Each run picks its own random ROS domain, so this can run next to another graph.
+"""
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flexcart_plant.params import load_params
+from flexcart_tools.bags import load_run
+from flexcart_tools.cmd_analyze import analyze_run
+from flexcart_tools.launcher import run_graph
+from flexcart_tools.simulate import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+KP, KD, STEP = 20.0, 1.0, 0.01
+DURATION = 6.0
+
+
+@pytest.fixture(scope='module')
+def lockstep_bag(tmp_path_factory):
+    bag = tmp_path_factory.mktemp('graph') / 'run'
+    result = run_graph(KP, KD, STEP, DURATION, mode='lockstep', bag=bag, progress=False)
+    assert result.ok, f'{result.failed}: {result.message}'
+    return result
+
+
+def test_lockstep_graph_records_complete_bag_that_meets_the_spec(lockstep_bag):
+    assert lockstep_bag.returncodes == {'recorder': 0, 'controller': 0, 'plant': 0}
+    data = load_run(lockstep_bag.bag_path)
+    assert data.complete and data.problems == []
+    n = int(DURATION * 1000) + 1
+    assert data.samples == {'/encoder': n, '/plant_state': n, '/motor_command': n // 2 + 1, '/clock': n}
+    assert np.array_equal(data.encoder['sample'], np.arange(n))
+    summary = analyze_run(data, STEP)
+    info = summary['stepinfo']
+    assert info['SettlingTime'] < 5.0 and info['Overshoot'] < 10.0 and abs(summary['sse']) < 0.05
+    assert all(summary['meets_spec'].values())
+    assert summary['peaks']['voltage'] <= 5.0
+
+
+def test_lockstep_graph_equals_offline_rig_simulation_sample_for_sample(lockstep_bag):
+    data = load_run(lockstep_bag.bag_path)
+    sim = simulate(load_params(), KP, KD, setpoint=STEP, duration=DURATION, fidelity='rig')
+    n = data.encoder['sample'].size
+    assert sim.counts.shape[0] == n
+    assert np.array_equal(data.encoder['counts'], sim.counts)
+    assert np.array_equal(data.state['position'], sim.position)
+    assert np.array_equal(data.state['current'], sim.current)
+    # command[k] of the simulation is the command in force from sample k on: the graph's
+    # MotorCommand answering tick k.
+    assert np.array_equal(data.command['voltage'], sim.command[data.command['sample']])
+
+
+def test_lockstep_graph_is_deterministic_two_runs_bit_identical(tmp_path):
+    runs = []
+    for name in ('a', 'b'):
+        result = run_graph(KP, KD, STEP, 1.5, mode='lockstep', bag=tmp_path / name, progress=False)
+        assert result.ok, f'{result.failed}: {result.message}'
+        runs.append(load_run(result.bag_path))
+    a, b = runs
+    assert a.samples == b.samples
+    for part in ('encoder', 'state', 'command'):
+        pa, pb = getattr(a, part), getattr(b, part)
+        for key in pa:
+            if isinstance(pa[key], np.ndarray):
+                assert pa[key].tobytes() == pb[key].tobytes(), f'{part}.{key} differs'
+
+
+def test_run_with_a_bad_plant_parameter_fails_naming_the_plant_and_the_parameter():
+    result = run_graph(KP, KD, STEP, 1.0, plant_args=['masses:=[0.96, -1.0]'], progress=False)
+    assert not result.ok and result.failed == 'plant'
+    assert 'masses' in result.message
+
+
+def test_flexcart_run_cli_reports_failed_node_in_one_line_and_exits_2(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+    proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'run', '--kp', '20', '--kd', '1', '--duration', '1',
+                           '--controller-arg', 'tau:=-1.0'], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith('flexcart:')]
+    assert len(lines) == 1 and 'controller failed' in lines[0] and 'tau' in lines[0]
+    assert 'Traceback' not in proc.stderr
