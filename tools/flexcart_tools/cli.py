@@ -63,6 +63,11 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f'flexcart: error: {exc}', file=sys.stderr)
         return exc.exit_code
+    except BrokenPipeError:
+        # The reader went away (`flexcart model | head`): not an error of ours.
+        import os
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print('flexcart: interrupted', file=sys.stderr)
         return 130
