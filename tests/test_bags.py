@@ -1,0 +1,193 @@
+"""Bags: the vectorized decoder against known messages, bad bags, the recorder on SIGINT/SIGKILL."""
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
+
+from flexcart_tools.bags import BagError, load_run
+from flexcart_tools.recorder import typestore
+
+ROOT = Path(__file__).resolve().parents[1]
+ENC, CMD, ST = ('flexcart_msgs/msg/EncoderCounts', 'flexcart_msgs/msg/MotorCommand',
+                'flexcart_msgs/msg/PlantState')
+
+
+def _header(ts, t_ns, frame_id):
+    Time = ts.types['builtin_interfaces/msg/Time']
+    Header = ts.types['std_msgs/msg/Header']
+    return Header(stamp=Time(sec=t_ns // 10**9, nanosec=t_ns % 10**9), frame_id=frame_id)
+
+
+def write_bag(path, n=50, n_carts=3, frame_id='rig7', topics=(ENC, CMD, ST), custom=None):
+    """A bag with known values: counts[k, i] = 10 k - i, position[k, i] = k / 1000 + i, etc."""
+    ts = typestore()
+    E, C, S = (ts.types[t] for t in (ENC, CMD, ST))
+    with Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        for k, v in (custom or {}).items():
+            w.set_custom_data(k, v)
+        conns = {t: w.add_connection('/' + {ENC: 'encoder', CMD: 'motor_command', ST: 'plant_state'}[t], t,
+                                     typestore=ts) for t in topics}
+        for k in range(n):
+            t_ns = 5 * 10**9 + k * 10**6
+            h = _header(ts, t_ns, frame_id)
+            if ENC in conns:
+                m = E(header=h, sample=k, counts=np.array([10 * k - i for i in range(n_carts)], dtype=np.int32))
+                w.write(conns[ENC], t_ns, ts.serialize_cdr(m, ENC))
+            if ST in conns:
+                m = S(header=h, sample=k, position=np.array([k / 1000 + i for i in range(n_carts)]),
+                      velocity=np.array([-k / 7.0 - i for i in range(n_carts)]), current=k / 3.0, voltage=-k / 9.0,
+                      power=k * 0.25, commanded_voltage=k * 1.5,
+                      at_end_stop=np.array([(k + i) % 3 == 0 for i in range(n_carts)], dtype=bool),
+                      command_timed_out=(k % 4 == 1), rejected_commands=k // 5)
+                w.write(conns[ST], t_ns, ts.serialize_cdr(m, ST))
+            if CMD in conns and k % 2 == 0:
+                m = C(header=h, voltage=k / 11.0, sample=k)
+                w.write(conns[CMD], t_ns, ts.serialize_cdr(m, CMD))
+    return path
+
+
+def test_round_trip_decodes_every_field_of_every_message(tmp_path):
+    bag = write_bag(tmp_path / 'b', custom={'setpoint': '0.01', 'recording': 'complete'})
+    d = load_run(bag)
+    k = np.arange(50)
+    assert d.samples == {'/encoder': 50, '/motor_command': 25, '/plant_state': 50}
+    assert d.complete and d.meta['setpoint'] == '0.01'
+    assert np.array_equal(d.encoder['sample'], k)
+    assert np.array_equal(d.encoder['counts'], 10 * k[:, None] - np.arange(3)[None, :])
+    assert np.allclose(d.encoder['t'], k * 1e-3, rtol=0, atol=1e-12)
+    st = d.state
+    assert np.array_equal(st['position'], k[:, None] / 1000 + np.arange(3)[None, :])
+    assert np.array_equal(st['velocity'], -k[:, None] / 7.0 - np.arange(3)[None, :])
+    assert np.array_equal(st['current'], k / 3.0) and np.array_equal(st['voltage'], -k / 9.0)
+    assert np.array_equal(st['power'], k * 0.25) and np.array_equal(st['commanded_voltage'], k * 1.5)
+    assert np.array_equal(st['at_end_stop'], (k[:, None] + np.arange(3)[None, :]) % 3 == 0)
+    assert np.array_equal(st['timed_out'], k % 4 == 1) and np.array_equal(st['rejected'], k // 5)
+    assert np.array_equal(d.command['sample'], k[::2]) and np.array_equal(d.command['voltage'], k[::2] / 11.0)
+
+
+def test_round_trip_with_empty_frame_id_and_two_carts(tmp_path):
+    d = load_run(write_bag(tmp_path / 'b', n=7, n_carts=2, frame_id=''))
+    assert np.array_equal(d.encoder['counts'][:, 1], 10 * np.arange(7) - 1)
+    assert np.array_equal(d.state['position'][:, 1], np.arange(7) / 1000 + 1)
+
+
+def test_missing_bag_directory_is_a_one_line_error(tmp_path):
+    with pytest.raises(BagError, match='does not exist'):
+        load_run(tmp_path / 'nope')
+
+
+def test_directory_without_metadata_is_not_a_bag(tmp_path):
+    (tmp_path / 'b').mkdir()
+    with pytest.raises(BagError, match='no metadata.yaml'):
+        load_run(tmp_path / 'b')
+
+
+def test_bag_without_messages_is_empty(tmp_path):
+    bag = write_bag(tmp_path / 'b', n=0)
+    with pytest.raises(BagError, match='empty'):
+        load_run(bag)
+
+
+def test_bag_without_plant_state_names_the_missing_topic(tmp_path):
+    bag = write_bag(tmp_path / 'b', topics=(ENC, CMD))
+    with pytest.raises(BagError, match='no plant_state'):
+        load_run(bag)
+
+
+def test_truncated_database_is_a_one_line_error_from_the_cli(tmp_path):
+    bag = write_bag(tmp_path / 'b', n=3000, custom={'setpoint': '0.01'})
+    db = bag / 'b.db3'
+    size = db.stat().st_size
+    with open(db, 'r+b') as f:
+        f.truncate(size // 3)
+    with pytest.raises(BagError):
+        load_run(bag)
+    env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+    proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'analyze', str(bag)], capture_output=True,
+                          text=True, timeout=60, env=env)
+    assert proc.returncode == 2
+    assert proc.stderr.count('\n') == 1 and proc.stderr.startswith('flexcart: error: bag')
+
+
+def _publish_for(seconds, period=0.002):
+    """Publish EncoderCounts/PlantState/MotorCommand from this process; returns messages sent."""
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('bag_test_publisher', context=ctx)
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    pubs = [node.create_publisher(t, n, qos) for t, n in
+            ((EncoderCounts, 'encoder'), (PlantState, 'plant_state'), (MotorCommand, 'motor_command'))]
+    t0 = time.monotonic()
+    while any(p.get_subscription_count() < 1 for p in pubs):
+        assert time.monotonic() - t0 < 20, 'recorder did not subscribe'
+        time.sleep(0.01)
+    sent = 0
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        e = EncoderCounts(sample=sent, counts=[sent, -sent])
+        e.header.stamp.sec, e.header.stamp.nanosec = divmod(sent * 10**6, 10**9)
+        s = PlantState(sample=sent, position=[0.0, sent * 1e-6], velocity=[0.0, 0.0], at_end_stop=[False, False])
+        s.header.stamp = e.header.stamp
+        c = MotorCommand(sample=sent, voltage=0.5)
+        c.header.stamp = e.header.stamp
+        for p, m in zip(pubs, (e, s, c)):
+            p.publish(m)
+        sent += 1
+        time.sleep(period)
+    for p in pubs:
+        p.wait_for_all_acked(rclpy.duration.Duration(seconds=2.0))
+    node.destroy_node()
+    rclpy.shutdown(context=ctx)
+    return sent
+
+
+def _start_recorder(bag):
+    env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+    proc = subprocess.Popen([sys.executable, '-m', 'flexcart_tools.recorder', '--bag', str(bag),
+                             '--topics', 'encoder', 'plant_state', 'motor_command', '--flush-interval', '0.2',
+                             '--meta', 'setpoint=0.01', '--meta', 'duration=100.0'],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    assert proc.stdout.readline().strip() == 'recorder: ready'
+    return proc
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_recorder_stopped_by_signal_leaves_a_complete_bag_with_every_message(tmp_path, sig):
+    bag = tmp_path / 'rec'
+    proc = _start_recorder(bag)
+    sent = _publish_for(1.0)
+    proc.send_signal(sig)
+    assert proc.wait(timeout=20) == 0
+    d = load_run(bag)
+    assert d.complete
+    assert d.samples == {'/encoder': sent, '/plant_state': sent, '/motor_command': sent}
+    assert np.array_equal(d.encoder['counts'][:, 0], np.arange(sent))
+
+
+def test_recorder_killed_keeps_everything_up_to_the_last_flush_and_analyze_says_so(tmp_path):
+    bag = tmp_path / 'rec'
+    proc = _start_recorder(bag)
+    sent = _publish_for(1.5)
+    time.sleep(0.5)          # > 2 flush intervals: everything sent is committed
+    proc.kill()
+    proc.wait(timeout=10)
+    d = load_run(bag)
+    assert not d.complete
+    assert d.samples['/encoder'] == sent
+    assert any('did not close' in p for p in d.problems)
+    assert any('ends at' in p for p in d.problems)          # the run was to last 100 s
+    env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+    out = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'analyze', str(bag)], capture_output=True, text=True,
+                         timeout=60, env=env)
+    assert 'Traceback' not in out.stderr
+    assert 'did not close' in out.stdout
