@@ -312,7 +312,9 @@ def _settling_march(R, P, absR, sigma, speed, horizon, amp, band, rows):
     ids = np.arange(m)
     Rr, Pr, Ar, Sr, Vr = R[rows], P[rows], absR[rows], sigma[rows], speed[rows]
     ampl, bandl, horl = amp[rows], band[rows], horizon[rows]
-    t = horl.copy()
+    # Start two steps beyond the horizon: a near-band peak just before it is then seen as a
+    # local maximum (three samples) like any other.
+    t = horl + 2.0 * _step_sizes(Ar, Sr, Vr, horl, horl, ampl)
     e1 = np.full(m, np.nan)
     e2 = np.full(m, np.nan)
     Rl, Pl, Al, Sl, Vl = Rr, Pr, Ar, Sr, Vr

@@ -189,7 +189,8 @@ def lti_stepinfo(num, den, *, settling_band: float = 0.02) -> dict:
         residues = np.full(eigvals.shape, 1e16 * abs(delta))
     residues = np.where(np.isfinite(residues), residues, 1e16 * abs(delta))
     band = settling_band * abs(delta)
-    horizon = _horizon(eigvals, residues, 0.05 * band) * 1.05 + 1e-12
+    # Long enough for the band (settling) and for any late overshoot above 1e-7 |Δ|.
+    horizon = _horizon(eigvals, residues, min(0.05 * band, 1e-7 * abs(delta))) * 1.05 + 1e-12
 
     # Grid propagation.
     times, states = [], []
