@@ -200,13 +200,18 @@ def load_run(path, need=tuple(NEEDED)) -> RunData:
     try:
         with Reader(path) as reader:
             conns = {c.msgtype: c for c in reader.connections}
+            dbs = sorted(path.glob('*.db3'))
             for msgtype, conn in conns.items():
                 if msgtype == CLOCK:
                     continue
-                raws[msgtype] = [raw for _, _, raw in reader.messages(connections=[conn])]
+                if len(dbs) == 1:
+                    raws[msgtype] = _sqlite_blobs(dbs[0], conn.topic)
+                else:
+                    raws[msgtype] = [raw for _, _, raw in reader.messages(connections=[conn])]
                 samples[conn.topic] = len(raws[msgtype])
             if CLOCK in conns:
-                samples[conns[CLOCK].topic] = _count(reader, conns[CLOCK])
+                # Counted from the metadata (as of the last flush): /clock is not analysed.
+                samples[conns[CLOCK].topic] = int(conns[CLOCK].msgcount)
     except ReaderError as exc:
         raise BagError(f'bag {path} cannot be read: {exc}') from None
     except (sqlite3.DatabaseError, OSError, EOFError, ValueError, KeyError) as exc:
@@ -230,6 +235,21 @@ def load_run(path, need=tuple(NEEDED)) -> RunData:
     return data
 
 
+def _sqlite_blobs(db: Path, topic: str) -> list[bytes]:
+    """Every message of a topic straight from a rosbag2 sqlite3 file, in recording order.
+
+    rosbags has opened and checked the bag; this only skips its per-message generator, which
+    costs ~2.5 us a message (seconds for a 10-minute bag).
+    """
+    con = sqlite3.connect(f'file:{db}?mode=ro', uri=True)
+    try:
+        rows = con.execute('SELECT m.data FROM messages m JOIN topics t ON m.topic_id = t.id '
+                           'WHERE t.name = ? ORDER BY m.id', (topic,)).fetchall()
+    finally:
+        con.close()
+    return [r[0] for r in rows]
+
+
 def _custom_data(path: Path) -> dict:
     import yaml
     try:
@@ -237,10 +257,6 @@ def _custom_data(path: Path) -> dict:
         return dict(info.get('rosbag2_bagfile_information', {}).get('custom_data') or {})
     except (OSError, yaml.YAMLError, AttributeError) as exc:
         raise BagError(f'bag {path}: metadata.yaml unreadable ({type(exc).__name__})') from None
-
-
-def _count(reader, conn) -> int:
-    return sum(1 for _ in reader.messages(connections=[conn]))
 
 
 def _relative_times(data: RunData) -> None:
