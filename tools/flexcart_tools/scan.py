@@ -246,6 +246,8 @@ def step_metrics(num: np.ndarray, roots: np.ndarray, stable: np.ndarray, *,
     overshoot = np.full(m_all, np.nan)
     t0 = time.perf_counter()
     idx = np.flatnonzero(stable)
+    if not idx.size:
+        return settling, overshoot, []
     P = roots[idx]
     n = P.shape[1]
     # Residues of Y(s) = N(s)/(s D(s)) at the poles: r_k = N(p_k)/(p_k D'(p_k)).
@@ -304,9 +306,10 @@ def _settling_march(R, P, absR, sigma, speed, horizon, amp, band, rows):
     m = rows.size
     out_t = np.full(m, np.nan)         # the latest time outside the band
     out_h = np.zeros(m)                # and the step to the next sample, which is inside
-    graze = np.full((m, 2), np.nan)    # latest and largest near-band local maxima (sample times)
-    graze_v = np.zeros((m, 2))
-    graze_h = np.zeros((m, 2))
+    # Every near-band local maximum met (point, sample time, step): all are refined at the end,
+    # since with a very lightly damped pole many successive peaks sit within sampling error of
+    # the band.
+    graze_ids, graze_ts, graze_hs = [], [], []
     failed = np.zeros(m, bool)
     # Local (compacted) state of the marching points.
     ids = np.arange(m)
@@ -337,16 +340,9 @@ def _settling_march(R, P, absR, sigma, speed, horizon, amp, band, rows):
         # Local max of |e| at the later sample (t + h), near the band but inside it.
         near = (e1 >= e) & (e1 >= e2) & (e1 >= 0.9 * bandl) & (e1 <= bandl)
         if near.any():
-            gid = ids[near]
-            gt = (t + h)[near]
-            first = np.isnan(graze[gid, 0])
-            graze[gid[first], 0] = gt[first]
-            graze_v[gid[first], 0] = e1[near][first]
-            graze_h[gid[first], 0] = h[near][first]
-            larger = e1[near] > graze_v[gid, 1]
-            graze[gid[larger], 1] = gt[larger]
-            graze_v[gid[larger], 1] = e1[near][larger]
-            graze_h[gid[larger], 1] = h[near][larger]
+            graze_ids.append(ids[near])
+            graze_ts.append((t + h)[near])
+            graze_hs.append(h[near])
         out = (e > bandl) | (t <= 0.0)
         e2 = e1
         e1 = e
@@ -361,17 +357,22 @@ def _settling_march(R, P, absR, sigma, speed, horizon, amp, band, rows):
             ampl, bandl, horl = ampl[keep], bandl[keep], horl[keep]
         t = t - h
     # Grazes later than the sample outside: the latest one that really leaves the band wins.
-    for j in range(2):
-        g = np.flatnonzero(np.isfinite(graze[:, j]) & ~failed)
-        if not g.size:
-            continue
-        gt, gh = graze[g, j], graze_h[g, j]
+    if graze_ids:
+        g = np.concatenate(graze_ids)
+        gt = np.concatenate(graze_ts)
+        gh = np.concatenate(graze_hs)
+        use = ~failed[g]
+        g, gt, gh = g[use], gt[use], gh[use]
         te = _newton_extremum(Rr[g], Pr[g], gt, gt - gh, gt + gh)
         ee = np.abs(_eval(Rr[g], Pr[g], te))
         exits = (ee > band[rows][g]) & (te > out_t[g])
-        hit = g[exits]
-        out_h[hit] = (gt + gh - te)[exits]
-        out_t[hit] = te[exits]
+        g, te, nxt = g[exits], te[exits], (gt + gh)[exits]
+        # Per point the latest exiting graze.
+        latest = np.full(m, -np.inf)
+        np.maximum.at(latest, g, te)
+        pick = te == latest[g]
+        out_h[g[pick]] = (nxt - te)[pick]
+        out_t[g[pick]] = te[pick]
     ok = ~failed
     result = np.full(m, np.nan)
     if ok.any():
