@@ -50,6 +50,7 @@ class RunResult:
     log_dir: Path
     failed: str | None = None  # name of the node that failed, if any
     message: str = ''
+    cpu_seconds: dict = field(default_factory=dict)   # node -> user + system CPU s (sampled)
 
     @property
     def ok(self) -> bool:
@@ -95,6 +96,22 @@ class _Proc:
                                       text=True, bufsize=1, start_new_session=True)
         self.thread = threading.Thread(target=self._pump, daemon=True)
         self.thread.start()
+        self.cpu = 0.0
+        try:
+            import psutil
+            self._ps = psutil.Process(self.popen.pid)
+        except Exception:  # psutil missing or the process gone: no CPU figures
+            self._ps = None
+
+    def sample_cpu(self) -> None:
+        """Remember the child's CPU time (s); the last sample before it exits is what is reported."""
+        if self._ps is None:
+            return
+        try:
+            t = self._ps.cpu_times()
+            self.cpu = t.user + t.system
+        except Exception:  # exited between the poll and now
+            self._ps = None
 
     def _pump(self) -> None:
         for line in self.popen.stdout:
@@ -258,6 +275,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                     failed = name
                     message = procs[name].last_line() or f'exited with status {procs[name].poll()}'
                     raise _Abort()
+            for proc in procs.values():
+                proc.sample_cpu()
             now = time.monotonic()
             if now - t_start > deadline_extra:
                 failed, message = 'plant', f'no end after {deadline_extra:.0f} s wall (stalled?)'
@@ -267,7 +286,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                 printed = True
                 print(f'\r  sim {plant.progress:7.2f} / {duration:g} s   wall {now - t_start:6.1f} s',
                       end='' if tty else '\n', file=sys.stderr, flush=True)
-            time.sleep(0.05)
+            time.sleep(0.02)
         wall_time = time.monotonic() - t_start
         plant.thread.join(timeout=2.0)
         sim_time = plant.progress
@@ -285,6 +304,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
         # that it drains everything the others sent.
         for name in ('plant', 'controller', 'recorder'):
             if name in procs:
+                procs[name].sample_cpu()
                 codes[name] = procs[name].stop()
     if failed is None:
         for name in ('controller', 'recorder'):
@@ -292,7 +312,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                 failed, message = name, procs[name].last_line() or f'exited with status {codes[name]}'
                 break
     result = RunResult(bag_path, codes, domain_id, mode, float(duration), sim_time, wall_time, log_dir,
-                       failed, message)
+                       failed, message, {name: p.cpu for name, p in procs.items()})
     return result
 
 

@@ -160,9 +160,9 @@ def _message_class(msgtype: str):
     return getattr(module, name)
 
 
-def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], namespace: str = '') -> int:
+def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], namespace: str = '',
+        poll_period: float = 0.005) -> int:
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.signals import SignalHandlerOptions
@@ -190,42 +190,42 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
             return 2
         msgtype = MSG_TYPES[topic]
         cls = _message_class(msgtype)
-        holder = {}
+        # The callback is never run: the loop below takes the messages itself.
+        sub = node.create_subscription(cls, topic, lambda raw: None, qos, raw=True)
+        subs.append((sub, cls, rec.add_topic(sub.topic_name, msgtype)))
+    rec.flush()
 
-        def make_cb(holder=holder, cls=cls):
-            def cb(raw):
-                rec.write(holder['conn'], raw)
-                # Take what else is queued on this subscription without going back through the
-                # executor (its per-callback overhead dominates at kHz rates).
-                handle = holder['sub'].handle
-                for _ in range(256):
-                    got = handle.take_message(cls, True)
+    def take_all() -> int:
+        taken = 0
+        for sub, cls, conn in subs:
+            with sub.handle:
+                while True:
+                    got = sub.handle.take_message(cls, True)
                     if got is None:
                         break
-                    rec.write(holder['conn'], got[0])
-            return cb
-        sub = node.create_subscription(cls, topic, make_cb(), qos, raw=True)
-        holder['sub'] = sub
-        holder['conn'] = rec.add_topic(sub.topic_name, msgtype)
-        subs.append(sub)
-    rec.flush()
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
+                    rec.write(conn, got[0])
+                    taken += 1
+        return taken
+
     print('recorder: ready', flush=True)
     last_flush = time.monotonic()
     try:
+        # Poll instead of waking per message: the middleware queues what arrives (keep-all) and
+        # the recorder takes it in batches, ~1/poll_period wake-ups a second instead of one per
+        # message (3,500 a simulated second), which leaves the CPU to the plant and controller.
         while not stop['flag']:
-            executor.spin_once(timeout_sec=0.05)
+            if not take_all():
+                time.sleep(poll_period)
             if time.monotonic() - last_flush >= flush_interval:
                 rec.flush()
                 last_flush = time.monotonic()
         # Drain: keep taking until the middleware has nothing more for 0.2 s.
         idle_since = time.monotonic()
         while time.monotonic() - idle_since < 0.2:
-            before = rec.written
-            executor.spin_once(timeout_sec=0.02)
-            if rec.written != before:
+            if take_all():
                 idle_since = time.monotonic()
+            else:
+                time.sleep(0.01)
     finally:
         rec.close()
         node.destroy_node()
@@ -253,6 +253,8 @@ def main(argv=None) -> int:
                         help='seconds between commits; a SIGKILL loses at most this much (default 0.5)')
     parser.add_argument('--meta', action='append', metavar='KEY=VALUE',
                         help='run description stored in the bag metadata custom_data')
+    parser.add_argument('--poll-period', type=float, default=0.005,
+                        help='seconds between takes when nothing is queued (default 0.005)')
     parser.add_argument('--namespace', default='', help='namespace of the rig (relative topics resolve in it)')
     args = parser.parse_args(argv)
     bag = Path(args.bag)
@@ -270,7 +272,7 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f'recorder: error: {exc}', file=sys.stderr)
         return 2
-    return run(bag, args.topics, args.flush_interval, meta, args.namespace)
+    return run(bag, args.topics, args.flush_interval, meta, args.namespace, args.poll_period)
 
 
 if __name__ == '__main__':

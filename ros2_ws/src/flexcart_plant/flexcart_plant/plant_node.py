@@ -130,7 +130,6 @@ class PlantNode(Node):
         self._rejecting = False            # inside a burst of rejected commands (log once)
         self.dropped = 0                   # encoder samples not published (drop_probability)
         self.last_published_counts = None  # what the controller saw last (lockstep drop = hold)
-        self._held_encoder = []
 
         self.started = False
         self.finished: Future = Future()
@@ -277,11 +276,12 @@ class PlantNode(Node):
                 and self.pub_state.get_subscription_count() >= w - 1
                 and (self.pub_clock is None or self.pub_clock.get_subscription_count() >= w - 1))
 
-    def _publish_sample(self, *, controller_tick: bool, hold_encoder: bool = False) -> None:
-        """Publish /clock (lockstep), plant_state and encoder of the current sample.
+    def _sample_messages(self, *, controller_tick: bool):
+        """(Clock or None, PlantState, EncoderCounts or None) of the current sample.
 
-        hold_encoder: queue the EncoderCounts in self._held_encoder instead (lockstep publishes a
-        tick's encoder samples back to back, so the controller takes them in one wake-up).
+        The encoder message is None when the sample is dropped (drop_probability); in lockstep a
+        dropped controller-tick sample is still sent, as the handshake, with the counts the
+        controller would hold after a lost sample (the last ones it received).
         """
         s = self.rig.state()
         if self.mode == 'lockstep':
@@ -290,33 +290,30 @@ class PlantNode(Node):
         else:
             stamp = self.get_clock().now().to_msg()
             stamp_sec, stamp_nsec = stamp.sec, stamp.nanosec
+        clk = None
         if self.pub_clock is not None:
             clk = Clock()
             clk.clock.sec, clk.clock.nanosec = stamp_sec, stamp_nsec
-            self.pub_clock.publish(clk)
 
         st = PlantState()
         st.header.stamp.sec, st.header.stamp.nanosec = stamp_sec, stamp_nsec
         st.sample = int(s.sample)
-        st.position = np.asarray(s.position, float).tolist()
-        st.velocity = np.asarray(s.velocity, float).tolist()
+        st.position = s.position.tolist()
+        st.velocity = s.velocity.tolist()
         st.current = float(s.current)
         st.voltage = float(s.voltage)
         st.power = float(s.power)
         st.commanded_voltage = float(s.commanded_voltage)
-        st.at_end_stop = [bool(b) for b in np.asarray(s.at_end_stop).ravel()]
+        st.at_end_stop = s.at_end_stop.tolist()
         st.command_timed_out = bool(self.timed_out)
         st.rejected_commands = int(self.rejected)
-        self.pub_state.publish(st)
 
-        counts = [int(c) for c in np.asarray(self.rig.encoder_counts()).ravel()]
+        counts = self.rig.encoder_counts().tolist()
         drop = self.drop_probability > 0 and self.drop_rng.random() < self.drop_probability
         if drop:
             self.dropped += 1
             if self.mode == 'realtime' or not controller_tick:
-                return
-            # Lockstep needs the tick sample as the handshake: the controller gets what it would
-            # hold after a lost sample, the last counts it received.
+                return clk, st, None
             if self.last_published_counts is not None:
                 counts = self.last_published_counts
         enc = EncoderCounts()
@@ -325,10 +322,21 @@ class PlantNode(Node):
         enc.counts = counts
         self.last_published_counts = counts
         self._last_encoder_msg = enc
-        if hold_encoder:
-            self._held_encoder.append(enc)
-        else:
-            self.pub_encoder.publish(enc)
+        return clk, st, enc
+
+    def _publish(self, batch) -> None:
+        """Publish sample messages: every encoder sample first (the controller waits on the
+        tick's one; it computes while the plant publishes the rest), then /clock and plant_state."""
+        for _, _, enc in batch:
+            if enc is not None:
+                self.pub_encoder.publish(enc)
+        for clk, st, _ in batch:
+            if clk is not None:
+                self.pub_clock.publish(clk)
+            self.pub_state.publish(st)
+
+    def _publish_sample(self, *, controller_tick: bool) -> None:
+        self._publish([self._sample_messages(controller_tick=controller_tick)])
 
     def _report_progress(self) -> None:
         if not self.progress:
@@ -380,31 +388,25 @@ class PlantNode(Node):
             self.pending_republished = now
             self.republished += 1
 
-    def _publish_held_encoder(self) -> None:
-        for enc in self._held_encoder:
-            self.pub_encoder.publish(enc)
-        self._held_encoder = []
-
     def _await(self, sample: int, now: float) -> None:
         self.pending = sample
         self.pending_since = now
         self.pending_republished = now
 
     def _advance_lockstep(self) -> None:
-        """Apply the held command for D steps, publishing each new sample."""
+        """Apply the held command for D steps, then publish the D new samples."""
         u = 0.0 if self.timed_out else self.command
-        self._held_encoder = []
+        batch = []
         for j in range(self.decimation):
             self.rig.step(u)
-            k = self.rig.sample
-            if self.n_steps_total and k >= self.n_steps_total:
-                self._publish_sample(controller_tick=False, hold_encoder=True)
-                self._publish_held_encoder()
+            last = self.n_steps_total and self.rig.sample >= self.n_steps_total
+            batch.append(self._sample_messages(controller_tick=(j == self.decimation - 1) and not last))
+            if last:
+                self._publish(batch)
                 self.pending = None
                 self._finish()
                 return
-            self._publish_sample(controller_tick=(j == self.decimation - 1), hold_encoder=True)
-        self._publish_held_encoder()
+        self._publish(batch)
         self._await(self.rig.sample, time.monotonic())
         self._report_progress()
 
