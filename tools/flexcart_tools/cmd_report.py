@@ -1,4 +1,4 @@
-"""`flexcart report`: write the self-contained HTML design report (Part 1 and Part 2)."""
+"""`flexcart report`: write the self-contained HTML design report (Part 1, Part 2 and Q5)."""
 from __future__ import annotations
 
 import math
@@ -7,9 +7,9 @@ from .errors import FlexcartError
 
 
 def register(sub) -> None:
-    p = sub.add_parser('report', help='write the HTML design report (Part 1 and Part 2 answered with figures)',
+    p = sub.add_parser('report', help='write the HTML design report (Part 1, Part 2 and Q5 answered with figures)',
                        description='Write one self-contained HTML page (figures embedded) answering the '
-                                   'questions of Part 1 (open loop) and Part 2 (PD closed loop) from the current '
+                                   'questions of Part 1 (open loop), Part 2 (PD closed loop) and Q5 (longer chains) from the current '
                                    'parameters.')
     p.add_argument('--out', metavar='DIR', default='report', help='output folder (default: ./report)')
     p.add_argument('--params', metavar='FILE', help='rig parameters YAML (default: the shipped rig.yaml)')
@@ -22,6 +22,10 @@ def register(sub) -> None:
     p.add_argument('--step', type=float, default=0.1, help='reference step of the closed-loop simulation (m, default 0.1)')
     p.add_argument('--scan-points', type=int, nargs=2, metavar=('NKP', 'NKD'), default=(81, 81),
                    help='grid of the gain-plane scan over Kp in [-200, 200] x Kd in [-10, 10] (default 81 81)')
+    p.add_argument('--chain-points', type=int, nargs=2, metavar=('NKP', 'NKD'), default=(401, 201),
+                   help='grid of the Q5 chain comparison over the same plane (default 401 201)')
+    p.add_argument('--chain-carts', type=int, nargs='+', metavar='N', default=(2, 3, 4),
+                   help='chain lengths compared in Q5 (default 2 3 4)')
     p.set_defaults(func=run)
 
 
@@ -46,8 +50,14 @@ def run(args) -> int:
         raise FlexcartError(f'--step must be non-zero and within the half travel {params.travel / 2} m, got {args.step}')
     if min(args.scan_points) < 2:
         raise FlexcartError(f'--scan-points needs at least 2 points per axis, got {args.scan_points}')
+    if min(args.chain_points) < 2:
+        raise FlexcartError(f'--chain-points needs at least 2 points per axis, got {list(args.chain_points)}')
+    if min(args.chain_carts) < 1:
+        raise FlexcartError(f'--chain-carts must all be >= 1, got {list(args.chain_carts)}')
     ctx = report.ReportContext(params, kp=args.kp, kd=args.kd, tau=args.tau, form=args.form, step_size=args.step,
-                               scan_kp=(-200.0, 200.0, args.scan_points[0]), scan_kd=(-10.0, 10.0, args.scan_points[1]))
+                               scan_kp=(-200.0, 200.0, args.scan_points[0]), scan_kd=(-10.0, 10.0, args.scan_points[1]),
+                               chain_carts=tuple(args.chain_carts), chain_kp=(-200.0, 200.0, args.chain_points[0]),
+                               chain_kd=(-10.0, 10.0, args.chain_points[1]))
     try:
         path = report.write_report(args.out, ctx)
     except OSError as exc:

@@ -1,8 +1,9 @@
-"""The design report: one self-contained HTML page answering Part 1 and Part 2 of the assignment
-from the current parameters (figures embedded as base64 PNG, no external files or URLs).
+"""The design report: one self-contained HTML page answering Part 1, Part 2 and the reflection Q5
+(longer chains) of the assignment from the current parameters (figures embedded as base64 PNG, no
+external files or URLs).
 
 The page is a list of sections (`SECTIONS`), each a function `ReportContext -> html fragment`.
-Later work (the N-cart reflection Q5, the ladder) appends its own with `add_section`. A section
+Later work (e.g. the ladder) appends its own with `add_section`. A section
 whose module is not available says so in the page (`SectionUnavailable`); it never shows
 placeholder numbers.
 """
@@ -34,6 +35,9 @@ class ReportContext:
     step_size: float = 0.1              # m, reference step of the closed-loop simulation
     scan_kp: tuple = (-200.0, 200.0, 81)   # (min, max, points) of the gain-plane scan, V/m
     scan_kd: tuple = (-10.0, 10.0, 81)     # (min, max, points), V*s/m
+    chain_carts: tuple = (2, 3, 4)         # chain lengths compared in Q5
+    chain_kp: tuple = (-200.0, 200.0, 401)  # Q5 gain plane (min, max, points), V/m
+    chain_kd: tuple = (-10.0, 10.0, 201)    # V*s/m
     cache: dict = field(default_factory=dict)   # results shared between sections (scan, gains)
 
     @property
@@ -739,10 +743,262 @@ def section_signals(ctx: ReportContext) -> str:
             + _signals_figure(sims['linear'], f'Linear loop: Kp = {kp:g} V/m, Kd = {kd:g} V s/m, {ctx.step_size:g} m step'))
 
 
+# ---------------------------------------------------------------------------------------------
+# Q5: longer chains (flexcart_tools.chain)
+
+def chain_study_for(ctx: ReportContext):
+    """The N-cart study (flexcart_tools.chain) over ctx.chain_carts on ctx.chain_kp x ctx.chain_kd, once."""
+    chain = _require('chain')
+    if 'chain' not in ctx.cache:
+        from flexcart_plant.params import ParamsError
+        try:
+            ctx.cache['chain'] = chain.chain_study(ctx.params, ctx.chain_carts, chain.grid(ctx.chain_kp),
+                                                   chain.grid(ctx.chain_kd), tau=ctx.tau, form=ctx.form)
+        except ParamsError as exc:
+            raise SectionUnavailable(f'the chains cannot be built from these parameters ({exc})') from None
+    return ctx.cache['chain']
+
+
+def _range_html(rng, unit: str) -> str:
+    return '&mdash;' if rng is None else f'{fmt(rng["min"], 4)} &hellip; {fmt(rng["max"], 4)} {unit}'
+
+
+def _approach_html(a) -> str:
+    if a is None:
+        return 'none'
+    return (f'{fmt(a["value"], 4)} (Kp = {fmt(a["kp"], 4)}, Kd = {fmt(a["kd"], 3)}; Ts {fmt(a["settling_time"], 4)} s, '
+            f'OS {fmt(a["overshoot"], 3)} %)')
+
+
+def _chain_regions_figure(study) -> str:
+    plt = _plt()
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+    from .closedloop import SPEC_OVERSHOOT, SPEC_SETTLING_TIME
+    cases = study.cases
+    fig, axes = plt.subplots(1, len(cases), figsize=(4.2 * len(cases), 4.2), sharey=True, squeeze=False)
+    colors = ['#d9d9d9', '#fdae6b', '#9ecae1', '#238b45']
+    first = cases[0].scan
+    kp_all = first.kp_values[np.any(np.logical_or.reduce([c.scan.stable for c in cases]), axis=1)]
+    for ax, c in zip(axes[0], cases):
+        r = c.scan
+        slow = r.stable & ~r.feasible & ~(r.settling_time < SPEC_SETTLING_TIME)
+        high = r.stable & ~r.feasible & ~slow & ~(r.overshoot < SPEC_OVERSHOOT)
+        code = np.where(r.feasible, 3, np.where(slow, 1, np.where(high, 2, 0)))
+        dkp = (r.kp_values[1] - r.kp_values[0]) / 2
+        dkd = (r.kd_values[1] - r.kd_values[0]) / 2
+        ax.imshow(code.T, origin='lower', aspect='auto', interpolation='nearest', cmap=ListedColormap(colors),
+                  vmin=0, vmax=3, extent=[r.kp_values[0] - dkp, r.kp_values[-1] + dkp,
+                                          r.kd_values[0] - dkd, r.kd_values[-1] + dkd])
+        if c is not cases[0] and first.stable.any() and not first.stable.all():
+            ax.contour(first.kp_values, first.kd_values, first.stable.T.astype(float), levels=[0.5],
+                       colors='k', linestyles='--', linewidths=1.0)
+        if c.best is not None:
+            ax.plot(c.best[0], c.best[1], 'r*', ms=11)
+        if kp_all.size:
+            span = kp_all.max() - kp_all.min()
+            ax.set_xlim(kp_all.min() - 0.08 * span - dkp, kp_all.max() + 0.08 * span + dkp)
+        ax.set_title(f'N = {c.n_carts}: {c.stable_count} stable, {c.feasible_count} feasible', fontsize=10)
+        ax.set_xlabel('Kp (V/m)')
+        ax.grid(alpha=0.2)
+    axes[0][0].set_ylabel('Kd (V s/m)')
+    handles = [Patch(color=col, label=lab) for col, lab in
+               zip(colors, ['unstable', 'stable, Ts >= 5 s', 'stable, OS >= 10 %', 'feasible'])]
+    handles += axes[0][0].plot([], [], 'r*', ms=11, label='best feasible (shortest Ts)')
+    handles += axes[0][0].plot([], [], 'k--', label=f'stable boundary for N = {cases[0].n_carts}')
+    fig.legend(handles=handles, loc='lower center', ncol=3, fontsize=8, bbox_to_anchor=(0.5, -0.06))
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    return figure_html(fig, 'Stable and feasible regions of the PD on the last cart, side by side '
+                            '(Kp axis cropped to where any chain is stable)')
+
+
+def _chain_pole_zero_figure(study) -> str:
+    plt = _plt()
+    cases = study.cases
+    fig, axes = plt.subplots(1, len(cases), figsize=(4.2 * len(cases), 4.0), sharey=True, squeeze=False)
+    for ax, c in zip(axes[0], cases):
+        shown = np.array([p for p in c.poles if p.real > -100])
+        ax.scatter(shown.real, shown.imag, marker='x', s=60, color='C0', label='poles')
+        if c.zeros.size:
+            ax.scatter(c.zeros.real, c.zeros.imag, marker='o', s=80, facecolors='none', edgecolors='C1',
+                       label='zeros')
+            if c.zeros.size > 1:
+                ax.annotate(f'x{c.zeros.size}', (c.zeros[0].real, 0), textcoords='offset points', xytext=(4, 8),
+                            fontsize=9, color='C1')
+        ax.axvline(0, color='k', lw=0.6)
+        ax.axhline(0, color='k', lw=0.6)
+        ax.set_xlim(-80, 5)
+        ax.set_title(f'N = {c.n_carts} (armature pole {c.armature_pole.real:.1f} off scale)', fontsize=9)
+        ax.set_xlabel('Re (1/s)')
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel('Im (rad/s)')
+    axes[0][0].legend(fontsize=8, loc='upper left')
+    fig.tight_layout()
+    return figure_html(fig, 'Open-loop pole-zero maps of G1 = X_last/Va for each chain length (x: poles, o: zeros)')
+
+
+@section('q5-chains', 'Q5 &mdash; longer chains: actuate the first cart, control the last')
+def section_chains(ctx: ReportContext) -> str:
+    study = chain_study_for(ctx)
+    cases = study.cases
+    ns = [c.n_carts for c in cases]
+    head = ['quantity'] + [f'N = {n}' for n in ns]
+    r0 = cases[0].scan
+    grid_text = _grid_text(r0)
+    last = cases[-1].params
+
+    def row(label, fn):
+        return [label] + [fn(c) for c in cases]
+
+    def springs(c):
+        return '<br>'.join(f'{fmt(m["frequency"], 4)} rad/s, &zeta; = {fmt(m["damping_ratio"], 3)}'
+                           for m in c.spring_modes) or 'none'
+
+    def zeros(c):
+        if not c.zeros.size:
+            return 'none'
+        values = sorted(set(round(float(z.real), 9) for z in c.zeros))
+        return ', '.join(f'{fmt(v, 7)} (&times;{sum(round(float(z.real), 9) == v for z in c.zeros)})' for v in values)
+
+    open_rows = [
+        row('G1 order (denominator degree)', lambda c: str(c.order)),
+        row('numerator degree', lambda c: str(c.numerator_degree)),
+        row('relative degree; high-frequency phase', lambda c: f'{c.relative_degree}; {-90 * c.relative_degree}&deg;'),
+        row('poles at s = 0 (system type)', lambda c: str(c.integrators)),
+        row('armature pole (1/s)', lambda c: fmt(c.armature_pole, 8)),
+        row('real mechanical pole (1/s)', lambda c: fmt(c.back_emf_pole, 5) if c.back_emf_pole is not None else 'none'),
+        row('spring modes |p|, damping ratio', springs),
+        row('dominant pole; 4/|Re| (s)', lambda c: f'{fmt(c.dominant_pole["pole"], 4)}; '
+                                                   f'{fmt(c.dominant_pole["settling_time_2pct"], 3)}'),
+        row('zeros (1/s)', zeros),
+        row('constant coefficients of G1 (monic Gd): Gd(0); Gn(0)', lambda c: f'{fmt(c.den[-1])}; {fmt(c.num[-1], 6)}'),
+        row('G2(0), terminal speed per volt ((m/s)/V)', lambda c: fmt(c.g2_dc_gain, 6)),
+        row('phase crossover &omega;<sub>180</sub> (rad/s)', lambda c: fmt(c.w180, 4)),
+        row('P-only gain limit 1/|G1(j&omega;<sub>180</sub>)| (V/m)', lambda c: fmt(c.p_gain_limit, 4)),
+    ]
+
+    def best(c):
+        b = c.best
+        return 'none' if b is None else (f'Kp = {fmt(b[0], 4)}, Kd = {fmt(b[1], 3)}: Ts {fmt(b[2], 4)} s, '
+                                         f'OS {fmt(b[3], 3)} %')
+
+    ref = {x['n_carts']: x for x in study.reference_results}
+
+    def reference(c):
+        x = ref.get(c.n_carts)
+        if x is None:
+            return '&mdash;'
+        if not x['stable']:
+            return 'unstable'
+        return (f'Ts {fmt(x["settling_time"], 4)} s, OS {fmt(x["overshoot"], 4)} % '
+                f'({"meets" if x["feasible"] else "fails"})')
+
+    npts = r0.stable.size
+    closed_rows = [
+        row('stable points', lambda c: f'{c.stable_count} ({fmt(100 * c.stable_count / npts, 3)} %)'),
+        row('stable Kp range', lambda c: _range_html(c.stable_ranges[0], 'V/m')),
+        row('stable Kd range', lambda c: _range_html(c.stable_ranges[1], 'V&middot;s/m')),
+        row('max |e<sub>ss</sub>| over the stable points (final value theorem)', lambda c: fmt(c.sse_max_abs)),
+        row('feasible points', lambda c: f'{c.feasible_count} ({fmt(100 * c.feasible_count / npts, 3)} %)'),
+        row('feasible Kp range', lambda c: _range_html(c.feasible_ranges[0], 'V/m')),
+        row('feasible Kd range', lambda c: _range_html(c.feasible_ranges[1], 'V&middot;s/m')),
+        row('best feasible pair (shortest settling time)', best),
+        row('min Ts (s) among stable points with OS &lt; 10 %', lambda c: _approach_html(c.approach['min_settling_time'])),
+        row('min OS (%) among stable points with Ts &lt; 5 s', lambda c: _approach_html(c.approach['min_overshoot'])),
+        row('min of max(Ts/5 s, OS/10 %) (&lt; 1: meets)', lambda c: _approach_html(c.approach['min_spec_ratio'])),
+    ]
+    if study.reference_gains is not None:
+        kp0, kd0 = study.reference_gains
+        closed_rows.append(row(f'N = {ns[0]} best pair (Kp = {fmt(kp0, 4)}, Kd = {fmt(kd0, 3)}) on this chain', reference))
+
+    # ---- the answer, from the numbers above
+    a, z = cases[0], cases[-1]
+    arm = [c.armature_pole.real for c in cases]
+    arm_spread = (max(arm) - min(arm)) / abs(np.mean(arm))
+    dc = [c.g2_dc_gain for c in cases]
+    stays = []
+    if all(c.integrators == 1 for c in cases):
+        sse_zero = all(c.sse_max_abs == 0.0 for c in cases if c.stable_count)
+        stays.append(f'<li><b>Type 1, zero steady-state error.</b> Every G1 has exactly one pole at s = 0 '
+                     f'(Gd(0) = 0: no spring ties the chain to the ground) and Gn(0) &ne; 0, so by the final value '
+                     f'theorem e<sub>ss</sub> = Cd(0)Gd(0)/(Cd(0)Gd(0) + Cn(0)Gn(0)) = 0 wherever the loop is stable'
+                     + (' (max |e<sub>ss</sub>| over the stable points: 0 for every N)' if sse_zero else '')
+                     + '. The 5 % requirement never binds; settling time and overshoot decide.</li>')
+    stays.append(f'<li><b>The armature pole</b> stays at {fmt(np.mean(arm), 7)} 1/s (&asymp; &minus;Ra/La = '
+                 f'{fmt(-ctx.params.armature_resistance / ctx.params.armature_inductance, 6)}; spread over N: '
+                 f'{arm_spread:.1e} relative): the electrical time constant does not see the chain.</li>')
+    stays.append(f'<li><b>The terminal speed per volt</b> G2(0) = {fmt(min(dc), 5)} &hellip; {fmt(max(dc), 5)} (m/s)/V: '
+                 f'in steady motion the springs carry no load and the back-EMF dominates; each extra cart only adds '
+                 f'its viscous friction.</li>')
+    if all(c.zeros.size == c.n_carts - 1 for c in cases) and a.zeros.size:
+        stays.append(f'<li><b>The zeros</b> stay at &minus;Kf/Bf = {fmt(a.zeros[0].real, 6)} 1/s (the last '
+                     f'coupling repeated): the force reaches the last cart through N &minus; 1 spring-damper '
+                     f'couplings, Gn = F &prod;(Bf s + Kf), so there are N &minus; 1 of them, all minimum phase.</li>')
+    kp_min = [c.stable_ranges[0]['min'] for c in cases if c.stable_ranges[0] is not None]
+    if kp_min and min(kp_min) > 0:
+        stays.append('<li><b>Kp &gt; 0 is needed</b> for every N: the constant term of the characteristic '
+                     'polynomial is Kp&middot;Gn(0).</li>')
+    changes = [
+        f'<li><b>Order and relative degree.</b> G1 has order 2N + 1 ({", ".join(str(c.order) for c in cases)}) '
+        f'and relative degree N + 2 ({", ".join(str(c.relative_degree) for c in cases)}): the high-frequency '
+        f'phase lag grows by 90&deg; per cart.</li>',
+        f'<li><b>Extra lightly damped modes.</b> N &minus; 1 spring modes, damping ratios '
+        f'{fmt(min(m["damping_ratio"] for c in cases for m in c.spring_modes), 2)} &hellip; '
+        f'{fmt(max(m["damping_ratio"] for c in cases for m in c.spring_modes), 2)}; the lowest one gets slower '
+        f'({", ".join(fmt(c.spring_modes[0]["frequency"], 3) for c in cases if c.spring_modes)} rad/s) and is the '
+        f'dominant pole ({", ".join(fmt(c.dominant_pole["pole"].real, 3) for c in cases)} 1/s real part).</li>',
+        f'<li><b>Phase lag at low frequency.</b> The phase reaches &minus;180&deg; at '
+        f'{", ".join(fmt(c.w180, 3) for c in cases)} rad/s, so the proportional gain the loop tolerates falls: '
+        f'P-only limit {", ".join(fmt(c.p_gain_limit, 3) for c in cases)} V/m.</li>',
+    ]
+    nested = all(x[2] for x in study.nested_stable)
+    changes.append(f'<li><b>The stable region shrinks</b>: {", ".join(str(c.stable_count) for c in cases)} stable '
+                   f'points, Kp up to {", ".join(fmt(c.stable_ranges[0]["max"], 4) if c.stable_ranges[0] else "none" for c in cases)} V/m'
+                   + ('; on this grid each region lies inside the previous one' if nested and study.nested_stable else '')
+                   + f'. The feasible region shrinks with it: {", ".join(str(c.feasible_count) for c in cases)} points, '
+                   f'Kp up to {", ".join(fmt(c.feasible_ranges[0]["max"], 4) if c.feasible_ranges[0] else "none" for c in cases)} V/m.</li>')
+    failing = [c for c in cases if c.feasible_count == 0]
+    if not failing:
+        verdict = (f'<b>A PD on the last cart still meets the spec for every N here</b>: best settling times '
+                   f'{", ".join(fmt(c.best[2], 3) for c in cases)} s with overshoot '
+                   f'{", ".join(fmt(c.best[3], 3) for c in cases)} %. {study.common_feasible_count} grid pairs meet it '
+                   f'for all of N = {", ".join(map(str, ns))} at once.')
+    else:
+        parts = []
+        for c in failing:
+            ts, os_, ratio = (c.approach['min_settling_time'], c.approach['min_overshoot'], c.approach['min_spec_ratio'])
+            parts.append(f'N = {c.n_carts}: no grid pair meets the spec; with OS &lt; 10 % the shortest settling '
+                         f'time is {fmt(ts["value"], 4) + " s, " + fmt(c.approach["settling_time_miss"], 3) + " s too long" if ts else "never reached"}'
+                         f'; with Ts &lt; 5 s the smallest overshoot is '
+                         f'{fmt(os_["value"], 4) + " %, " + fmt(c.approach["overshoot_miss"], 3) + " points too high" if os_ else "never reached"}'
+                         f'; the best pair misses its worst requirement by a factor {fmt(ratio["value"], 3) if ratio else "&infin;"}')
+        verdict = '<b>A PD on the last cart cannot meet the spec for every N</b>: ' + '; '.join(parts) + '.'
+    transfer = ''
+    if study.reference_gains is not None and len(cases) > 1:
+        bad = [x for x in study.reference_results[1:] if not x['feasible']]
+        transfer = (f' The gains that are best for N = {ns[0]} do not carry over: on the longer chains they give '
+                    + ', '.join(f'N = {x["n_carts"]}: ' + ('unstable' if not x['stable'] else
+                                f'Ts {fmt(x["settling_time"], 3)} s, OS {fmt(x["overshoot"], 3)} %')
+                                for x in study.reference_results[1:])
+                    + '; each chain length needs its own tuning.') if bad else (
+            f' The gains that are best for N = {ns[0]} also meet the spec on the longer chains.')
+    changes.append(f'<li><b>Can a PD on the last cart meet the spec?</b> {verdict}{transfer}</li>')
+    return (f'<p>Chains of N carts: cart 0 on the motor, the PD on the position of the last cart; the extra carts '
+            f'repeat the last cart and coupling of the parameters (M = {fmt(last.masses[-1])} kg, Kf = '
+            f'{fmt(last.spring_stiffness[-1])} N/m, Bf = {fmt(last.spring_damping[-1])} N&middot;s/m). Gain plane: '
+            f'{grid_text}, {esc(study.form)} PD, &tau; = {fmt(study.tau)} s; same requirements as Part 2.</p>'
+            '<h3>The open loop</h3>' + table(head, open_rows, 'num')
+            + '<h3>The PD loop on the gain plane</h3>' + table(head, closed_rows, 'num')
+            + _chain_regions_figure(study) + _chain_pole_zero_figure(study)
+            + '<h3>The answer</h3><p><b>What stays the same</b></p><ul>' + ''.join(stays) + '</ul>'
+            + '<p><b>What changes</b></p><ul>' + ''.join(changes) + '</ul>')
+
+
 # The assignment's order: closed-loop TF, stability scan, surfaces, SSE, feasible region,
 # chosen gains by simulation, signals.
 _ORDER = ['p1-model', 'p1-poles', 'p1-shape', 'p1-stepinfo', 'p1-simulation', 'p1-energy', 'p1-bonus',
-          'p2-closed-loop', 'p2-stability', 'p2-surfaces', 'p2-sse', 'p2-feasible', 'p2-simulation', 'p2-signals']
+          'p2-closed-loop', 'p2-stability', 'p2-surfaces', 'p2-sse', 'p2-feasible', 'p2-simulation', 'p2-signals',
+          'q5-chains']
 SECTIONS.sort(key=lambda s: _ORDER.index(s.key) if s.key in _ORDER else len(_ORDER))
 
 
