@@ -1,0 +1,168 @@
+"""Faults the graph survives: a dying controller or plant, dropped encoder samples, end stops.
+
+The realtime tests start the installed node executables as processes on this test process's
+ROS domain and watch them from an in-process probe node.
+"""
+import math
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from flexcart_msgs.msg import MotorCommand, PlantState
+
+from flexcart_tools.bags import load_run
+from flexcart_tools.cmd_analyze import analyze_run
+from flexcart_tools.launcher import CONTROLLER_EXE, PLANT_EXE, run_graph
+
+QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+TRAVEL_HALF = 0.814 / 2
+
+
+def _env():
+    return {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+
+
+def _start(exe, *params):
+    argv = [str(exe), '--ros-args'] + [x for p in params for x in ('-p', p)]
+    return subprocess.Popen(argv, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _stop(proc):
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.stdout.read()
+
+
+class Probe:
+    """An in-process node recording plant_state and motor_command with arrival times."""
+
+    def __init__(self):
+        self.ctx = rclpy.context.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node('fault_probe', context=self.ctx)
+        self.states, self.commands = [], []
+        self.node.create_subscription(PlantState, 'plant_state',
+                                      lambda m: self.states.append((time.monotonic(), m)), QOS)
+        self.node.create_subscription(MotorCommand, 'motor_command',
+                                      lambda m: self.commands.append((time.monotonic(), m)), QOS)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.thread = threading.Thread(target=self.ex.spin, daemon=True)
+        self.thread.start()
+
+    def wait_for(self, predicate, timeout):
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            if predicate():
+                return True
+            time.sleep(0.01)
+        return False
+
+    def close(self):
+        self.ex.shutdown()
+        self.thread.join(5)
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+
+
+@pytest.fixture
+def probe():
+    p = Probe()
+    yield p
+    p.close()
+
+
+def _controller(setpoint):
+    return _start(CONTROLLER_EXE, 'mode:=realtime', 'kp:=20.0', 'kd:=1.0', f'setpoint:={setpoint!r}',
+                  'encoder_timeout:=0.1')
+
+
+def test_controller_killed_plant_goes_to_zero_volts_within_command_timeout_and_restart_resumes(probe):
+    plant = _start(PLANT_EXE, 'mode:=realtime', 'command_timeout:=0.05', 'wait_subscribers:=0')
+    controller = _controller(0.01)
+    try:
+        def controlled():
+            return len(probe.states) > 10 and not probe.states[-1][1].command_timed_out
+        assert probe.wait_for(controlled, 30), 'control never started'
+        time.sleep(1.5)
+        controller.kill()
+        t_kill = time.monotonic()
+        controller.wait(5)
+        assert probe.wait_for(lambda: probe.states[-1][1].command_timed_out, 5)
+        after = [(t, m) for t, m in probe.states if t > t_kill]
+        first_zero = next(t for t, m in after if m.command_timed_out and m.voltage == 0.0)
+        # 0.05 s command timeout; allow 0.1 s of scheduling on a shared 2-core machine.
+        assert first_zero - t_kill < 0.15
+        time.sleep(1.5)      # carts coast to rest under the spring/damper and friction
+        late = [m for t, m in probe.states[-200:]]
+        assert all(m.voltage == 0.0 and m.command_timed_out for m in late)
+        assert all(abs(v) < 2e-3 for m in late for v in m.velocity)
+        assert all(math.isfinite(x) and abs(x) <= TRAVEL_HALF for m in late for x in m.position)
+        x_rest = late[-1].position[-1]
+        start = probe.states[0][1].position[-1]
+        # Restart with a new setpoint 2 cm from the start: control resumes and moves the cart there.
+        controller = _controller(0.02)
+        assert probe.wait_for(lambda: not probe.states[-1][1].command_timed_out, 30), 'no resume'
+        assert probe.wait_for(lambda: probe.states[-1][1].position[-1] - start > 0.018, 10)
+        assert probe.states[-1][1].position[-1] > x_rest + 0.005
+    finally:
+        _stop(controller)
+        _stop(plant)
+
+
+def test_plant_killed_controller_commands_zero_volts_after_encoder_timeout_and_says_so(probe):
+    plant = _start(PLANT_EXE, 'mode:=realtime', 'wait_subscribers:=0')
+    controller = _controller(0.05)     # 20 * 0.05 = 1 V while the cart is far from the setpoint
+    try:
+        assert probe.wait_for(lambda: any(m.voltage != 0.0 for _, m in probe.commands[-5:]), 30)
+        time.sleep(0.5)
+        plant.kill()
+        t_kill = time.monotonic()
+        plant.wait(5)
+        time.sleep(0.6)
+        late = [m for t, m in probe.commands if t > t_kill + 0.1 + 0.1]
+        assert len(late) > 50
+        assert all(m.voltage == 0.0 for m in late)
+    finally:
+        out = _stop(controller)
+        _stop(plant)
+    assert 'no encoder sample for 0.1 s: commanding 0 V' in out
+
+
+def test_lockstep_run_with_10_percent_encoder_drops_still_meets_the_spec(tmp_path):
+    result = run_graph(20.0, 1.0, 0.01, 6.0, bag=tmp_path / 'drops',
+                       plant_args=['drop_probability:=0.1', 'rng_seed:=3'], progress=False)
+    assert result.ok, result.message
+    data = load_run(result.bag_path)
+    # Lockstep still sends every controller-tick sample (the handshake, with the held counts after
+    # a drop), so ~10 % of the 3,000 off-tick samples are missing from the recording.
+    missing = 6001 - np.unique(data.encoder['sample']).size
+    assert 200 < missing < 400
+    summary = analyze_run(data, 0.01)
+    assert summary['ground_truth']['meets_spec'] == {'settling': True, 'overshoot': True, 'sse': True}
+
+
+def test_setpoint_beyond_the_travel_holds_the_cart_at_the_end_stop_within_5_volts(tmp_path):
+    result = run_graph(20.0, 1.0, 0.45, 3.0, bag=tmp_path / 'stop', progress=False)
+    assert result.ok, result.message
+    data = load_run(result.bag_path)
+    pos = data.state['position']
+    assert np.all(np.abs(pos) <= TRAVEL_HALF + 1e-12)
+    assert data.state['at_end_stop'][:, -1].any()                  # reported in plant_state
+    assert np.isclose(pos[-1, -1], TRAVEL_HALF, atol=1e-9) or data.state['at_end_stop'][:, 0].any()
+    assert np.max(np.abs(data.command['voltage'])) == 5.0              # saturated, never beyond
+    assert np.max(np.abs(data.state['voltage'])) <= 5.0
