@@ -230,10 +230,10 @@ def chain_case(params: RigParams, n_carts: int, kp_values, kd_values, tau: float
 
 def chain_study(params: RigParams, carts=DEFAULT_CARTS, kp_values=None, kd_values=None,
                 tau: float = DEFAULT_TAU, form: str = 'filtered-derivative') -> ChainStudy:
-    """ChainCase for every N in carts on one (Kp, Kd) grid (default: DEFAULT_KP x DEFAULT_KD),
+    """ChainCase for every N in carts (sorted, duplicates dropped) on one (Kp, Kd) grid (default: DEFAULT_KP x DEFAULT_KD),
     plus the comparisons across N: whether each stable region lies inside the previous one, how
     many pairs are feasible for every N, and what the first N's best pair does on the others."""
-    carts = tuple(int(n) for n in carts)
+    carts = tuple(sorted({int(n) for n in carts}))   # shortest first: "longer" reads left to right
     if not carts:
         raise ValueError('carts: at least one chain length')
     kp_values = grid(DEFAULT_KP) if kp_values is None else np.asarray(kp_values, dtype=float)

@@ -759,6 +759,16 @@ def chain_study_for(ctx: ReportContext):
     return ctx.cache['chain']
 
 
+def _trend(values, down: str, up: str) -> str:
+    """`down` if values strictly decrease, `up` if they strictly increase, else 'changes'."""
+    pairs = list(zip(values, values[1:]))
+    if pairs and all(b < a for a, b in pairs):
+        return down
+    if pairs and all(b > a for a, b in pairs):
+        return up
+    return 'changes'
+
+
 def _range_html(rng, unit: str) -> str:
     return '&mdash;' if rng is None else f'{fmt(rng["min"], 4)} &hellip; {fmt(rng["max"], 4)} {unit}'
 
@@ -942,27 +952,37 @@ def section_chains(ctx: ReportContext) -> str:
         f'<li><b>Order and relative degree.</b> G1 has order 2N + 1 ({", ".join(str(c.order) for c in cases)}) '
         f'and relative degree N + 2 ({", ".join(str(c.relative_degree) for c in cases)}): the high-frequency '
         f'phase lag grows by 90&deg; per cart.</li>',
-        f'<li><b>Extra lightly damped modes.</b> N &minus; 1 spring modes, damping ratios '
-        f'{fmt(min(m["damping_ratio"] for c in cases for m in c.spring_modes), 2)} &hellip; '
-        f'{fmt(max(m["damping_ratio"] for c in cases for m in c.spring_modes), 2)}; the lowest one gets slower '
-        f'({", ".join(fmt(c.spring_modes[0]["frequency"], 3) for c in cases if c.spring_modes)} rad/s) and is the '
-        f'dominant pole ({", ".join(fmt(c.dominant_pole["pole"].real, 3) for c in cases)} 1/s real part).</li>',
         f'<li><b>Phase lag at low frequency.</b> The phase reaches &minus;180&deg; at '
-        f'{", ".join(fmt(c.w180, 3) for c in cases)} rad/s, so the proportional gain the loop tolerates falls: '
+        f'{", ".join(fmt(c.w180, 3) for c in cases)} rad/s, so the proportional gain the loop tolerates '
+        f'{_trend([c.p_gain_limit for c in cases], "falls", "grows")}: '
         f'P-only limit {", ".join(fmt(c.p_gain_limit, 3) for c in cases)} V/m.</li>',
     ]
+    modes = [m for c in cases for m in c.spring_modes]
+    if modes:
+        changes.insert(1, f'<li><b>Extra lightly damped modes.</b> N &minus; 1 spring modes '
+                       f'({", ".join(str(len(c.spring_modes)) for c in cases)}), damping ratios '
+                       f'{fmt(min(m["damping_ratio"] for m in modes), 2)} &hellip; '
+                       f'{fmt(max(m["damping_ratio"] for m in modes), 2)}; the lowest one has '
+                       f'{", ".join(fmt(c.spring_modes[0]["frequency"], 3) for c in cases if c.spring_modes)} rad/s. '
+                       f'The dominant pole (the slowest envelope) has real part '
+                       f'{", ".join(fmt(c.dominant_pole["pole"].real, 3) for c in cases)} 1/s.</li>')
     nested = all(x[2] for x in study.nested_stable)
-    changes.append(f'<li><b>The stable region shrinks</b>: {", ".join(str(c.stable_count) for c in cases)} stable '
+    changes.append(f'<li><b>The stable region {_trend([c.stable_count for c in cases], "shrinks", "grows")}</b>: '
+                   f'{", ".join(str(c.stable_count) for c in cases)} stable '
                    f'points, Kp up to {", ".join(fmt(c.stable_ranges[0]["max"], 4) if c.stable_ranges[0] else "none" for c in cases)} V/m'
                    + ('; on this grid each region lies inside the previous one' if nested and study.nested_stable else '')
-                   + f'. The feasible region shrinks with it: {", ".join(str(c.feasible_count) for c in cases)} points, '
+                   + f'. The feasible region {_trend([c.feasible_count for c in cases], "shrinks", "grows")}: '
+                   f'{", ".join(str(c.feasible_count) for c in cases)} points, '
                    f'Kp up to {", ".join(fmt(c.feasible_ranges[0]["max"], 4) if c.feasible_ranges[0] else "none" for c in cases)} V/m.</li>')
+    if len(cases) < 2:
+        changes = [f'<li>Only one chain length (N = {ns[0]}) was asked for: nothing to compare.</li>']
     failing = [c for c in cases if c.feasible_count == 0]
     if not failing:
         verdict = (f'<b>A PD on the last cart still meets the spec for every N here</b>: best settling times '
                    f'{", ".join(fmt(c.best[2], 3) for c in cases)} s with overshoot '
-                   f'{", ".join(fmt(c.best[3], 3) for c in cases)} %. {study.common_feasible_count} grid pairs meet it '
-                   f'for all of N = {", ".join(map(str, ns))} at once.')
+                   f'{", ".join(fmt(c.best[3], 3) for c in cases)} %.'
+                   + (f' {study.common_feasible_count} grid pairs meet it for all of N = {", ".join(map(str, ns))} '
+                      f'at once.' if len(cases) > 1 else ''))
     else:
         parts = []
         for c in failing:
