@@ -384,13 +384,13 @@ def _settling_march(R, P, absR, sigma, speed, horizon, amp, band, rows):
 
 def _overshoot_march(R, P, absR, sigma, speed, horizon, amp, s, rows):
     """Peak of s*e, marching forward from 0 until nothing later can beat the best sample peak:
-    the bound sum |r| e^{-sigma t} is below it (or below 1e-5 |Δ|, 1e-3 percentage points), or
-    the slowest pole is real and dominates all the others with s*e < 0 from there on. The top two
-    sample maxima are refined by Newton on de/dt = 0."""
+    the bound U(t) = sum |r| e^{-sigma t} is below it (or below 1e-5 |Δ|, 1e-3 percentage
+    points), or the slowest pole is real and dominates all the others with s*e < 0 from there on.
+    Every sample local maximum within the sampling error (1 % of U) of the best one is refined by
+    Newton on de/dt = 0: with a lightly damped pole many successive peaks are that close."""
     m = rows.size
-    best_t = np.full((m, 2), np.nan)
-    best_v = np.full((m, 2), -np.inf)
-    best_h = np.zeros((m, 2))
+    best_v = np.full(m, -np.inf)          # best sample value of s*e
+    cand_ids, cand_ts, cand_hs, cand_top = [], [], [], []
     failed = np.zeros(m, bool)
     Rr, Pr, Ar, Sr, Vr = R[rows], P[rows], absR[rows], sigma[rows], speed[rows]
     ampl, horl, sl = amp[rows], horizon[rows], s[rows]
@@ -406,7 +406,8 @@ def _overshoot_march(R, P, absR, sigma, speed, horizon, amp, s, rows):
     ids = np.arange(m)
     Rl, Pl, Al, Sl, Vl, sll = Rr, Pr, Ar, Sr, Vr, sl
     slowl, cert = slow, certifiable
-    bv0 = np.full(m, -np.inf)
+    bv = np.full(m, -np.inf)
+    bound = Al.sum(axis=1)
     t = np.zeros(m)
     e1 = np.full(m, np.nan)
     e2 = np.full(m, np.nan)
@@ -417,10 +418,11 @@ def _overshoot_march(R, P, absR, sigma, speed, horizon, amp, s, rows):
                 terms = Al * np.exp(-Sl * t[:, None])
                 bound = terms.sum(axis=1)
                 tail_slow = np.take_along_axis(terms, slowl[:, None], axis=1)[:, 0]
-                finished = (bound < np.maximum(bv0, 1e-5 * ampl)) | (cert & (2.0 * tail_slow > bound))
+                finished = (bound < np.maximum(bv, 1e-5 * ampl)) | (cert & (2.0 * tail_slow > bound))
                 if finished.any():
+                    best_v[ids[finished]] = bv[finished]
                     keep = ~finished
-                    ids, t, e1, e2, bv0 = ids[keep], t[keep], e1[keep], e2[keep], bv0[keep]
+                    ids, t, e1, e2, bv, bound = ids[keep], t[keep], e1[keep], e2[keep], bv[keep], bound[keep]
                     Rl, Pl, Al, Sl, Vl, sll = Rl[keep], Pl[keep], Al[keep], Sl[keep], Vl[keep], sll[keep]
                     slowl, cert, ampl, horl = slowl[keep], cert[keep], ampl[keep], horl[keep]
                     if not ids.size:
@@ -434,31 +436,31 @@ def _overshoot_march(R, P, absR, sigma, speed, horizon, amp, s, rows):
         z *= w
         t = t + h
         e = sll * np.real(np.sum(Rl * z, axis=1))
-        local = (e1 >= e2) & (e1 >= e)
+        # A local maximum at the previous sample that may be the global one.
+        local = (e1 >= e2) & (e1 >= e) & (e1 + 0.01 * bound >= bv)
         if local.any():
-            lid = ids[local]
-            v = e1[local]
-            tp = (t - h)[local]
-            hp = h[local]
-            b0 = v > best_v[lid, 0]
-            b1 = ~b0 & (v > best_v[lid, 1])
-            i0, i1 = lid[b0], lid[b1]
-            best_t[i0, 1], best_v[i0, 1], best_h[i0, 1] = best_t[i0, 0], best_v[i0, 0], best_h[i0, 0]
-            best_t[i0, 0], best_v[i0, 0], best_h[i0, 0] = tp[b0], v[b0], hp[b0]
-            best_t[i1, 1], best_v[i1, 1], best_h[i1, 1] = tp[b1], v[b1], hp[b1]
-            bv0 = best_v[ids, 0]
+            cand_ids.append(ids[local])
+            cand_ts.append((t - h)[local])
+            cand_hs.append(h[local])
+            cand_top.append(e1[local] + 0.01 * bound[local])
+            bv = np.where(local, np.maximum(bv, e1), bv)
         e2 = e1
         e1 = e
         steps += 1
+    if ids.size:
+        best_v[ids] = bv
     peak = np.zeros(m)
-    for j in range(2):
-        g = np.flatnonzero(np.isfinite(best_t[:, j]) & ~failed)
-        if not g.size:
-            continue
-        bt, bh = best_t[g, j], best_h[g, j]
-        te = _newton_extremum(Rr[g], Pr[g], bt, np.maximum(bt - bh, 0.0), bt + bh)
-        val = np.maximum(sl[g] * _eval(Rr[g], Pr[g], te), best_v[g, j])
-        peak[g] = np.maximum(peak[g], val)
+    if cand_ids:
+        g = np.concatenate(cand_ids)
+        ct = np.concatenate(cand_ts)
+        ch = np.concatenate(cand_hs)
+        top = np.concatenate(cand_top)
+        use = (top >= best_v[g]) & ~failed[g]
+        g, ct, ch = g[use], ct[use], ch[use]
+        te = _newton_extremum(Rr[g], Pr[g], ct, np.maximum(ct - ch, 0.0), ct + ch)
+        val = sl[g] * _eval(Rr[g], Pr[g], te)
+        np.maximum.at(peak, g, val)
+    peak = np.maximum(peak, np.where(np.isfinite(best_v), best_v, 0.0))   # a sample is a lower bound
     result = 100.0 * np.maximum(peak, 0.0) / amp[rows]
     result[failed] = np.nan
     return result, failed
