@@ -72,9 +72,9 @@ def realtime(seconds: float, bag: Path) -> None:
         return
     d = load_run(bag)
     enc, cmd, st = d.encoder, d.command, d.state
-    # Skip the first second (controller start-up, discovery).
-    e_mask = enc['t'] > 1.0
-    c_mask = cmd['t'] > 1.0
+    # Skip the first 2 s (controller start-up, discovery).
+    e_mask = enc['t'] > 2.0
+    c_mask = cmd['t'] > 2.0
     print(f'  {r.sim_time:g} s of plant samples in {r.wall_time:.2f} s wall')
     print(f'  encoder:       {_period_stats(enc["t"][e_mask], 1e-3)}')
     print(f'  motor_command: {_period_stats(cmd["t"][c_mask], 2e-3)}')

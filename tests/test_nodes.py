@@ -311,3 +311,18 @@ def test_plant_bad_parameter_exits_non_zero_with_one_line_naming_it(arg, name):
     assert proc.returncode == 2
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and name in lines[0] and 'Traceback' not in proc.stderr
+
+
+def test_plant_lockstep_takes_silent_controller_as_lost_and_continues_at_zero_volts(h):
+    node = h.add(PlantNode(context=h.ctx, parameter_overrides=[
+        P('mode', 'lockstep'), P('duration', 0.1), P('lockstep_timeout', 0.2), P('command_timeout', 0.01)]))
+    states = h.listen(PlantState, 'plant_state')
+    encoders = h.listen(EncoderCounts, 'encoder')
+    pub = h.publisher(MotorCommand, 'motor_command')
+    h.start()
+    assert h.wait_for(lambda: len(encoders) >= 1)
+    pub.publish(command_msg(2.0, 0))                 # the controller answers sample 0, then dies
+    assert h.wait_for(lambda: node.finished.done(), timeout=20)
+    assert h.wait_for(lambda: len(states) == 101)
+    assert states[1].voltage == 410 * LSB and not states[1].command_timed_out
+    assert all(s.voltage == 0.0 and s.command_timed_out for s in states[3:])

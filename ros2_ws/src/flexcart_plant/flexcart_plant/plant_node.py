@@ -19,7 +19,8 @@ Modes:
               every new sample). Nothing depends on wall time while the controller answers, so a
               run is deterministic. The pending sample is re-published every `republish_period`
               wall seconds while unanswered (messages can be lost during discovery). If no answer
-              comes for `lockstep_timeout` wall seconds the controller is taken as lost: the
+              comes for `lockstep_timeout` wall seconds (60 s for sample 0, discovery) the
+              controller is taken as lost: the
               plant applies 0 V for that tick (PlantState.command_timed_out) and from then on waits
               only `command_timeout` wall seconds per tick until the controller answers again.
 """
@@ -53,6 +54,7 @@ COMMAND_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, hist
 # s wall the plant waits at the end for subscribers to acknowledge every sample. Fast DDS
 # acknowledges on its heartbeat period, so this is a bound, not the usual wait.
 ACK_TIMEOUT = 0.5
+STARTUP_TIMEOUT = 60.0   # s wall the plant waits for the answer to sample 0 in lockstep
 PROGRESS_PERIOD = 0.5    # s wall between progress lines on stdout (parameter progress)
 
 MODES = ('lockstep', 'realtime')
@@ -232,7 +234,7 @@ class PlantNode(Node):
             'republish_period', 0.1, 'lockstep: re-publish an unanswered sample after this long (s wall)',
             floats=(1e-3, 60.0))
         self.lockstep_timeout = self._declare(
-            'lockstep_timeout', 1.0, 'lockstep: wall time without an answer before the controller is '
+            'lockstep_timeout', 5.0, 'lockstep: wall time without an answer before the controller is '
             'taken as lost and the tick runs at 0 V (s)', floats=(1e-3, 3600.0))
         self.progress = self._declare('progress', False, 'print "progress <sim s>" lines on stdout')
 
@@ -373,7 +375,14 @@ class PlantNode(Node):
             return
         self._report_progress()
         waited = now - self.pending_since
-        limit = self.command_timeout if self.controller_lost else self.lockstep_timeout
+        if self.controller_lost:
+            limit = self.command_timeout
+        elif self.pending == 0:
+            # The first answer may wait for the controller's discovery of this plant (seconds on a
+            # loaded machine); a run that falls back to 0 V here would not be deterministic.
+            limit = max(self.lockstep_timeout, STARTUP_TIMEOUT)
+        else:
+            limit = self.lockstep_timeout
         if waited >= limit:
             if not self.controller_lost:
                 self.get_logger().warning(
