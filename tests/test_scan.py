@@ -128,3 +128,17 @@ def test_cli_scan_rejects_a_bad_grid():
     out = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'scan', '--kd', '5', '1', '10'],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and 'MAX must be greater' in out.stderr
+
+
+@pytest.mark.parametrize('kp,kd', [(101.0, 1.5), (99.0, -3.7), (79.0, 8.9), (30.0, 3.0)])
+def test_lightly_damped_and_grazing_points_agree_with_exact_stepinfo(kp, kd):
+    # Found by a 4000-point comparison: a peak grazing the band right at the horizon, many
+    # successive near-band peaks (pole at -0.018 +- 12j), near-equal successive overshoot peaks
+    # (pole at -0.003 +- 21j), a 0.001 % late overshoot. Derived plant from the shipped rig.yaml.
+    from flexcart_plant import model
+    from flexcart_plant.params import load_params
+    num, den = model.g1_coefficients(load_params())
+    r = scan_gain_plane(num, den, [kp], [kd])
+    info = closed_loop(num, den, kp, kd).stepinfo
+    assert r.settling_time[0, 0] == pytest.approx(info['SettlingTime'], abs=1e-4)
+    assert r.overshoot[0, 0] == pytest.approx(info['Overshoot'], abs=1e-3)

@@ -23,7 +23,7 @@ DEFAULT_UNCERTAINTY = {
     'spring_damping': 0.20,
     'armature_resistance': 0.10,
 }
-CHUNK_ROWS = 250_000     # rows (sample x gain pair) per batch: bounds the work arrays' memory
+CHUNK_ROWS = 100_000     # rows (sample x gain pair) per batch: bounds the work arrays' memory
 
 
 def parse_uncertainty(items, params) -> dict:

@@ -40,6 +40,7 @@ SIGNIFICANT = 1e-7
 MIN_STEPS = 200
 MAX_STEPS = 6000            # longer marches (near the stability boundary) go to lti_stepinfo
 RECHECK_EVERY = 16          # samples between step-size updates
+CHUNK_ROWS = 100_000        # grid points per batch (the default 401 x 201 grid is one batch)
 REPEATED_POLE_SEPARATION = 1e-6   # relative; below it residues cancel badly -> per-point fallback
 
 
@@ -511,13 +512,30 @@ def loop_metrics(open_num: np.ndarray, char: np.ndarray, sse: np.ndarray, *,
             'fallback_count': len(fallback), 'eig_rows': eig_rows}
 
 
+def chunked_loop_metrics(open_num, char, sse, *, settling_band: float = 0.02, timings: dict | None = None,
+                         chunk_rows: int = CHUNK_ROWS) -> dict:
+    """loop_metrics over row chunks: the rows are independent, and chunks keep the work arrays
+    (M x n x n companions, M x n complex terms) cache- and memory-friendly for large grids."""
+    rows = char.shape[0]
+    if rows <= chunk_rows:
+        return loop_metrics(open_num, char, sse, settling_band=settling_band, timings=timings)
+    parts = [loop_metrics(open_num[a:a + chunk_rows], char[a:a + chunk_rows], sse[a:a + chunk_rows],
+                          settling_band=settling_band, timings=timings) for a in range(0, rows, chunk_rows)]
+    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if isinstance(parts[0][k], np.ndarray)}
+    out['fallback_count'] = sum(p['fallback_count'] for p in parts)
+    out['eig_rows'] = sum(p['eig_rows'] for p in parts)
+    return out
+
+
 # ------------------------------------------------------------------------------------------
 # The gain-plane scan
 # ------------------------------------------------------------------------------------------
 
 @dataclass
 class ScanResult:
-    """Maps over the grid, indexed [i_kp, j_kd]. Times in s, overshoot in percent."""
+    """Maps over the grid, indexed [i_kp, j_kd]. Times in s, overshoot in percent; NaN where
+    unstable. poles: (Nkp, Nkd, n) closed-loop poles, NaN where the Routh table already shows
+    the loop unstable (no eigenvalues computed there)."""
     kp_values: np.ndarray
     kd_values: np.ndarray
     tau: float
@@ -595,7 +613,7 @@ def scan_gain_plane(plant_num, plant_den, kp_values, kd_values, tau: float = DEF
     KP, KD = np.meshgrid(kp_values, kd_values, indexing='ij')
     open_num, char, sse = pd_loop_polynomials(plant_num, plant_den, KP.ravel(), KD.ravel(), tau, form)
     timings['polynomials'] = time.perf_counter() - t0
-    out = loop_metrics(open_num, char, sse, settling_band=settling_band, timings=timings)
+    out = chunked_loop_metrics(open_num, char, sse, settling_band=settling_band, timings=timings)
     timings['total'] = time.perf_counter() - t_all
     shape = (kp_values.size, kd_values.size)
     return ScanResult(kp_values=kp_values, kd_values=kd_values, tau=float(tau), form=form,
