@@ -27,7 +27,8 @@ def hand_g1():
 @pytest.fixture(scope='module')
 def page(tmp_path_factory):
     out = tmp_path_factory.mktemp('report')
-    code = cli.main(['report', '--out', str(out), '--kp', '30', '--kd', '2', '--scan-points', '11', '11'])
+    code = cli.main(['report', '--out', str(out), '--kp', '30', '--kd', '2', '--scan-points', '11', '11',
+                     '--chain-points', '21', '11'])
     assert code == 0
     path = out / report.REPORT_NAME
     assert path.is_file()
@@ -72,11 +73,12 @@ def test_page_shows_velocity_step_metrics(page):
 def test_page_answers_every_question(page):
     for key in ('p1-model', 'p1-poles', 'p1-shape', 'p1-stepinfo', 'p1-simulation', 'p1-energy', 'p1-bonus',
                 'p2-closed-loop', 'p2-stability', 'p2-surfaces', 'p2-sse', 'p2-feasible', 'p2-simulation',
-                'p2-signals'):
+                'p2-signals', 'q5-chains'):
         assert f'<section id="{key}">' in page, key
     assert 'Not available in this build' not in page
-    # pole-zero map, velocity step, stability map, 2 surfaces, feasible map, rig and linear signals
-    assert page.count('data:image/png;base64,') == 8
+    # pole-zero map, velocity step, stability map, 2 surfaces, feasible map, rig and linear signals,
+    # Q5 regions side by side and Q5 pole-zero maps
+    assert page.count('data:image/png;base64,') == 10
     # The seed finding and the chosen gains appear with their numbers.
     assert 'passive cart viscous friction B2 left out' in page
     assert 'Kp = 30 V/m, Kd = 2 V&middot;s/m' in page
@@ -94,6 +96,65 @@ def test_page_stability_count_matches_routh_hurwitz(page):
             char = np.polyadd(np.polymul([tau, 1.0], den), np.polymul([kp * tau + kd, kp], num))
             stable += bool(np.all(np.roots(char).real < 0))
     assert f'<b>{stable} of 121 points are stable</b>' in page
+
+
+def chain_g1(n):
+    """Monic G1 of an n-cart chain (extra carts repeat the passive cart) by hand: the continuant
+    of the tridiagonal impedance for det Z, the product of the couplings for the numerator."""
+    r2 = (NG / RG) ** 2
+    me, be, f, ke = M1 + JM * r2, B1 + BM * r2, NG * KT / RG, NG * KB / RG
+    masses, fric = [me] + [M2] * (n - 1), [be] + [B2] * (n - 1)
+    c = [BF, KF]
+    diag = []
+    for i in range(n):
+        d = [masses[i], fric[i], 0.0]
+        for _ in range((i > 0) + (i < n - 1)):
+            d = np.polyadd(d, c)
+        diag.append(np.asarray(d, float))
+
+    def det_from(first):
+        below, cur = np.array([1.0]), diag[n - 1]
+        for i in range(n - 2, first - 1, -1):
+            below, cur = cur, np.polysub(np.polymul(diag[i], cur), np.polymul(np.polymul(c, c), below))
+        return cur
+    num = f * np.array([1.0])
+    for _ in range(n - 1):
+        num = np.polymul(num, c)
+    reduced = np.polyadd(np.polymul([LA, RA], det_from(0)[:-1]), ke * f * det_from(1))
+    den = np.append(reduced, 0.0)
+    return num / den[0], den / den[0]
+
+
+def q5_section(page):
+    start = page.index('<section id="q5-chains">')
+    return page[start:page.index('</section>', start)]
+
+
+def test_q5_table_carries_independent_counts_orders_and_crossover(page):
+    sec = q5_section(page)
+    tau = 0.005
+    counts = []
+    for n in (2, 3, 4):
+        num, den = chain_g1(n)
+        stable = 0
+        for kp in np.linspace(-200, 200, 21):
+            for kd in np.linspace(-10, 10, 11):
+                char = np.polyadd(np.polymul([tau, 1.0], den), np.polymul([kp * tau + kd, kp], num))
+                stable += bool(np.all(np.roots(char).real < 0))
+        counts.append(stable)
+        # the P-only limit: 1/|G1| where the phase of G1(jw) is -180 degrees (dense log sweep)
+        w = np.logspace(0, 2, 200001)
+        g = np.polyval(num, 1j * w) / np.polyval(den, 1j * w)
+        k = np.flatnonzero(np.diff(np.sign(g.imag)) != 0)
+        k = k[g.real[k] < 0][0]
+        assert f'{1 / abs(g[k]):.4g}' in sec, n
+    row = re.search(r'<td>stable points</td>((?:<td>[^<]*</td>){3})', sec).group(1)
+    assert re.findall(r'<td>(\d+) \(', row) == [str(c) for c in counts]
+    assert re.search(r'<td>G1 order \(denominator degree\)</td><td>5</td><td>7</td><td>9</td>', sec)
+    assert re.search(r'<td>numerator degree</td><td>1</td><td>2</td><td>3</td>', sec)
+    assert re.search(r'<td>poles at s = 0 \(system type\)</td><td>1</td><td>1</td><td>1</td>', sec)
+    assert f'{-KF / BF:.7g} (&times;3)' in sec
+    assert 'What stays the same' in sec and 'What changes' in sec
 
 
 def test_missing_module_section_says_so_without_numbers():
