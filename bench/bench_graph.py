@@ -74,7 +74,8 @@ def realtime(seconds: float, bag: Path) -> None:
     enc, cmd, st = d.encoder, d.command, d.state
     # Skip the first 2 s (controller start-up, discovery).
     e_mask = enc['t'] > 2.0
-    c_mask = cmd['t'] > 2.0
+    # ... and the commands after the plant's last sample (the controller runs on until stopped).
+    c_mask = (cmd['t'] > 2.0) & (cmd['t'] <= enc['t'][-1])
     print(f'  {r.sim_time:g} s of plant samples in {r.wall_time:.2f} s wall')
     print(f'  encoder:       {_period_stats(enc["t"][e_mask], 1e-3)}')
     print(f'  motor_command: {_period_stats(cmd["t"][c_mask], 2e-3)}')

@@ -230,7 +230,10 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
             out += ['-r', f'__ns:={namespace}']
         return out
 
-    env = rosenv.child_environment(ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED='1')
+    # Synchronous publication: Fast DDS writes in the publishing thread instead of handing every
+    # message to its asynchronous thread (less CPU per message at kHz rates, measured).
+    env = rosenv.child_environment(ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED='1',
+                                   RMW_FASTRTPS_PUBLICATION_MODE='SYNCHRONOUS')
     procs: dict[str, _Proc] = {}
     codes: dict[str, int] = {}
     failed, message = None, ''

@@ -54,6 +54,7 @@ COMMAND_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, hist
 # s wall the plant waits at the end for subscribers to acknowledge every sample. Fast DDS
 # acknowledges on its heartbeat period, so this is a bound, not the usual wait.
 ACK_TIMEOUT = 0.5
+MAX_CATCH_UP = 50       # realtime: most plant steps made up in one timer callback
 STARTUP_TIMEOUT = 60.0   # s wall the plant waits for the answer to sample 0 in lockstep
 PROGRESS_PERIOD = 0.5    # s wall between progress lines on stdout (parameter progress)
 
@@ -131,6 +132,7 @@ class PlantNode(Node):
         self.rejected = 0                  # MotorCommands rejected (NaN/inf)
         self._rejecting = False            # inside a burst of rejected commands (log once)
         self.dropped = 0                   # encoder samples not published (drop_probability)
+        self.overruns = 0                  # realtime samples skipped after a stall (> MAX_CATCH_UP late)
         self.last_published_counts = None  # what the controller saw last (lockstep drop = hold)
 
         self.started = False
@@ -356,7 +358,8 @@ class PlantNode(Node):
         if self.progress:
             print(f'progress {self.rig.time:.3f}', flush=True)
         self.get_logger().info(f'plant done: {self.rig.sample} samples ({self.rig.time:.3f} s), '
-                               f'{self.rejected} commands rejected, {self.dropped} encoder samples dropped')
+                               f'{self.rejected} commands rejected, {self.dropped} encoder samples dropped'
+                               + (f', {self.overruns} realtime samples skipped after stalls' if self.overruns else ''))
         if not self.finished.done():
             self.finished.set_result(0)
 
@@ -431,18 +434,27 @@ class PlantNode(Node):
             self.wall_start = now
             self._publish_sample(controller_tick=True)
             return
-        fresh = self.command_wall is not None and now - self.command_wall <= self.command_timeout
-        if not fresh and not self.timed_out:
-            self.get_logger().warning(f'no command for {self.command_timeout:g} s: amplifier to 0 V')
-        elif fresh and self.timed_out and self.command_wall is not None:
-            self.get_logger().info('commands arriving: amplifier follows the controller')
-        self.timed_out = not fresh
-        self.rig.step(self.command if fresh else 0.0)
-        self._publish_sample(controller_tick=True)
+        # The rig's time follows the wall clock: a late timer (rclpy skips late periods) is made
+        # up by stepping the samples that are due, so the plant runs at `rate` on average. More
+        # than MAX_CATCH_UP behind (the process was stalled) the backlog is dropped and counted.
+        due = int((now - self.wall_start) * self.rate) - self.rig.sample
+        if due > MAX_CATCH_UP:
+            self.overruns += due - 1
+            self.wall_start += (due - 1) / self.rate
+            due = 1
+        for _ in range(max(due, 0)):
+            fresh = self.command_wall is not None and now - self.command_wall <= self.command_timeout
+            if not fresh and not self.timed_out:
+                self.get_logger().warning(f'no command for {self.command_timeout:g} s: amplifier to 0 V')
+            elif fresh and self.timed_out and self.command_wall is not None:
+                self.get_logger().info('commands arriving: amplifier follows the controller')
+            self.timed_out = not fresh
+            self.rig.step(self.command if fresh else 0.0)
+            self._publish_sample(controller_tick=True)
+            if self.n_steps_total and self.rig.sample >= self.n_steps_total:
+                self._finish()
+                return
         self._report_progress()
-        if self.n_steps_total and self.rig.sample >= self.n_steps_total:
-            self._finish()
-
 
 def main(args=None) -> int:
     rclpy.init(args=args)
