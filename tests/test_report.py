@@ -188,3 +188,15 @@ def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
     assert cli.main(['report', '--out', str(tmp_path), '--params', str(tmp_path / 'none.yaml')]) == 2
     err = capsys.readouterr().err
     assert err.startswith('flexcart: error:') and 'does not exist' in err and err.count('\n') == 1
+    assert cli.main(['report', '--out', str(tmp_path), '--chain-points', '1', '5']) == 2
+    assert capsys.readouterr().err == 'flexcart: error: --chain-points needs at least 2 points per axis, got [1, 5]\n'
+    assert cli.main(['report', '--out', str(tmp_path), '--chain-carts', '0', '2']) == 2
+    assert capsys.readouterr().err == 'flexcart: error: --chain-carts must all be >= 1, got [0, 2]\n'
+
+
+def test_q5_section_says_why_when_a_one_cart_file_cannot_be_extended():
+    one_cart = load_params(n_carts=1)
+    ctx = report.ReportContext(one_cart, kp=30.0, kd=2.0, chain_kp=(-200.0, 200.0, 5), chain_kd=(-10.0, 10.0, 3))
+    html = report.build_html(ctx, [s for s in report.SECTIONS if s.key == 'q5-chains'])
+    assert 'a 1-cart file has no coupling to repeat' in html and '<table' not in html
+    assert ctx.cache['missing_sections'] == ['q5-chains']
