@@ -166,3 +166,34 @@ def test_setpoint_beyond_the_travel_holds_the_cart_at_the_end_stop_within_5_volt
     assert np.isclose(pos[-1, -1], TRAVEL_HALF, atol=1e-9) or data.state['at_end_stop'][:, 0].any()
     assert np.max(np.abs(data.command['voltage'])) == 5.0              # saturated, never beyond
     assert np.max(np.abs(data.state['voltage'])) <= 5.0
+
+
+def test_two_graphs_on_one_domain_in_different_namespaces_do_not_cross_talk(tmp_path):
+    """Same ROS domain, namespaces /rig_a and /rig_b: each rig only sees its own controller.
+
+    (/clock is a global topic, so both plants' clocks meet on it; nothing computes with it.)"""
+    from flexcart_tools.launcher import pick_domain_id
+    domain = pick_domain_id()
+    results = {}
+
+    def run(name, setpoint):
+        results[name] = run_graph(20.0, 1.0, setpoint, 3.0, bag=tmp_path / name, domain_id=domain,
+                                  namespace=f'/{name}', progress=False)
+    threads = [threading.Thread(target=run, args=('rig_a', 0.01)), threading.Thread(target=run, args=('rig_b', -0.015))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(300)
+    for name, setpoint in (('rig_a', 0.01), ('rig_b', -0.015)):
+        r = results[name]
+        assert r.ok, f'{name}: {r.failed}: {r.message}'
+        d = load_run(r.bag_path)
+        assert f'/{name}/encoder' in d.samples
+        assert d.samples[f'/{name}/plant_state'] == 3001               # one plant on the topic
+        # One controller: a sample answered twice (re-published) has one voltage.
+        volts = {}
+        for k, v in zip(d.command['sample'].tolist(), d.command['voltage'].tolist()):
+            assert volts.setdefault(k, v) == v
+        assert np.array_equal(np.unique(d.command['sample']), np.arange(0, 3001, 2))
+        y = d.encoder['counts'][-1, -1] * 2.275e-5
+        assert abs(y - setpoint) < 0.1 * abs(setpoint)

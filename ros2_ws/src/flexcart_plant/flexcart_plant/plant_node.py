@@ -233,7 +233,7 @@ class PlantNode(Node):
             'start only when encoder has this many subscribers (controller [+ recorder]); '
             'plant_state and /clock then need wait_subscribers - 1', ints=(0, 100))
         self.republish_period = self._declare(
-            'republish_period', 0.1, 'lockstep: re-publish an unanswered sample after this long (s wall)',
+            'republish_period', 0.5, 'lockstep: re-publish an unanswered sample after this long (s wall)',
             floats=(1e-3, 60.0))
         self.lockstep_timeout = self._declare(
             'lockstep_timeout', 5.0, 'lockstep: wall time without an answer before the controller is '
