@@ -39,7 +39,10 @@ def register(sub) -> None:
 def run(args) -> int:
     check_controller_args(args)
     plant = common.plant_from_args(args)
-    loop = closed_loop(plant.num, plant.den, args.kp, args.kd, args.tau, args.pd_form)
+    try:
+        loop = closed_loop(plant.num, plant.den, args.kp, args.kd, args.tau, args.pd_form)
+    except ValueError as exc:   # e.g. a pole so near the axis that the step response is endless
+        raise FlexcartError(f'closed loop Kp={args.kp:g}, Kd={args.kd:g}: {exc}') from None
     result = {
         'kp': loop.kp, 'kd': loop.kd, 'tau': loop.tau, 'pd_form': loop.form, 'plant': plant.source,
         'stable': loop.stable,

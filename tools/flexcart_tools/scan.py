@@ -500,7 +500,12 @@ def loop_metrics(open_num: np.ndarray, char: np.ndarray, sse: np.ndarray, *,
     settling, overshoot, fallback = step_metrics(num, roots, stable, settling_band=settling_band, timings=timings)
     t0 = time.perf_counter()
     for i in fallback:
-        info = lti_stepinfo(num[i], monic[i], settling_band=settling_band)
+        try:
+            info = lti_stepinfo(num[i], monic[i], settling_band=settling_band)
+        except ValueError:
+            # Beyond lti_stepinfo's grid cap: a pole so close to the axis that the settling
+            # time is tens of thousands of seconds. Left NaN (unresolved, so not feasible).
+            continue
         settling[i], overshoot[i] = info['SettlingTime'], info['Overshoot']
     timings['fallback'] = timings.get('fallback', 0.0) + time.perf_counter() - t0
     damping = np.where(stable, dominant_damping(roots), np.nan)
