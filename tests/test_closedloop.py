@@ -142,3 +142,11 @@ def test_cli_closed_loop_bad_tau_is_a_one_line_error():
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2
     assert out.stderr.strip().count('\n') == 0 and 'tau' in out.stderr
+
+
+def test_the_two_pd_forms_differ_by_a_kd_shift_of_kp_tau():
+    # (Kp + Kd s)/(tau s + 1) = Kp + (Kd - Kp tau) s/(tau s + 1): same loop, Kd shifted by Kp*tau.
+    a = closed_loop(SEED_NUM, SEED_DEN, 40.0, 1.8, 0.005, 'filtered-derivative')
+    b = closed_loop(SEED_NUM, SEED_DEN, 40.0, 1.8 + 40.0 * 0.005, 0.005, 'filtered-pd')
+    np.testing.assert_allclose(a.den, b.den, rtol=1e-13)
+    assert a.stepinfo['SettlingTime'] == pytest.approx(b.stepinfo['SettlingTime'], abs=1e-9)
