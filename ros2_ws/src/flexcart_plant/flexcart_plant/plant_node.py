@@ -329,11 +329,14 @@ class PlantNode(Node):
         return clk, st, enc
 
     def _publish(self, batch) -> None:
-        """Publish sample messages: every encoder sample first (the controller waits on the
-        tick's one; it computes while the plant publishes the rest), then /clock and plant_state."""
-        for _, _, enc in batch:
-            if enc is not None:
-                self.pub_encoder.publish(enc)
+        """Publish sample messages, the controller's critical path first: the encoder sample of
+        the tick (the last of the batch, which the controller answers) goes out before the
+        off-tick ones and before /clock and plant_state, so the controller computes while the
+        plant publishes the rest. Order within a tick carries no information (every message has
+        its sample index and stamp)."""
+        encoders = [enc for _, _, enc in batch if enc is not None]
+        for enc in encoders[::-1]:
+            self.pub_encoder.publish(enc)
         for clk, st, _ in batch:
             if clk is not None:
                 self.pub_clock.publish(clk)
