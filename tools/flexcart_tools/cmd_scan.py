@@ -62,25 +62,16 @@ def run(args) -> int:
     if kp.size * kd.size > MAX_POINTS:
         raise FlexcartError(f'grid of {kp.size * kd.size} points is larger than {MAX_POINTS}')
     plant = common.plant_from_args(args)
-    from .scan import scan_figures, scan_gain_plane
-    from pathlib import Path
-    import json
+    from .scan import scan_gain_plane, write_scan_outputs
     cpu0 = time.process_time()
     result = scan_gain_plane(plant.num, plant.den, kp, kd, args.tau, args.pd_form)
     cpu = time.process_time() - cpu0
-    out = Path(args.out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
+        summary, files = write_scan_outputs(result, args.out, {'plant': plant.source, 'cpu_time_s': cpu},
+                                            figures=not args.no_figures)
     except OSError as exc:
-        raise FlexcartError(f'cannot create --out {out}: {exc.strerror}') from None
-    summary = result.summary()
-    summary['plant'] = plant.source
-    summary['cpu_time_s'] = cpu
-    (out / 'scan.json').write_text(json.dumps(common.to_jsonable(summary), indent=2, allow_nan=False) + '\n')
-    result.save_npz(out / 'scan.npz')
-    files = {'json': str(out / 'scan.json'), 'npz': str(out / 'scan.npz')}
-    if not args.no_figures:
-        files.update(scan_figures(result, out))
+        raise FlexcartError(f'cannot write to --out {args.out}: {exc.strerror or exc}') from None
+    out = args.out
     summary['files'] = files
     if args.json:
         common.print_json(summary)

@@ -633,21 +633,21 @@ def scan_gain_plane(plant_num, plant_den, kp_values, kd_values, tau: float = DEF
 # Figures and files
 # ------------------------------------------------------------------------------------------
 
-def write_scan_outputs(result: ScanResult, out_dir, plant_label: str = '') -> dict:
-    """scan.json, scan.npz and the PNG figures in out_dir; returns {name: path}."""
+def write_scan_outputs(result: ScanResult, out_dir, extra: dict | None = None, figures: bool = True):
+    """scan.json (summary + extra), scan.npz and the PNG figures in out_dir.
+
+    Returns (summary dict as written, {name: path})."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    files = {}
     summary = result.summary()
-    if plant_label:
-        summary['plant'] = plant_label
+    summary.update(extra or {})
     from .common import to_jsonable
     (out / 'scan.json').write_text(json.dumps(to_jsonable(summary), indent=2, allow_nan=False) + '\n')
-    files['json'] = str(out / 'scan.json')
     result.save_npz(out / 'scan.npz')
-    files['npz'] = str(out / 'scan.npz')
-    files.update(scan_figures(result, out))
-    return files
+    files = {'json': str(out / 'scan.json'), 'npz': str(out / 'scan.npz')}
+    if figures:
+        files.update(scan_figures(result, out))
+    return summary, files
 
 
 def scan_figures(result: ScanResult, out: Path) -> dict:
