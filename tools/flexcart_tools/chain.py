@@ -29,8 +29,11 @@ from .closedloop import DEFAULT_TAU, SPEC_OVERSHOOT, SPEC_SETTLING_TIME, closed_
 from .scan import ScanResult, scan_gain_plane
 
 DEFAULT_CARTS = (2, 3, 4)
-# The assignment's gain plane at the resolution of `flexcart scan` (1 V/m x 0.1 V*s/m). A 4-cart
-# scan of it takes about 0.5 s here (measured), so no coarser grid is needed for longer chains.
+# The assignment's gain plane at the resolution of `flexcart scan` (1 V/m x 0.1 V*s/m). A 2-, 3-
+# or 4-cart scan of it takes 0.3-0.6 s CPU here (bench/bench_chain.py), so longer chains need no
+# coarser grid. Finer grids can land on points a hair inside the stability boundary (a mode with
+# Re ~ -1e-3 1/s, settling in thousands of seconds) that the scan hands to the per-point stepinfo:
+# 801 x 401 takes 13 s (N = 3) and 30-100 s (N = 4) for one or two such points.
 DEFAULT_KP = (-200.0, 200.0, 401)
 DEFAULT_KD = (-10.0, 10.0, 201)
 
