@@ -937,10 +937,18 @@ def section_chains(ctx: ReportContext) -> str:
     stays.append(f'<li><b>The armature pole</b> stays at {fmt(np.mean(arm), 7)} 1/s (&asymp; &minus;Ra/La = '
                  f'{fmt(-ctx.params.armature_resistance / ctx.params.armature_inductance, 6)}; spread over N: '
                  f'{arm_spread:.1e} relative): the electrical time constant does not see the chain.</li>')
-    stays.append(f'<li><b>The terminal speed per volt</b> G2(0) = {fmt(min(dc), 5)} &hellip; {fmt(max(dc), 5)} (m/s)/V: '
-                 f'in steady motion the springs carry no load and the back-EMF dominates; each extra cart only adds '
-                 f'its viscous friction.</li>')
-    if all(c.zeros.size == c.n_carts - 1 for c in cases) and a.zeros.size:
+    from flexcart_plant import model
+    _, b_motor, force = model.reflected_motor(z.params)
+    back_emf = z.params.gear_ratio * z.params.backemf_constant / z.params.pinion_radius * force
+    ra = z.params.armature_resistance
+    stays.append(f'<li><b>The terminal speed per volt</b> G2(0) = {fmt(min(dc), 5)} &hellip; {fmt(max(dc), 5)} (m/s)/V. '
+                 f'In steady motion the springs carry no load: G2(0) = F/(Ra&Sigma;B + Ke F) with F = N Kt/rg, '
+                 f'Ke = N Kb/rg and &Sigma;B all viscous friction on the chain. The motor sets it: back-EMF '
+                 f'Ke F = {fmt(back_emf, 4)} N&middot;s/m and reflected shaft friction Ra Bm N&sup2;/rg&sup2; = '
+                 f'{fmt(ra * b_motor, 4)} N&middot;s/m, against Ra B = {fmt(ra * z.params.cart_friction[-1], 3)} '
+                 f'N&middot;s/m added by each extra cart.</li>')
+    zero_values = {round(float(q.real), 9) for c in cases for q in c.zeros}
+    if all(c.zeros.size == c.n_carts - 1 for c in cases) and len(zero_values) == 1:
         stays.append(f'<li><b>The zeros</b> stay at &minus;Kf/Bf = {fmt(a.zeros[0].real, 6)} 1/s (the last '
                      f'coupling repeated): the force reaches the last cart through N &minus; 1 spring-damper '
                      f'couplings, Gn = F &prod;(Bf s + Kf), so there are N &minus; 1 of them, all minimum phase.</li>')
