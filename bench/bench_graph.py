@@ -46,11 +46,12 @@ def lockstep(seconds: float, bag: Path | None) -> None:
     if not r.ok:
         print(f'  lockstep run failed: {r.failed}: {r.message}')
         return
-    speed = r.sim_time / r.wall_time
+    speed = r.sim_time / r.sim_wall_time
     ticks = r.sim_time * 500
     cpu = ', '.join(f'{k} {v:.2f} s ({100 * v / r.wall_time:.0f} %)' for k, v in r.cpu_seconds.items())
-    print(f'  {"with" if bag else "without"} recorder: {r.sim_time:g} sim s in {r.wall_time:.2f} wall s = '
-          f'{speed:.2f}x real time; {1e3 * r.wall_time / ticks:.3f} ms wall per controller tick')
+    print(f'  {"with" if bag else "without"} recorder: {r.sim_time:g} sim s in {r.sim_wall_time:.2f} wall s '
+          f'(first to last sample) = {speed:.2f}x real time; {1e3 * r.sim_wall_time / ticks:.3f} ms wall per '
+          f'controller tick; {r.wall_time:.2f} s with start-up and shutdown')
     print(f'    CPU (incl. start-up ~0.5 s each): {cpu}')
     if bag:
         d = load_run(bag)

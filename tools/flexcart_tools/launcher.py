@@ -51,6 +51,7 @@ class RunResult:
     failed: str | None = None  # name of the node that failed, if any
     message: str = ''
     cpu_seconds: dict = field(default_factory=dict)   # node -> user + system CPU s (sampled)
+    sim_wall_time: float = 0.0  # s from the plant's first sample to its last (no start-up/shutdown)
 
     @property
     def ok(self) -> bool:
@@ -91,6 +92,8 @@ class _Proc:
         self.log_path = log_dir / f'{name}.log'
         self.log = open(self.log_path, 'w')
         self.progress = 0.0
+        self.first_progress = None    # wall time of the plant's first / last progress line
+        self.last_progress = None
         self.ready = threading.Event()
         self.popen = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                       text=True, bufsize=1, start_new_session=True)
@@ -119,7 +122,11 @@ class _Proc:
                 try:
                     self.progress = float(line.split()[1])
                 except (IndexError, ValueError):
-                    pass
+                    continue
+                now = time.monotonic()
+                if self.first_progress is None:
+                    self.first_progress = now
+                self.last_progress = now
                 continue
             if line.startswith('recorder: ready'):
                 self.ready.set()
@@ -315,8 +322,15 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                 failed, message = name, procs[name].last_line() or f'exited with status {codes[name]}'
                 break
     result = RunResult(bag_path, codes, domain_id, mode, float(duration), sim_time, wall_time, log_dir,
-                       failed, message, {name: p.cpu for name, p in procs.items()})
+                       failed, message, {name: p.cpu for name, p in procs.items()},
+                       _sim_phase(procs.get('plant')))
     return result
+
+
+def _sim_phase(plant) -> float:
+    if plant is None or plant.first_progress is None or plant.last_progress is None:
+        return 0.0
+    return plant.last_progress - plant.first_progress
 
 
 class _Abort(Exception):

@@ -51,8 +51,10 @@ from .rig import Rig
 # (the recorder's reader is keep-all, so what reached it stays until it is taken).
 DATA_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 COMMAND_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
-# s wall the plant waits at the end for subscribers to acknowledge every sample. Fast DDS
-# acknowledges on its heartbeat period, so this is a bound, not the usual wait.
+# s wall the plant waits at the end, per publisher, for subscribers to acknowledge every sample.
+# Fast DDS acknowledges on its heartbeat period (one of the publishers typically takes the whole
+# bound), so this is a bound, not the usual wait; completeness of the bag is checked by
+# `flexcart analyze` (missing samples are listed).
 ACK_TIMEOUT = 0.5
 MAX_CATCH_UP = 50       # realtime: most plant steps made up in one timer callback
 STARTUP_TIMEOUT = 60.0   # s wall the plant waits for the answer to sample 0 in lockstep
@@ -266,6 +268,8 @@ class PlantNode(Node):
             return  # a duplicate answer, or one for a sample already done
         self.command = v
         self.timed_out = False
+        if msg.sample == 0 and self.progress:
+            print('progress 0.000', flush=True)   # the run proper starts: the loop is closed
         if self.controller_lost:
             self.get_logger().info(f'controller answers again at sample {msg.sample}')
             self.controller_lost = False
@@ -354,12 +358,12 @@ class PlantNode(Node):
             print(f'progress {self.rig.time:.3f}', flush=True)
 
     def _finish(self) -> None:
+        if self.progress:
+            print(f'progress {self.rig.time:.3f}', flush=True)
         # Make sure subscribers (the recorder) have every sample before this process goes away.
         for pub in (self.pub_encoder, self.pub_state, self.pub_clock):
             if pub is not None:
                 pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
-        if self.progress:
-            print(f'progress {self.rig.time:.3f}', flush=True)
         self.get_logger().info(f'plant done: {self.rig.sample} samples ({self.rig.time:.3f} s), '
                                f'{self.rejected} commands rejected, {self.dropped} encoder samples dropped'
                                + (f', {self.overruns} realtime samples skipped after stalls' if self.overruns else ''))
@@ -402,6 +406,8 @@ class PlantNode(Node):
             self.pub_encoder.publish(self._last_encoder_msg)
             self.pending_republished = now
             self.republished += 1
+            self.get_logger().info(f'no answer to sample {self.pending} after {waited:.3f} s (wall): '
+                                   're-published it')
 
     def _await(self, sample: int, now: float) -> None:
         self.pending = sample
@@ -435,6 +441,8 @@ class PlantNode(Node):
                 return
             self.started = True
             self.wall_start = now
+            if self.progress:
+                print('progress 0.000', flush=True)
             self._publish_sample(controller_tick=True)
             return
         # The rig's time follows the wall clock: a late timer (rclpy skips late periods) is made
