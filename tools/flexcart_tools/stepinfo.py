@@ -243,10 +243,12 @@ def lti_stepinfo(num, den, *, settling_band: float = 0.02) -> dict:
             extremum_cache[k] = (te, y_at(te))
         return extremum_cache[k]
 
-    def refine_candidates(values_ok) -> list[tuple[float, float]]:
-        """Refined extrema in the intervals whose grid end values satisfy values_ok(ya, yb)."""
+    def refine_candidates(values_ok, k_min: int = 0, k_max: int | None = None) -> list[tuple[float, float]]:
+        """Refined extrema in the intervals k_min <= k < k_max whose grid end values satisfy
+        values_ok(ya, yb)."""
         out = []
-        for k in sign_change:
+        hi = sign_change.size if k_max is None else np.searchsorted(sign_change, k_max)
+        for k in sign_change[np.searchsorted(sign_change, k_min):hi]:
             if values_ok(y[k], y[k + 1]):
                 out.append(extremum(int(k)))
         return out
@@ -254,9 +256,10 @@ def lti_stepinfo(num, den, *, settling_band: float = 0.02) -> dict:
     dev = s * (y - y_initial)          # progress towards the final value, >= 0 means "right way"
     err = y - y_final
     amp = abs(delta)
-    # Grid points are within ~1.2 % of an oscillation amplitude of the true extremum (25 per
-    # period); margins of 10 % of |Δ| (or of the local spread) make the refinement catch grazes.
-    margin = 0.1 * amp
+    # A grid point is within 1 - cos(0.125) < 0.8 % of an oscillation's amplitude of the true
+    # extremum (phase step <= 0.25 rad); a margin of 2 % of the largest deviation |y - y_final|
+    # (or of |Δ|) makes the refinement consider every extremum that could be the true one.
+    margin = 0.02 * max(amp, float(np.max(np.abs(y - y_final))))
 
     # --- rise time -------------------------------------------------------------------------
     hi_level = y_initial + s * 0.9 * amp
@@ -266,7 +269,7 @@ def lti_stepinfo(num, den, *, settling_band: float = 0.02) -> dict:
     if k_hi.size:
         k90 = int(k_hi[0])
         # A graze of the 90 % level before the first grid point above it?
-        early = [e for e in refine_candidates(lambda a, b: max(s * a, s * b) >= 0.9 * amp - margin)
+        early = [e for e in refine_candidates(lambda a, b: max(s * a, s * b) >= 0.9 * amp - margin, k_max=k90)
                  if e[0] < t[k90] and s * e[1] >= 0.9 * amp]
         if early:
             te = min(early)[0]
@@ -299,7 +302,8 @@ def lti_stepinfo(num, den, *, settling_band: float = 0.02) -> dict:
     k_out = int(outside[-1]) if outside.size else -1
     t_out, y_out = (float(t[k_out]), float(y[k_out])) if k_out >= 0 else (0.0, float(y[0]))
     # Excursions beyond the band between samples after the last sample outside it.
-    for te, ye in refine_candidates(lambda a, b: max(abs(a - y_final), abs(b - y_final)) > 0.9 * band):
+    for te, ye in refine_candidates(lambda a, b: max(abs(a - y_final), abs(b - y_final)) > 0.9 * band,
+                                    k_min=max(k_out, 0)):
         if te > t_out and abs(ye - y_final) > band:
             t_out, y_out = te, ye
     if k_out < 0 and t_out == 0.0 and abs(y_out - y_final) <= band:
