@@ -1,6 +1,5 @@
 """Bags: the vectorized decoder against known messages, bad bags, the recorder on SIGINT/SIGKILL."""
 import os
-import shutil
 import signal
 import subprocess
 import sys

@@ -8,7 +8,6 @@ the rig's 2.275e-5 m/count.
 import math
 import os
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path

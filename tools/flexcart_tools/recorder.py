@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import os
 import signal
 import struct
 import sys
@@ -180,7 +179,7 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
     node = Node('flexcart_recorder', namespace=namespace or None)
     rec = BagRecorder(bag, custom_data)
     # KEEP_ALL reliable: the middleware holds whatever the recorder has not taken yet instead of
-    # overwriting it, and acknowledges only what it holds (the plant waits for acks).
+    # overwriting it (a keep-last reader would drop the oldest when the recorder lags).
     qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.VOLATILE)
     subs = []
