@@ -115,8 +115,16 @@ def test_controller_killed_plant_goes_to_zero_volts_within_command_timeout_and_r
         start = probe.states[0][1].position[-1]
         # Restart with a new setpoint 2 cm from the start: control resumes and moves the cart there.
         controller = _controller(0.02)
-        assert probe.wait_for(lambda: not probe.states[-1][1].command_timed_out, 30), 'no resume'
-        assert probe.wait_for(lambda: probe.states[-1][1].position[-1] - start > 0.018, 10)
+        # Resumed once the new controller has discovered the plant's encoder (it commands 0 V
+        # until its first sample) and its commands drive the motor again.
+        def resumed():
+            m = probe.states[-1][1]
+            return not m.command_timed_out and m.voltage != 0.0
+        assert probe.wait_for(resumed, 60), 'no resume'
+        reached = probe.wait_for(lambda: probe.states[-1][1].position[-1] - start > 0.018, 10)
+        last = probe.states[-1][1]
+        assert reached, (f'passive cart at {last.position[-1] - start:.5f} m from the start, '
+                         f'{last.voltage} V, timed out {last.command_timed_out}, {len(probe.states)} states')
         assert probe.states[-1][1].position[-1] > x_rest + 0.005
     finally:
         _stop(controller)
