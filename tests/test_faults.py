@@ -7,8 +7,10 @@ import math
 import os
 import signal
 import subprocess
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,14 +22,26 @@ from flexcart_msgs.msg import MotorCommand, PlantState
 
 from flexcart_tools.bags import load_run
 from flexcart_tools.cmd_analyze import analyze_run
-from flexcart_tools.launcher import CONTROLLER_EXE, PLANT_EXE, run_graph
+from flexcart_tools.launcher import CONTROLLER_EXE, PLANT_EXE, fastdds_profiles_file, pick_domain_id, run_graph
 
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 TRAVEL_HALF = 0.814 / 2
 
 
+# A domain of their own for the realtime fault tests: a participant SIGKILLed by an earlier test
+# (the recorder in test_bags) lingers on the test process's domain until its DDS lease expires.
+FAULT_DOMAIN = str(pick_domain_id())
+
+
+_PROFILES = fastdds_profiles_file(Path(tempfile.mkdtemp(prefix='flexcart-faults-')))
+
+
 def _env():
-    return {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+    # The nodes as the launcher runs them: own domain, the launcher's Fast DDS profile.
+    env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+    env.update(ROS_DOMAIN_ID=FAULT_DOMAIN, RMW_FASTRTPS_PUBLICATION_MODE='SYNCHRONOUS',
+               FASTRTPS_DEFAULT_PROFILES_FILE=str(_PROFILES), FASTDDS_DEFAULT_PROFILES_FILE=str(_PROFILES))
+    return env
 
 
 def _start(exe, *params):
@@ -51,7 +65,7 @@ class Probe:
 
     def __init__(self):
         self.ctx = rclpy.context.Context()
-        rclpy.init(context=self.ctx)
+        rclpy.init(context=self.ctx, domain_id=int(FAULT_DOMAIN))
         self.node = rclpy.create_node('fault_probe', context=self.ctx)
         self.states, self.commands = [], []
         self.node.create_subscription(PlantState, 'plant_state',
@@ -179,7 +193,6 @@ def test_two_graphs_on_one_domain_in_different_namespaces_do_not_cross_talk(tmp_
     """Same ROS domain, namespaces /rig_a and /rig_b: each rig only sees its own controller.
 
     (/clock is a global topic, so both plants' clocks meet on it; nothing computes with it.)"""
-    from flexcart_tools.launcher import pick_domain_id
     domain = pick_domain_id()
     results = {}
 

@@ -66,8 +66,8 @@ def test_lockstep_graph_is_deterministic_two_runs_bit_identical(tmp_path):
     a, b = runs
     # Message counts may differ by a re-published (duplicate) encoder sample or its duplicate
     # answer when a wall-clock hiccup delays an answer; the data, de-duplicated, may not.
-    assert a.problems == [] and b.problems == []
-    assert a.samples['/plant_state'] == b.samples['/plant_state'] == 1501
+    assert a.problems == [] and b.problems == [], (a.problems, b.problems)
+    assert a.samples['/plant_state'] == b.samples['/plant_state'] == 1501, (a.samples, b.samples)
     for part in ('encoder', 'state', 'command'):
         pa, pb = getattr(a, part), getattr(b, part)
         for key in pa:

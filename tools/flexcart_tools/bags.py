@@ -228,6 +228,10 @@ def load_run(path, need=tuple(NEEDED)) -> RunData:
         command = decode_command(raws[COMMAND]) if raws.get(COMMAND) else None
     except (ValueError, IndexError) as exc:
         raise BagError(f'bag {path}: messages do not decode as flexcart messages ({exc})') from None
+    if command is not None and meta.get('mode') == 'lockstep':
+        # Lockstep answers a re-published sample again (same value): keep one per sample.
+        idx = _dedup(command['sample'])
+        command = {k: (v[idx] if isinstance(v, np.ndarray) else v) for k, v in command.items()}
     complete = meta.get('recording') == 'complete'
     data = RunData(path, meta, samples, encoder, state, command, complete)
     _relative_times(data)
@@ -292,3 +296,11 @@ def _find_problems(data: RunData) -> None:
             p.append(f'{name}: {part["odd"]} messages with another layout ignored')
         if duration and s.size and s[-1] < round(duration * rate):
             p.append(f'{name}: ends at {s[-1] / rate:.3f} s of the {duration:g} s run')
+    c = data.command
+    if c is not None and data.meta.get('mode') == 'lockstep' and data.encoder is not None and c['sample'].size:
+        d = int(round(rate / data.meta_float('controller_rate', 500.0)))
+        last = int(data.encoder['sample'][-1])
+        expected = last // d + 1 if last % d else last // d
+        ticks = np.unique(c['sample'])
+        if ticks.size < expected:
+            p.append(f'motor_command: {expected - ticks.size} of {expected} controller ticks missing')

@@ -58,6 +58,35 @@ class RunResult:
         return self.failed is None
 
 
+# Fast DDS defaults for every node the launcher starts. A reliable writer announces what it sent
+# with a heartbeat every 3 s by default, and a reader delivers in order: one sample lost in
+# transit (a full shared-memory port on a loaded machine) holds back everything after it until
+# the next heartbeat, and a writer that exits before it loses them all. 20 ms heartbeats bound
+# that stall, and make wait_for_all_acked() at the end of a run return promptly.
+FASTDDS_PROFILES = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <publisher profile_name="flexcart_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>20000000</nanosec></heartbeatPeriod>
+      <nackResponseDelay><sec>0</sec><nanosec>0</nanosec></nackResponseDelay>
+    </times>
+  </publisher>
+  <subscriber profile_name="flexcart_reader" is_default_profile="true">
+    <times>
+      <heartbeatResponseDelay><sec>0</sec><nanosec>0</nanosec></heartbeatResponseDelay>
+    </times>
+  </subscriber>
+</profiles>
+"""
+
+
+def fastdds_profiles_file(directory: Path) -> Path:
+    """Write the Fast DDS profile above into `directory`; the file to point FASTRTPS_DEFAULT_PROFILES_FILE at."""
+    path = Path(directory) / 'fastdds_profiles.xml'
+    path.write_text(FASTDDS_PROFILES)
+    return path
+
+
 def pick_domain_id() -> int:
     """A free-ish ROS_DOMAIN_ID: random in DOMAIN_RANGE (collisions between runs are unlikely)."""
     return random.Random(os.getpid() ^ time.time_ns()).randint(*DOMAIN_RANGE)
@@ -239,8 +268,11 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
 
     # Synchronous publication: Fast DDS writes in the publishing thread instead of handing every
     # message to its asynchronous thread (less CPU per message at kHz rates, measured).
+    profiles = fastdds_profiles_file(log_dir)
     env = rosenv.child_environment(ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED='1',
-                                   RMW_FASTRTPS_PUBLICATION_MODE='SYNCHRONOUS')
+                                   RMW_FASTRTPS_PUBLICATION_MODE='SYNCHRONOUS',
+                                   FASTRTPS_DEFAULT_PROFILES_FILE=str(profiles),
+                                   FASTDDS_DEFAULT_PROFILES_FILE=str(profiles))
     procs: dict[str, _Proc] = {}
     codes: dict[str, int] = {}
     failed, message = None, ''
