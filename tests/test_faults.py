@@ -99,13 +99,22 @@ def probe():
     p.close()
 
 
+# 250 Hz plant and controller: few enough messages for the in-process probe to keep up with
+# on a loaded machine (its arrival times are not used for timing; the plant's stamps are).
+RATE = 'rate:=250.0'
+
+
 def _controller(setpoint):
     return _start(CONTROLLER_EXE, 'mode:=realtime', 'kp:=20.0', 'kd:=1.0', f'setpoint:={setpoint!r}',
-                  'encoder_timeout:=0.1')
+                  'encoder_timeout:=0.1', RATE)
+
+
+def _stamp(msg):
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
 
 
 def test_controller_killed_plant_goes_to_zero_volts_within_command_timeout_and_restart_resumes(probe):
-    plant = _start(PLANT_EXE, 'mode:=realtime', 'command_timeout:=0.05', 'wait_subscribers:=0')
+    plant = _start(PLANT_EXE, 'mode:=realtime', 'command_timeout:=0.05', 'wait_subscribers:=0', RATE)
     controller = _controller(0.01)
     try:
         def controlled():
@@ -113,15 +122,15 @@ def test_controller_killed_plant_goes_to_zero_volts_within_command_timeout_and_r
         assert probe.wait_for(controlled, 30), 'control never started'
         time.sleep(1.5)
         controller.kill()
-        t_kill = time.monotonic()
+        t_kill = time.time()                  # system clock, like the plant's stamps
         controller.wait(5)
         assert probe.wait_for(lambda: probe.states[-1][1].command_timed_out, 5)
-        after = [(t, m) for t, m in probe.states if t > t_kill]
-        first_zero = next(t for t, m in after if m.command_timed_out and m.voltage == 0.0)
+        after = [m for _, m in probe.states if _stamp(m) > t_kill]
+        first_zero = next(_stamp(m) for m in after if m.command_timed_out and m.voltage == 0.0)
         # 0.05 s command timeout; allow 0.1 s of scheduling on a shared 2-core machine.
         assert first_zero - t_kill < 0.15
         time.sleep(1.5)      # carts coast to rest under the spring/damper and friction
-        late = [m for t, m in probe.states[-200:]]
+        late = [m for t, m in probe.states[-100:]]
         assert all(m.voltage == 0.0 and m.command_timed_out for m in late)
         assert all(abs(v) < 2e-3 for m in late for v in m.velocity)
         assert all(math.isfinite(x) and abs(x) <= TRAVEL_HALF for m in late for x in m.position)
@@ -146,16 +155,16 @@ def test_controller_killed_plant_goes_to_zero_volts_within_command_timeout_and_r
 
 
 def test_plant_killed_controller_commands_zero_volts_after_encoder_timeout_and_says_so(probe):
-    plant = _start(PLANT_EXE, 'mode:=realtime', 'wait_subscribers:=0')
+    plant = _start(PLANT_EXE, 'mode:=realtime', 'wait_subscribers:=0', RATE)
     controller = _controller(0.05)     # 20 * 0.05 = 1 V while the cart is far from the setpoint
     try:
         assert probe.wait_for(lambda: any(m.voltage != 0.0 for _, m in probe.commands[-5:]), 30)
         time.sleep(0.5)
         plant.kill()
-        t_kill = time.monotonic()
+        t_kill = time.time()
         plant.wait(5)
-        time.sleep(0.6)
-        late = [m for t, m in probe.commands if t > t_kill + 0.1 + 0.1]
+        time.sleep(0.8)
+        late = [m for _, m in probe.commands if _stamp(m) > t_kill + 0.1 + 0.1]
         assert len(late) > 50
         assert all(m.voltage == 0.0 for m in late)
     finally:
