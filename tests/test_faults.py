@@ -7,6 +7,7 @@ import math
 import os
 import signal
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -136,6 +137,11 @@ def test_controller_killed_plant_goes_to_zero_volts_within_command_timeout_and_r
         assert all(math.isfinite(x) and abs(x) <= TRAVEL_HALF for m in late for x in m.position)
         x_rest = late[-1].position[-1]
         start = probe.states[0][1].position[-1]
+        # A SIGKILLed process leaves its Fast DDS shared-memory port behind; a restarted controller
+        # can be handed the dead one's port and stop receiving after a few samples (seen when many
+        # processes were killed before on this machine). Clean the zombies, as on a real restart.
+        subprocess.run([str(Path(sys.executable).parent / 'fastdds'), 'shm', 'clean'], capture_output=True,
+                       timeout=30)
         # Restart with a new setpoint 2 cm from the start: control resumes and moves the cart there.
         controller = _controller(0.02)
         # Resumed once the new controller has discovered the plant's encoder (it commands 0 V
