@@ -200,11 +200,15 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
               plant_rate: float = 1000.0, controller_rate: float = 500.0,
               plant_args: dict | list | tuple = (), controller_args: dict | list | tuple = (),
               progress: bool | None = None, timeout: float | None = None,
-              log_dir: str | os.PathLike | None = None, namespace: str = '') -> RunResult:
+              log_dir: str | os.PathLike | None = None, namespace: str = '',
+              node_wrappers: dict | None = None, node_env: dict | None = None) -> RunResult:
     """Run plant + PD controller (+ recorder) as separate processes for `duration` simulated s.
 
     kp (V/m), kd (V*s/m), setpoint (m, last cart, from its start position), duration (s > 0).
     plant_args / controller_args: extra node parameters, a dict or 'name:=value' strings.
+    node_wrappers: node name ('plant', 'controller', 'recorder') -> argv prefix, e.g.
+    ['ip', 'netns', 'exec', 'hostA'] to start that node on another (namespaced) host; node_env:
+    node name -> extra environment variables (e.g. ROS_STATIC_PEERS) for that node only.
     Raises FlexcartError on bad arguments or when a node fails (naming it); returns RunResult.
     """
     for name, value in (('kp', kp), ('kd', kd), ('setpoint', setpoint), ('duration', duration),
@@ -273,6 +277,18 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                                    RMW_FASTRTPS_PUBLICATION_MODE='SYNCHRONOUS',
                                    FASTRTPS_DEFAULT_PROFILES_FILE=str(profiles),
                                    FASTDDS_DEFAULT_PROFILES_FILE=str(profiles))
+    node_wrappers = dict(node_wrappers or {})
+    node_env = dict(node_env or {})
+    unknown = sorted((set(node_wrappers) | set(node_env)) - {'plant', 'controller', 'recorder'})
+    if unknown:
+        raise FlexcartError(f'unknown node {unknown[0]!r} in node_wrappers/node_env (plant, controller, recorder)')
+
+    def wrap(name: str, argv: list[str]) -> list[str]:
+        return [str(a) for a in node_wrappers.get(name, ())] + argv
+
+    def env_of(name: str) -> dict:
+        return dict(env, **{k: str(v) for k, v in node_env.get(name, {}).items()})
+
     procs: dict[str, _Proc] = {}
     codes: dict[str, int] = {}
     failed, message = None, ''
@@ -295,16 +311,18 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                 argv += ['--meta', f'{k}={v!r}' if isinstance(v, float) else f'{k}={v}']
             if namespace:
                 argv += ['--namespace', namespace]
-            procs['recorder'] = _Proc('recorder', argv, env, log_dir)
+            procs['recorder'] = _Proc('recorder', wrap('recorder', argv), env_of('recorder'), log_dir)
             t0 = time.monotonic()
             while not procs['recorder'].ready.wait(0.1):
                 if procs['recorder'].poll() is not None or time.monotonic() - t0 > READY_TIMEOUT:
                     failed = 'recorder'
                     message = procs['recorder'].last_line() or 'did not get ready'
                     raise _Abort()
-        procs['controller'] = _Proc('controller', [str(CONTROLLER_EXE)] + ros_args(ctl_params, extra(controller_args)),
-                                    env, log_dir)
-        procs['plant'] = _Proc('plant', [str(PLANT_EXE)] + ros_args(plant_params, extra(plant_args)), env, log_dir)
+        procs['controller'] = _Proc('controller', wrap('controller', [str(CONTROLLER_EXE)]
+                                                       + ros_args(ctl_params, extra(controller_args))),
+                                    env_of('controller'), log_dir)
+        procs['plant'] = _Proc('plant', wrap('plant', [str(PLANT_EXE)] + ros_args(plant_params, extra(plant_args))),
+                               env_of('plant'), log_dir)
         plant = procs['plant']
         t_start = time.monotonic()
         last_print = 0.0

@@ -1,0 +1,115 @@
+"""Plant and controller on two hosts: two network namespaces the test creates, joined by a veth
+pair (the project's own test hosts; no real interface is touched).
+
+Discovery stays on LOCALHOST in every process; each side names the other host explicitly with
+ROS_STATIC_PEERS, the way two real machines are set up (README, "Two machines"). The loop runs
+in realtime across the link; where the kernel has the netem qdisc, 2 ms delay and 1 % loss are
+added on the link, otherwise (this CI kernel has no sch_netem) 1 % of the encoder samples are
+dropped at the plant and the missing delay is reported.
+"""
+import os
+import random
+import shutil
+import subprocess
+import uuid
+
+import pytest
+
+from flexcart_tools.bags import load_run
+from flexcart_tools.cmd_analyze import analyze_run
+from flexcart_tools.launcher import run_graph
+
+KP, KD, SETPOINT, DURATION = 20.0, 1.0, 0.01, 6.0
+
+
+def _ip(*args, check=True):
+    return subprocess.run(['ip', *args], capture_output=True, text=True, check=check)
+
+
+@pytest.fixture
+def two_hosts():
+    """(netns_a, ip_a, netns_b, ip_b): two namespaces joined by a veth pair, torn down after."""
+    if shutil.which('ip') is None:
+        pytest.skip('no iproute2 (ip) on this machine: cannot make test hosts')
+    tag = uuid.uuid4().hex[:6]
+    ns_a, ns_b = f'fcA{tag}', f'fcB{tag}'
+    probe = _ip('netns', 'add', ns_a, check=False)
+    if probe.returncode != 0:
+        pytest.skip(f'the machine refuses network namespaces: {probe.stderr.strip()}')
+    subnet = random.Random(tag).randint(1, 250)
+    ip_a, ip_b = f'10.213.{subnet}.1', f'10.213.{subnet}.2'
+    try:
+        _ip('netns', 'add', ns_b)
+        _ip('link', 'add', f'va{tag}', 'type', 'veth', 'peer', 'name', f'vb{tag}')
+        _ip('link', 'set', f'va{tag}', 'netns', ns_a)
+        _ip('link', 'set', f'vb{tag}', 'netns', ns_b)
+        for ns, dev, addr in ((ns_a, f'va{tag}', ip_a), (ns_b, f'vb{tag}', ip_b)):
+            _ip('-n', ns, 'addr', 'add', f'{addr}/30', 'dev', dev)
+            _ip('-n', ns, 'link', 'set', 'lo', 'up')
+            _ip('-n', ns, 'link', 'set', dev, 'up')
+        yield ns_a, f'va{tag}', ip_a, ns_b, f'vb{tag}', ip_b
+    finally:
+        for ns in (ns_a, ns_b):
+            _ip('netns', 'del', ns, check=False)
+
+
+def _netem(ns, dev):
+    """Add 2 ms delay and 1 % loss on the link if the kernel has netem; say whether it did."""
+    out = subprocess.run(['ip', 'netns', 'exec', ns, 'tc', 'qdisc', 'add', 'dev', dev, 'root', 'netem',
+                          'delay', '2ms', 'loss', '1%'], capture_output=True, text=True)
+    return out.returncode == 0, out.stderr.strip()
+
+
+def test_plant_and_controller_on_two_hosts_keep_the_loop_closed(two_hosts, tmp_path):
+    ns_a, dev_a, ip_a, ns_b, dev_b, ip_b = two_hosts
+    netem_a, why_a = _netem(ns_a, dev_a)
+    netem_b, _ = _netem(ns_b, dev_b)
+    plant_args = {} if (netem_a and netem_b) else {'drop_probability': 0.01, 'rng_seed': 7}
+    bag = tmp_path / 'two_hosts'
+    result = run_graph(KP, KD, SETPOINT, DURATION, mode='realtime', bag=bag, progress=False,
+                       domain_id=random.randint(150, 199), plant_args=plant_args,
+                       log_dir=tmp_path / 'logs',
+                       node_wrappers={'plant': ['ip', 'netns', 'exec', ns_a],
+                                      'recorder': ['ip', 'netns', 'exec', ns_a],
+                                      'controller': ['ip', 'netns', 'exec', ns_b]},
+                       node_env={'plant': {'ROS_STATIC_PEERS': ip_b},
+                                 'recorder': {'ROS_STATIC_PEERS': ip_b},
+                                 'controller': {'ROS_STATIC_PEERS': ip_a}})
+    assert result.ok, f'{result.failed}: {result.message}'
+    data = load_run(bag)
+    summary = analyze_run(data, SETPOINT)
+    timed_out = summary['timed_out_samples']
+    samples = data.state['sample'].size
+    link = 'netem 2 ms + 1 %' if plant_args == {} else f'no netem ({why_a}); 1 % encoder drops at the plant'
+    print(f'\ntwo hosts over veth, {link}: {samples} plant samples, {timed_out} with the command timed out; '
+          f'stepinfo {summary["stepinfo"]}; sse {summary["sse"]:.4f}')
+    # Commands crossed the link: the controller's answers reached the plant for nearly every sample
+    # after start-up (the plant runs at 0 V until the first command arrives).
+    assert data.command is not None and data.command['voltage'].size > 0.8 * DURATION * 500
+    assert timed_out < 0.1 * samples
+    assert summary['meets_spec'] == {'settling': True, 'overshoot': True, 'sse': True}, summary['stepinfo']
+
+
+def test_two_graphs_on_one_machine_do_not_cross_talk(tmp_path):
+    """Two rigs at once on different domain ids: each bag holds only its own setpoint's run."""
+    import threading
+    results = {}
+
+    def one(name, setpoint, domain):
+        results[name] = run_graph(KP, KD, setpoint, 3.0, mode='lockstep', bag=tmp_path / name, progress=False,
+                                  domain_id=domain, log_dir=tmp_path / f'logs_{name}')
+
+    base = random.randint(150, 190)
+    threads = [threading.Thread(target=one, args=('a', 0.01, base)),
+               threading.Thread(target=one, args=('b', -0.01, base + 5))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for name, sign in (('a', 1), ('b', -1)):
+        assert results[name].ok, results[name].message
+        data = load_run(tmp_path / name)
+        final = data.state['position'][-1, -1]
+        assert sign * final > 0.009, (name, final)
+        # One publisher per topic: samples are unique and consecutive, nothing from the other rig.
+        assert (data.state['sample'] == range(data.state['sample'].size)).all()
