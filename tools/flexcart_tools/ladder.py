@@ -114,44 +114,37 @@ def load_graph_run(bag, params: RigParams, setpoint: float, plant_rate: float, s
     """A recorded graph run (rosbag2 bag of the recorder) as a SimResult ('graph' fidelity).
 
     Arrays are indexed by plant sample (PlantState.sample); command[k] is the command the plant
-    applied over step k -> k+1 (PlantState.commanded_voltage of sample k+1).
+    applied over step k -> k+1 (PlantState.commanded_voltage of sample k+1). The bag is read by
+    bags.load_run, the one reader of recorder bags.
     """
-    from rosbags.rosbag2 import Reader
-    from .recorder import typestore
-    ts = typestore()
-    states, encoders = {}, {}
-    timed_out = 0
-    with Reader(bag) as reader:
-        for con, _stamp, raw in reader.messages():
-            if con.topic.endswith('plant_state'):
-                m = ts.deserialize_cdr(raw, con.msgtype)
-                states[int(m.sample)] = m
-                timed_out += bool(m.command_timed_out) and int(m.sample) > 0
-            elif con.topic.endswith('encoder'):
-                m = ts.deserialize_cdr(raw, con.msgtype)
-                encoders[int(m.sample)] = np.array(m.counts, dtype=np.int64)
-    if not states:
-        raise ValueError(f'bag {bag} has no plant_state messages')
-    samples = np.array(sorted(states))
+    from .bags import load_run
+    data = load_run(bag, need=('flexcart_msgs/msg/PlantState',))
+    st = data.state
+    samples = st['sample']
     n = params.n_carts
     T = samples.size
-    position = np.array([states[k].position for k in samples], dtype=float).reshape(T, n)
-    velocity = np.array([states[k].velocity for k in samples], dtype=float).reshape(T, n)
-    current = np.array([states[k].current for k in samples], dtype=float)
-    voltage = np.array([states[k].voltage for k in samples], dtype=float)
-    power = np.array([states[k].power for k in samples], dtype=float)
-    at_stop = np.array([states[k].at_end_stop for k in samples], dtype=bool).reshape(T, n)
-    applied_cmd = np.array([states[k].commanded_voltage for k in samples], dtype=float)
+    applied_cmd = st['commanded_voltage']
     command = np.append(applied_cmd[1:], applied_cmd[-1])
-    counts = np.array([encoders.get(int(k), np.full(n, 0)) for k in samples], dtype=np.int64).reshape(T, n)
-    res = SimResult(
-        fidelity='graph', t=samples / plant_rate, position=position, velocity=velocity, current=current,
-        voltage=voltage, power=power, command=command, reference=np.full(T, float(setpoint)),
-        setpoint=float(setpoint), initial_position=position[0].copy(), voltage_limit=params.voltage_limit,
-        max_current=params.max_current, travel=params.travel, counts=counts, at_end_stop=at_stop,
-        settings=dict(settings, encoder_resolution=params.encoder_resolution, samples_lost=int(
-            samples[-1] + 1 - T), encoder_samples=len(encoders), command_timed_out_samples=timed_out))
-    return res
+    counts = np.zeros((T, n), dtype=np.int64)
+    encoder_samples = 0
+    if data.encoder is not None:
+        enc = data.encoder
+        encoder_samples = int(enc['sample'].size)
+        # Samples without an encoder message (dropped) keep 0 counts, as before.
+        where = np.searchsorted(samples, enc['sample'])
+        ok = (where < T) & (samples[np.minimum(where, T - 1)] == enc['sample'])
+        counts[where[ok]] = enc['counts'][ok]
+    timed_out = int(np.count_nonzero(st['timed_out'] & (samples > 0)))
+    position = st['position'].reshape(T, n)
+    return SimResult(
+        fidelity='graph', t=samples / plant_rate, position=position, velocity=st['velocity'].reshape(T, n),
+        current=st['current'], voltage=st['voltage'], power=st['power'], command=command,
+        reference=np.full(T, float(setpoint)), setpoint=float(setpoint), initial_position=position[0].copy(),
+        voltage_limit=params.voltage_limit, max_current=params.max_current, travel=params.travel, counts=counts,
+        at_end_stop=st['at_end_stop'].reshape(T, n),
+        settings=dict(settings, encoder_resolution=params.encoder_resolution,
+                      samples_lost=int(samples[-1] + 1 - T), encoder_samples=encoder_samples,
+                      command_timed_out_samples=timed_out))
 
 
 def _graph_rung(number, params, kp, kd, setpoint, duration, common, variant, bag_dir,
