@@ -141,8 +141,10 @@ def run(args) -> int:
                           'recorded': recorded, 'recorded_vs_rig_sim_max_abs_m': diff,
                           'wall_time_s': result.wall_time, 'sim_time_s': result.sim_time, 'bag': str(bag)}
         n_enc = next((v for k, v in data.samples.items() if k.endswith('encoder')), 0)
-        print(f'      recorded {n_enc} encoder samples in '
-              f'{result.wall_time:.1f} s wall ({result.sim_time / max(result.wall_time, 1e-9):.1f}x real time); '
+        sim_wall = getattr(result, 'sim_wall_time', None) or result.wall_time
+        print(f'      recorded {n_enc} encoder messages; {result.sim_time:g} simulated s in {sim_wall:.1f} s wall '
+              f'from the first to the last sample ({result.sim_time / max(sim_wall, 1e-9):.1f}x real time; '
+              f'{result.wall_time:.1f} s with start-up); '
               f'recorded vs offline rig simulation: max |diff| = {diff:.3g} m', flush=True)
     summary['steps'] = columns
 
@@ -196,6 +198,9 @@ def run(args) -> int:
         from . import report
         print('\nwriting the HTML report (Part 1, Part 2, Q5) ...', flush=True)
         ctx = report.ReportContext(params, kp=kp, kd=kd, tau=tau, step_size=args.large)
+        # The report's ladder runs the graph rungs too (lockstep and realtime), for both steps.
+        ctx.cache['ladder_graph'] = 'all'
+        ctx.cache['ladder_steps'] = (args.small, args.large)
         path = report.write_report(out, ctx)
         summary['report'] = str(path)
         print(f'report: {path}')

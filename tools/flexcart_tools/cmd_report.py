@@ -26,6 +26,9 @@ def register(sub) -> None:
                    help='grid of the Q5 chain comparison over the same plane (default 401 201)')
     p.add_argument('--chain-carts', type=int, nargs='+', metavar='N', default=(2, 3, 4),
                    help='chain lengths compared in Q5 (default 2 3 4)')
+    p.add_argument('--ladder-graph', choices=['none', 'lockstep', 'all'], default='none',
+                   help="graph rungs of the ladder section: 'none' (default, offline rungs 1-4 only), "
+                        "'lockstep' (+ rung 5) or 'all' (+ rungs 5 and 6; each runs the node graph)")
     p.set_defaults(func=run)
 
 
@@ -58,6 +61,7 @@ def run(args) -> int:
                                scan_kp=(-200.0, 200.0, args.scan_points[0]), scan_kd=(-10.0, 10.0, args.scan_points[1]),
                                chain_carts=tuple(args.chain_carts), chain_kp=(-200.0, 200.0, args.chain_points[0]),
                                chain_kd=(-10.0, 10.0, args.chain_points[1]))
+    ctx.cache['ladder_graph'] = args.ladder_graph
     try:
         path = report.write_report(args.out, ctx)
     except OSError as exc:

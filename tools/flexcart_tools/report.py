@@ -1022,11 +1022,55 @@ def section_chains(ctx: ReportContext) -> str:
             + '<p><b>What changes</b></p><ul>' + ''.join(changes) + '</ul>')
 
 
+@section('ladder', 'The ladder of fidelity: from the linear loop to the node graph')
+def _ladder_section(ctx: ReportContext) -> str:
+    """The same steps through the rungs of `flexcart ladder`; graph rungs as ctx.cache['ladder_graph']."""
+    from .ladder import plot_ladder, run_ladder
+    kp, kd, how = chosen_gains(ctx)
+    graph = ctx.cache.get('ladder_graph', 'none')
+    remedy = {'derivative_on': 'measurement', 'rate_limit': 0.2, 'prefilter_tau': None}
+    rungs = run_ladder(ctx.params, kp, kd, setpoints=ctx.cache.get('ladder_steps', (0.01, 0.1)), duration=6.0,
+                       tau=ctx.tau, pd_form=ctx.form, graph=graph, remedy=remedy)
+    head = ['variant', 'step (m)', 'rung', 'RiseTime (s)', 'SettlingTime (s)', 'Overshoot (%)', 'SSE (%)',
+            'peak command (V)', 'peak current (A)', 'status']
+    rows = []
+    for g in rungs:
+        r = g.row()
+        info = r.get('stepinfo') or {}
+        rows.append([esc(g.variant), fmt(g.setpoint), f'{g.number}. {esc(g.name)}', fmt(info.get('RiseTime'), 4),
+                     fmt(info.get('SettlingTime'), 4), fmt(info.get('Overshoot'), 4),
+                     fmt(100 * r['sse'], 3) if r.get('sse') is not None else 'NaN',
+                     fmt(r.get('peak_command'), 4), fmt(r.get('peak_current'), 4),
+                     esc(g.status + (f': {g.note}' if g.note else ''))])
+    figs = []
+    import tempfile
+    from pathlib import Path
+    for variant in ('as designed', 'remedy'):
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / 'ladder.png'
+            plot_ladder(rungs, path, variant)
+            if path.is_file():
+                data = base64.b64encode(path.read_bytes()).decode('ascii')
+                cap = f'ladder overlay, {variant}: passive-cart position, motor voltage, current per rung'
+                figs.append(f'<figure><img alt="{esc(cap)}" src="data:image/png;base64,{data}">'
+                            f'<figcaption>{esc(cap)}</figcaption></figure>')
+    graph_text = {'none': 'Rungs 5-6 (the ROS graph) were not run for this page: `flexcart ladder` runs them.',
+                  'lockstep': 'Rung 5 is the ROS node graph in lockstep; rung 6 (realtime) is in `flexcart ladder`.',
+                  'all': 'Rungs 5 and 6 are the ROS node graph in lockstep and in realtime.'}[graph]
+    return (f'<p>Gains Kp = {fmt(kp)} V/m, Kd = {fmt(kd)} V&middot;s/m ({esc(how)}). Rungs: (1) the continuous '
+            'linear loop, (2) the sampled PD with ZOH, (3) + D/A and encoder quantization and the &plusmn;5 V '
+            'supply, (4) + end stops and the motor current check, (5) the ROS graph in lockstep, (6) in realtime. '
+            f'{esc(graph_text)} With the PD on the error a step of r metres asks for about (Kp + Kd/&tau;) r = '
+            f'{fmt((kp + kd / ctx.tau))} r volts at once, so the supply reshapes every large step; the remedy '
+            '(derivative on the measurement + a 0.2 m/s reference rate limit) removes the kick.</p>'
+            + table(head, rows, 'num') + ''.join(figs))
+
+
 # The assignment's order: closed-loop TF, stability scan, surfaces, SSE, feasible region,
 # chosen gains by simulation, signals.
 _ORDER = ['p1-model', 'p1-poles', 'p1-shape', 'p1-stepinfo', 'p1-simulation', 'p1-energy', 'p1-bonus',
           'p2-closed-loop', 'p2-stability', 'p2-surfaces', 'p2-sse', 'p2-feasible', 'p2-simulation', 'p2-signals',
-          'q5-chains']
+          'ladder', 'q5-chains']
 SECTIONS.sort(key=lambda s: _ORDER.index(s.key) if s.key in _ORDER else len(_ORDER))
 
 
