@@ -73,12 +73,12 @@ def test_page_shows_velocity_step_metrics(page):
 def test_page_answers_every_question(page):
     for key in ('p1-model', 'p1-poles', 'p1-shape', 'p1-stepinfo', 'p1-simulation', 'p1-energy', 'p1-bonus',
                 'p2-closed-loop', 'p2-stability', 'p2-surfaces', 'p2-sse', 'p2-feasible', 'p2-simulation',
-                'p2-signals', 'q5-chains'):
+                'p2-signals', 'ladder', 'q5-chains'):
         assert f'<section id="{key}">' in page, key
     assert 'Not available in this build' not in page
     # pole-zero map, velocity step, stability map, 2 surfaces, feasible map, rig and linear signals,
-    # Q5 regions side by side and Q5 pole-zero maps
-    assert page.count('data:image/png;base64,') == 10
+    # Q5 regions side by side and Q5 pole-zero maps, ladder overlays (as designed, remedy)
+    assert page.count('data:image/png;base64,') == 12
     # The seed finding and the chosen gains appear with their numbers.
     assert 'passive cart viscous friction B2 left out' in page
     assert 'Kp = 30 V/m, Kd = 2 V&middot;s/m' in page
