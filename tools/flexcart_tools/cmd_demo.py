@@ -198,8 +198,9 @@ def run(args) -> int:
         from . import report
         print('\nwriting the HTML report (Part 1, Part 2, Q5) ...', flush=True)
         ctx = report.ReportContext(params, kp=kp, kd=kd, tau=tau, step_size=args.large)
-        # The report's ladder runs the graph rungs too (lockstep and realtime), for both steps.
-        ctx.cache['ladder_graph'] = 'all'
+        # The report's ladder runs rung 5 (the graph in lockstep, deterministic) for both steps;
+        # rung 6 (realtime) depends on the machine's load: `flexcart ladder` runs it.
+        ctx.cache['ladder_graph'] = 'lockstep'
         ctx.cache['ladder_steps'] = (args.small, args.large)
         path = report.write_report(out, ctx)
         summary['report'] = str(path)
