@@ -23,9 +23,17 @@ Modes:
               controller is taken as lost: the
               plant applies 0 V for that tick (PlantState.command_timed_out) and from then on waits
               only `command_timeout` wall seconds per tick until the controller answers again.
+
+Faults (read-only parameters, default off): `encoder_noise` (counts, std dev), `drop_probability`
+(an encoder sample is not published) and `encoder_delay_samples` = d: the EncoderCounts message of
+sample k carries the counts of sample k - d (the counts at start-up, sample 0, while k < d), a
+transport/processing delay of d plant periods such as the real Q4 read-out path could have. The
+message keeps the sample index and stamp of sample k (the lockstep handshake is unchanged, so a
+delayed run stays deterministic); PlantState is ground truth and is never delayed.
 """
 from __future__ import annotations
 
+import collections
 import math
 import sys
 import time
@@ -136,6 +144,8 @@ class PlantNode(Node):
         self.dropped = 0                   # encoder samples not published (drop_probability)
         self.overruns = 0                  # realtime samples skipped after a stall (> MAX_CATCH_UP late)
         self.last_published_counts = None  # what the controller saw last (lockstep drop = hold)
+        # Counts of the last d + 1 samples (one entry per sample): [0] is sample k - d.
+        self.counts_history = collections.deque(maxlen=self.encoder_delay_samples + 1)
 
         self.started = False
         self.finished: Future = Future()
@@ -214,6 +224,9 @@ class PlantNode(Node):
         self.drop_probability = self._declare(
             'drop_probability', 0.0, 'probability that an encoder sample is not published (seeded)',
             floats=(0.0, 1.0))
+        self.encoder_delay_samples = self._declare(
+            'encoder_delay_samples', 0, 'encoder message of sample k carries the counts of sample k - d '
+            '(delay in plant periods; 0 = none)', ints=(0, 10000))
         self.rate = self._declare('rate', 1000.0, 'plant step rate (Hz)', floats=(1.0, 100000.0))
         self.mode = self._declare('mode', 'lockstep', "'lockstep' (plant owns time) or 'realtime'",
                                   choices=MODES)
@@ -316,7 +329,8 @@ class PlantNode(Node):
         st.command_timed_out = bool(self.timed_out)
         st.rejected_commands = int(self.rejected)
 
-        counts = self.rig.encoder_counts().tolist()
+        self.counts_history.append(self.rig.encoder_counts().tolist())
+        counts = self.counts_history[0]    # sample k - d (sample 0 while k < d)
         drop = self.drop_probability > 0 and self.drop_rng.random() < self.drop_probability
         if drop:
             self.dropped += 1
@@ -479,7 +493,11 @@ def main(args=None) -> int:
             return 2
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin_until_future_complete(node.finished)
+        # spin_once in a loop, not spin_until_future_complete: with a 1 kHz timer the latter grows
+        # the process by ~12 MiB/min in rclpy 7.1.6 (measured by bench/bench_soak.py; a bare 1 kHz
+        # timer node: +3.0 MiB in 15 s with it, +0.0 MiB with spin_once).
+        while rclpy.ok() and not node.finished.done():
+            executor.spin_once(timeout_sec=0.1)
         code = int(node.finished.result() or 0) if node.finished.done() else 0
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
