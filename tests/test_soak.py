@@ -5,18 +5,21 @@ Bounds, and why they do not flake on a loaded 2-core machine but fail if the beh
 * Lost encoder / plant_state messages on the recorder side: exactly 0. The topics are reliable
   with 1000-deep histories and the recorder's reader is keep-all, so load only delays delivery;
   a loss means QoS or the recorder broke, not that the machine was busy.
-* Plant samples at 0 V from a command timeout after the first second: at most 1 % of the
-  ~29,000, and no burst longer than 250 samples (5x command_timeout). The timeout (50 ms) is
-  real-time behaviour: on a shared 2-core machine a command can arrive late (measured at load
-  average 5.9 with a 600 s soak running alongside: 75 samples in 5 bursts, the longest 59
-  samples, ~110 ms without a fresh command while the controller's stamps kept their 2 ms grid),
-  and then the plant is right to go to 0 V. Unloaded, the count is 0 (see bench/bench_soak.py).
-  A controller that stops (a burst to the end), runs at a tenth of its rate (~50 % of samples)
-  or a plant that ignores commands (all of them) fails.
-* RSS growth of each node from its steady state (after 10 s of start-up: imports, discovery,
-  the 1000-deep histories filling) to the end: < 20 MiB. Allocator arenas and the recorder's
-  write cache vary by a few MiB; a per-message leak of even 250 bytes on the ~60,000 messages a
-  node handles in the remaining 20 s would exceed it.
+* Plant samples at 0 V from a command timeout after the first second: at most 5 % of the
+  ~29,000, and no burst longer than 500 samples (10x command_timeout). The timeout (50 ms) is
+  real-time behaviour: on a shared 2-core machine a command can arrive late and then the plant
+  is right to go to 0 V. Measured here at load average 5-6 (a 600 s soak and other work running
+  alongside): 12, 75, 381 and 432 samples (up to 1.5 %), bursts up to 174 samples; the 600 s
+  soak itself: 0.27 %, worst encoder-to-command age 324 ms. A controller that dies or stops
+  publishing, commands that are not delivered (QoS mismatch) or a plant that ignores them time
+  out every remaining sample and fail both bounds.
+* RSS of each node after 10 s of start-up (imports, discovery, the 1000-deep histories
+  filling): growth from the first to the last fifth of the remaining ~24 s < 3 MiB, and the
+  least-squares slope < 6 MiB/min. Measured without a leak: every node within 0.5 MiB over a
+  whole 600 s soak (allocator arenas, the recorder's sqlite cache). The leak this soak found
+  (rclpy spin_until_future_complete in the 1 kHz plant, ~18 MiB/min) gave +5.5 MiB and
+  +17 MiB/min in this 30 s test, so the bounds fail on it with margin and pass a flat node with
+  a 6x margin to what allocator noise has shown.
 """
 import importlib.util
 from pathlib import Path
@@ -27,9 +30,10 @@ from flexcart_tools.bags import load_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SECONDS = 30.0
-MAX_TIMED_OUT_FRACTION = 0.01
-MAX_TIMED_OUT_BURST = 250
-MAX_RSS_GROWTH_MIB = 20.0
+MAX_TIMED_OUT_FRACTION = 0.05
+MAX_TIMED_OUT_BURST = 500
+MAX_RSS_GROWTH_MIB = 3.0
+MAX_RSS_SLOPE_MIB_PER_MIN = 6.0
 
 
 def _bench_soak():
@@ -49,6 +53,8 @@ def test_30s_realtime_soak_loses_no_samples_keeps_commands_fresh_and_memory_flat
     for name, part in (('encoder', data.encoder), ('plant_state', data.state)):
         assert part['sample'][0] == 0 and part['sample'][-1] == n - 1, name
         assert np.array_equal(part['sample'], np.arange(n)), f'{name}: samples lost'
+    figures = soak.soak_figures(result.bag_path, rss, result)
+    soak.print_figures(figures)
     after_first_second = data.state['timed_out'][data.state['t'] > 1.0]
     timed_out = np.flatnonzero(after_first_second)
     bursts = np.split(timed_out, np.flatnonzero(np.diff(timed_out) > 1) + 1) if timed_out.size else []
@@ -59,9 +65,8 @@ def test_30s_realtime_soak_loses_no_samples_keeps_commands_fresh_and_memory_flat
     # The controller answered throughout: commands in every second of the run.
     seconds_with_commands = np.unique(np.floor(data.command['t'][data.command['t'] < SECONDS]))
     assert seconds_with_commands.size >= SECONDS - 1
-    figures = soak.soak_figures(result.bag_path, rss, result)
-    soak.print_figures(figures)
     for name in ('plant', 'controller', 'recorder'):
         memory = figures['memory_mib'][name]
         assert memory['n'] >= 10, f'{name}: too few RSS samples ({memory["n"]})'
         assert memory['growth'] < MAX_RSS_GROWTH_MIB, f'{name}: RSS grew {memory["growth"]:.1f} MiB'
+        assert memory['slope'] < MAX_RSS_SLOPE_MIB_PER_MIN, f'{name}: RSS grows {memory["slope"]:.1f} MiB/min'
