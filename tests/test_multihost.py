@@ -4,8 +4,8 @@ pair (the project's own test hosts; no real interface is touched).
 Discovery stays on LOCALHOST in every process; each side names the other host explicitly with
 ROS_STATIC_PEERS, the way two real machines are set up (README, "Two machines"). The loop runs
 in realtime across the link; where the kernel has the netem qdisc, 2 ms delay and 1 % loss are
-added on the link, otherwise (this CI kernel has no sch_netem) 1 % of the encoder samples are
-dropped at the plant and the missing delay is reported.
+added on the link, otherwise (this CI kernel has no sch_netem) the plant emulates both: 1 % of the
+encoder samples dropped and a 2-sample (2 ms) delay of the counts (encoder_delay_samples).
 """
 import os
 import random
@@ -64,7 +64,8 @@ def test_plant_and_controller_on_two_hosts_keep_the_loop_closed(two_hosts, tmp_p
     ns_a, dev_a, ip_a, ns_b, dev_b, ip_b = two_hosts
     netem_a, why_a = _netem(ns_a, dev_a)
     netem_b, _ = _netem(ns_b, dev_b)
-    plant_args = {} if (netem_a and netem_b) else {'drop_probability': 0.01, 'rng_seed': 7}
+    plant_args = ({} if (netem_a and netem_b) else
+                  {'drop_probability': 0.01, 'rng_seed': 7, 'encoder_delay_samples': 2})
     bag = tmp_path / 'two_hosts'
     result = run_graph(KP, KD, SETPOINT, DURATION, mode='realtime', bag=bag, progress=False,
                        domain_id=random.randint(150, 199), plant_args=plant_args,
@@ -80,7 +81,8 @@ def test_plant_and_controller_on_two_hosts_keep_the_loop_closed(two_hosts, tmp_p
     summary = analyze_run(data, SETPOINT)
     timed_out = summary['timed_out_samples']
     samples = data.state['sample'].size
-    link = 'netem 2 ms + 1 %' if plant_args == {} else f'no netem ({why_a}); 1 % encoder drops at the plant'
+    link = ('netem 2 ms + 1 %' if plant_args == {} else
+            f'no netem ({why_a}); emulated at the plant: 1 % encoder drops, 2 ms encoder delay')
     print(f'\ntwo hosts over veth, {link}: {samples} plant samples, {timed_out} with the command timed out; '
           f'stepinfo {summary["stepinfo"]}; sse {summary["sse"]:.4f}')
     # Commands crossed the link: the controller's answers reached the plant for nearly every sample
