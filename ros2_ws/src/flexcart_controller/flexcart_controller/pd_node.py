@@ -23,13 +23,15 @@ import sys
 import time
 
 import rclpy
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from flexcart_msgs.msg import EncoderCounts, MotorCommand
+
+from flexcart_plant.node_params import NodeConfigError, declare_checked
 
 from .pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper
 
@@ -41,10 +43,6 @@ RUNTIME_PARAMETERS = ('kp', 'kd', 'setpoint')
 KP_RANGE = (-1000.0, 1000.0)     # V/m
 KD_RANGE = (-100.0, 100.0)       # V*s/m
 SETPOINT_RANGE = (-0.5, 0.5)     # m (the travel is 0.814 m)
-
-
-class NodeConfigError(Exception):
-    """A parameter is invalid at start-up; the message is one line naming it."""
 
 
 def _default_resolution() -> tuple[float, int]:
@@ -99,22 +97,8 @@ class PDControllerNode(Node):
             + (f' (D = {self.decimation})' if self.mode == 'lockstep' else ''))
 
     # ---------------------------------------------------------------- parameters
-    def _declare(self, name, default, description, *, floats=None, ints=None, read_only=True,
-                 choices=None):
-        desc = ParameterDescriptor(description=description, read_only=read_only)
-        if floats is not None:
-            desc.floating_point_range = [FloatingPointRange(from_value=float(floats[0]),
-                                                            to_value=float(floats[1]), step=0.0)]
-        if ints is not None:
-            desc.integer_range = [IntegerRange(from_value=ints[0], to_value=ints[1], step=1)]
-        if choices is not None:
-            desc.additional_constraints = 'one of: ' + ', '.join(choices)
-        value = self.declare_parameter(name, default, desc).value
-        if isinstance(value, float) and not math.isfinite(value):
-            raise NodeConfigError(f'parameter {name}: must be finite, got {value!r}')
-        if choices is not None and value not in choices:
-            raise NodeConfigError(f'parameter {name}: must be one of {", ".join(choices)}, got {value!r}')
-        return value
+    def _declare(self, name, default, description, **kwargs):
+        return declare_checked(self, name, default, description, **kwargs)
 
     def _declare_all(self) -> None:
         res, n_carts = _default_resolution()

@@ -40,8 +40,7 @@ import time
 
 import numpy as np
 import rclpy
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.duration import Duration
 from rclpy.node import Node
@@ -52,6 +51,7 @@ from rclpy.task import Future
 from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
 from rosgraph_msgs.msg import Clock
 
+from .node_params import NodeConfigError, declare_checked
 from .params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
 from .rig import Rig
 
@@ -69,18 +69,6 @@ STARTUP_TIMEOUT = 60.0   # s wall the plant waits for the answer to sample 0 in 
 PROGRESS_PERIOD = 0.5    # s wall between progress lines on stdout (parameter progress)
 
 MODES = ('lockstep', 'realtime')
-
-
-class NodeConfigError(Exception):
-    """A parameter is invalid at start-up; the message is one line naming it."""
-
-
-def _float_range(lo: float, hi: float) -> list[FloatingPointRange]:
-    return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
-
-
-def _int_range(lo: int, hi: int) -> list[IntegerRange]:
-    return [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
 
 
 # RigParams field -> description (units). Ranges are checked by params_from_dict (> 0 / >= 0).
@@ -171,21 +159,8 @@ class PlantNode(Node):
             + (f', duration {self.duration:g} s' if self.duration > 0 else ''))
 
     # ---------------------------------------------------------------- parameters
-    def _declare(self, name, default, description, *, floats=None, ints=None, read_only=True,
-                 choices=None):
-        desc = ParameterDescriptor(description=description, read_only=read_only)
-        if floats is not None:
-            desc.floating_point_range = _float_range(*floats)
-        if ints is not None:
-            desc.integer_range = _int_range(*ints)
-        if choices is not None:
-            desc.additional_constraints = 'one of: ' + ', '.join(choices)
-        value = self.declare_parameter(name, default, desc).value
-        if isinstance(value, float) and not math.isfinite(value):
-            raise NodeConfigError(f'parameter {name}: must be finite, got {value!r}')
-        if choices is not None and value not in choices:
-            raise NodeConfigError(f'parameter {name}: must be one of {", ".join(choices)}, got {value!r}')
-        return value
+    def _declare(self, name, default, description, **kwargs):
+        return declare_checked(self, name, default, description, **kwargs)
 
     def _declare_all(self) -> None:
         params_file = self._declare('params_file', str(default_params_path()),

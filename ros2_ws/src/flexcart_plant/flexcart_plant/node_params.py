@@ -1,0 +1,36 @@
+"""Declaring node parameters with descriptors and checking them at start-up (both nodes).
+
+The only ROS-dependent helper of flexcart_plant besides plant_node; the controller node uses it too.
+"""
+from __future__ import annotations
+
+import math
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+
+class NodeConfigError(Exception):
+    """A parameter is invalid at start-up; the message is one line naming it."""
+
+
+def declare_checked(node, name, default, description, *, floats=None, ints=None, read_only=True,
+                    choices=None):
+    """Declare `name` with a descriptor (description, range, choices) and return its value.
+
+    rclpy enforces the declared ranges on overrides; NaN/inf and values outside `choices` are
+    refused here with NodeConfigError.
+    """
+    desc = ParameterDescriptor(description=description, read_only=read_only)
+    if floats is not None:
+        desc.floating_point_range = [FloatingPointRange(from_value=float(floats[0]), to_value=float(floats[1]),
+                                                        step=0.0)]
+    if ints is not None:
+        desc.integer_range = [IntegerRange(from_value=int(ints[0]), to_value=int(ints[1]), step=1)]
+    if choices is not None:
+        desc.additional_constraints = 'one of: ' + ', '.join(choices)
+    value = node.declare_parameter(name, default, desc).value
+    if isinstance(value, float) and not math.isfinite(value):
+        raise NodeConfigError(f'parameter {name}: must be finite, got {value!r}')
+    if choices is not None and value not in choices:
+        raise NodeConfigError(f'parameter {name}: must be one of {", ".join(choices)}, got {value!r}')
+    return value
