@@ -136,10 +136,11 @@ def test_controller_killed_plant_goes_to_zero_volts_within_command_timeout_and_r
         assert all(abs(v) < 2e-3 for m in late for v in m.velocity)
         assert all(math.isfinite(x) and abs(x) <= TRAVEL_HALF for m in late for x in m.position)
         x_rest = late[-1].position[-1]
-        start = probe.states[0][1].position[-1]
-        # A SIGKILLed process leaves its Fast DDS shared-memory port behind; a restarted controller
-        # can be handed the dead one's port and stop receiving after a few samples (seen when many
-        # processes were killed before on this machine). Clean the zombies, as on a real restart.
+        # The plant starts every cart at initial_position = 0 m (the encoder zero). Not the probe's
+        # first state: the probe may discover the plant only after the first controller moved the cart.
+        start = 0.0
+        # A SIGKILLed process leaves its Fast DDS shared-memory port behind: clean the zombies, as an
+        # operator would before a restart.
         subprocess.run([str(Path(sys.executable).parent / 'fastdds'), 'shm', 'clean'], capture_output=True,
                        timeout=30)
         # Restart with a new setpoint 2 cm from the start: control resumes and moves the cart there.
