@@ -196,7 +196,7 @@ def run(args) -> int:
 
     if not args.no_report:
         from . import report
-        print('\nwriting the HTML report (Part 1, Part 2, Q5) ...', flush=True)
+        print('\nwriting the HTML report (Part 1, Part 2, the ladder with the lockstep graph rung, Q5) ...', flush=True)
         ctx = report.ReportContext(params, kp=kp, kd=kd, tau=tau, step_size=args.large)
         # The report's ladder runs rung 5 (the graph in lockstep, deterministic) for both steps;
         # rung 6 (realtime) depends on the machine's load: `flexcart ladder` runs it.
