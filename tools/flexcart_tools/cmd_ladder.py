@@ -5,6 +5,7 @@ import math
 import sys
 from pathlib import Path
 
+from .cmd_simulate import check_rates
 from .errors import FlexcartError
 
 
@@ -58,13 +59,7 @@ def _check(args) -> None:
         v = getattr(args, name)
         if not (math.isfinite(v) and v >= 0):
             raise FlexcartError(f'--{name.replace("_", "-")} must be >= 0 (0 = none), got {v}')
-    for name in ('plant_rate', 'controller_rate'):
-        v = getattr(args, name)
-        if not (math.isfinite(v) and v > 0):
-            raise FlexcartError(f'--{name.replace("_", "-")} must be > 0 Hz, got {v}')
-    ratio = args.plant_rate / args.controller_rate
-    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-        raise FlexcartError('--plant-rate must be a whole multiple of --controller-rate')
+    check_rates(args)
     if args.carts is not None and args.carts < 1:
         raise FlexcartError(f'--carts must be >= 1, got {args.carts}')
 

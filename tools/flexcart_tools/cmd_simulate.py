@@ -42,6 +42,11 @@ def check_controller_args(args) -> None:
             raise FlexcartError(f'--{name.replace("_", "-")} must be > 0, got {v}')
     if args.carts is not None and args.carts < 1:
         raise FlexcartError(f'--carts must be >= 1, got {args.carts}')
+    check_rates(args)
+
+
+def check_rates(args) -> None:
+    """--plant-rate and --controller-rate: positive, the plant rate a whole multiple (lockstep D)."""
     for name in ('plant_rate', 'controller_rate'):
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):

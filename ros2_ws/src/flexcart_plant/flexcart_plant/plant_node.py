@@ -359,18 +359,23 @@ class PlantNode(Node):
         if not self.finished.done():
             self.finished.set_result(0)
 
+    def _start(self, now: float) -> bool:
+        """Publish sample 0 once every expected reader is matched; True when it did."""
+        if not self._ready():
+            return False
+        self.started = True
+        self.wall_start = now
+        self._publish_sample(controller_tick=True)
+        return True
+
     # ---------------------------------------------------------------- lockstep
     def _on_lockstep_watchdog(self) -> None:
         if self.finished.done():
             return
         now = time.monotonic()
         if not self.started:
-            if not self._ready():
-                return
-            self.started = True
-            self.wall_start = now
-            self._publish_sample(controller_tick=True)
-            self._await(0, now)
+            if self._start(now):
+                self._await(0, now)
             return
         self._report_progress()
         waited = now - self.pending_since
@@ -426,13 +431,8 @@ class PlantNode(Node):
             return
         now = time.monotonic()
         if not self.started:
-            if not self._ready():
-                return
-            self.started = True
-            self.wall_start = now
-            if self.progress:
+            if self._start(now) and self.progress:
                 print('progress 0.000', flush=True)
-            self._publish_sample(controller_tick=True)
             return
         # The rig's time follows the wall clock: a late timer (rclpy skips late periods) is made
         # up by stepping the samples that are due, so the plant runs at `rate` on average. More
