@@ -170,7 +170,9 @@ def test_plant_killed_controller_commands_zero_volts_after_encoder_timeout_and_s
         plant.kill()
         t_kill = time.time()
         plant.wait(5)
-        time.sleep(0.8)
+        # 2 s, not less: in 1 of ~7 full-suite runs no command reached the probe within 0.8 s of the
+        # kill (a transient stall while DDS drops the dead participant; not explained yet).
+        time.sleep(2.0)
         late = [m for _, m in probe.commands if _stamp(m) > t_kill + 0.1 + 0.1]
         assert len(late) > 50
         assert all(m.voltage == 0.0 for m in late)
