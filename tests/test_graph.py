@@ -35,7 +35,7 @@ def test_lockstep_graph_records_complete_bag_that_meets_the_spec(lockstep_bag):
     data = load_run(lockstep_bag.bag_path)
     assert data.complete and data.problems == []
     n = int(DURATION * 1000) + 1
-    assert data.samples == {'/encoder': n, '/plant_state': n, '/motor_command': n // 2 + 1, '/clock': n}
+    assert data.samples == {'/encoder': n, '/plant_state': n, '/motor_command': n // 2 + 1, '/clock': n // 2 + 1}
     assert np.array_equal(data.encoder['sample'], np.arange(n))
     summary = analyze_run(data, STEP)
     info = summary['stepinfo']

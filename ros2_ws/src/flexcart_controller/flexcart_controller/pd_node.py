@@ -31,6 +31,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from flexcart_msgs.msg import EncoderCounts, MotorCommand
 
+from flexcart_plant.direct_wait import DirectWait, alone_in_executor
 from flexcart_plant.node_params import NodeConfigError, declare_checked
 
 from .pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper
@@ -43,6 +44,10 @@ RUNTIME_PARAMETERS = ('kp', 'kd', 'setpoint')
 KP_RANGE = (-1000.0, 1000.0)     # V/m
 KD_RANGE = (-100.0, 100.0)       # V*s/m
 SETPOINT_RANGE = (-0.5, 0.5)     # m (the travel is 0.814 m)
+PHASE_TARGET = 0.5               # realtime: tick phase on the sample grid (plant periods after a sample)
+PHASE_WINDOW = 250               # realtime: ticks per phase check (0.5 s at 500 Hz)
+PHASE_TOLERANCE = 0.2            # realtime: phase error (plant periods) that moves the tick grid
+DIRECT_SLICE = 0.02              # s wall of lockstep samples taken outside the executor per callback
 
 
 def _default_resolution() -> tuple[float, int]:
@@ -73,12 +78,19 @@ class PDControllerNode(Node):
 
         self.pub = self.create_publisher(MotorCommand, 'motor_command', COMMAND_QOS)
         self.sub = self.create_subscription(EncoderCounts, 'encoder', self._on_encoder, ENCODER_QOS)
+        self.direct_encoder = DirectWait(self, self.sub)
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
 
         self.latest_counts = None          # counts of the latest encoder sample (realtime)
         self.latest_sample = 0
         self.latest_wall = None            # time.monotonic() of its arrival
+        self.latest_stamp_ns = 0           # its header stamp (ns)
         self.encoder_lost = False          # commanding 0 V for lack of samples (logged once)
+        self.phase_sum, self.phase_count = [0.0, 0.0], 0   # realtime: tick phase on the sample grid
+        self.phase_moves = 0               # times the tick grid was moved (_track_phase)
+        self.tick_t0 = None                # realtime: time.monotonic() of tick 0
+        self.ticks = 0                     # realtime: index of the next tick
+        self.skipped_ticks = 0             # realtime: ticks not run because the node was late
         self.rejected = 0                  # EncoderCounts with the wrong number of carts
         self._rejecting = False
         self.answered_sample = None        # lockstep: last sample answered, and its command
@@ -95,6 +107,10 @@ class PDControllerNode(Node):
             f'PD up: kp {self.kp:g} V/m, kd {self.kd:g} V*s/m, tau {self.tau:g} s, {self.pd_form}, '
             f'setpoint {self.setpoint:g} m, {self.rate:g} Hz, mode {self.mode}'
             + (f' (D = {self.decimation})' if self.mode == 'lockstep' else ''))
+
+    def destroy_node(self):
+        self.direct_encoder.destroy()
+        super().destroy_node()
 
     # ---------------------------------------------------------------- parameters
     def _declare(self, name, default, description, **kwargs):
@@ -178,14 +194,30 @@ class PDControllerNode(Node):
 
     def _on_encoder(self, msg: EncoderCounts) -> None:
         self._handle_encoder(msg)
-        # Take what else is already queued without a round through the executor (its
-        # per-callback cost dominates the lockstep round trip); same order, same handling.
-        for _ in range(64):
-            with self.sub.handle:
-                got = self.sub.handle.take_message(EncoderCounts, False)
+        if self.mode == 'realtime' or not alone_in_executor(self):
+            self._drain_encoder()
+            return
+        # Lockstep fast path: wait for the plant's next samples right here, for one slice of
+        # wall time, instead of one executor round per sample (see flexcart_plant.direct_wait);
+        # timers, parameter changes and /clock are served when the slice ends.
+        end = time.monotonic() + DIRECT_SLICE
+        while self.context.ok():
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+            got = self.direct_encoder.take(left)
             if got is None:
                 break
-            self._handle_encoder(got[0])
+            self._handle_encoder(got)
+
+    def _drain_encoder(self) -> None:
+        # Take what else is already queued without a round through the executor; same order,
+        # same handling.
+        for _ in range(64):
+            got = self.direct_encoder.take(0.0)
+            if got is None:
+                break
+            self._handle_encoder(got)
 
     def _handle_encoder(self, msg: EncoderCounts) -> None:
         if not self._accept(msg):
@@ -194,6 +226,7 @@ class PDControllerNode(Node):
             self.latest_counts = msg.counts
             self.latest_sample = msg.sample
             self.latest_wall = time.monotonic()
+            self.latest_stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             return
         k = msg.sample
         if k % self.decimation != 0:
@@ -234,9 +267,44 @@ class PDControllerNode(Node):
             self.deferred = []
 
     # ---------------------------------------------------------------- realtime
+    # The ticks are a grid on the steady clock, tick i at tick_t0 + i / rate, counted like the
+    # plant counts its samples: the rclpy timer (at `rate`) runs the tick that is due, late
+    # ticks are skipped (and counted), never bunched. Alone in its executor the node then stays
+    # in the callback for a slice of wall time, sleeping until each tick in a wait on `encoder`
+    # (taking samples the moment they arrive) rather than one executor round per sample.
     def _on_timer(self) -> None:
         now = time.monotonic()
-        stale = self.latest_wall is None or now - self.latest_wall > self.encoder_timeout
+        if self.tick_t0 is None:
+            self.tick_t0 = now
+        self._run_due_tick(now)
+        if not alone_in_executor(self):
+            return
+        end = now + DIRECT_SLICE
+        while self.context.ok():
+            due_at = self.tick_t0 + self.ticks / self.rate
+            if due_at > end:
+                break
+            while (left := due_at - time.monotonic()) > 0:
+                msg = self.direct_encoder.take(left)
+                if msg is None:
+                    break              # the tick is due (or Ctrl-C: the executor sees it next)
+                self._handle_encoder(msg)
+            self._run_due_tick(time.monotonic())
+
+    def _run_due_tick(self, now: float) -> None:
+        index = int((now - self.tick_t0) * self.rate)    # the latest tick that is due
+        if index < self.ticks:
+            return
+        if index > self.ticks:
+            self.skipped_ticks += index - self.ticks
+        self.ticks = index + 1
+        self._tick()
+
+    def _tick(self) -> None:
+        # The freshest sample: one that arrived since the executor last ran the encoder callback
+        # would otherwise wait for the next tick.
+        self._drain_encoder()
+        stale = self.latest_wall is None or time.monotonic() - self.latest_wall > self.encoder_timeout
         if stale:
             if not self.encoder_lost:
                 self.get_logger().warning(
@@ -248,12 +316,43 @@ class PDControllerNode(Node):
                 self.get_logger().info('encoder samples again: control resumes')
                 self.encoder_lost = False
             u = self.pd.update(self._reference(), self.latest_counts[-1] * self.encoder_resolution)
+        now = self.get_clock().now()
         cmd = MotorCommand()
-        cmd.header.stamp = self.get_clock().now().to_msg()
+        cmd.header.stamp = now.to_msg()
         cmd.voltage = float(u)
         cmd.sample = int(self.latest_sample)
         self.pub.publish(cmd)
         self.commands_sent += 1
+        if not stale:
+            self._track_phase(now.nanoseconds)
+
+    def _track_phase(self, now_ns: int) -> None:
+        """Keep the ticks half a plant period after the plant's samples.
+
+        At an arbitrary phase a tick finds the newest sample anywhere between 0 and one plant
+        period old (plus transport), and a tick that races a sample's arrival often uses the one
+        before. The samples' stamps say when the plant took them (same host, same system clock as
+        this node's stamps), so each tick measures its phase on the plant's sample grid,
+        (now - stamp of the newest sample) mod the plant period. Every PHASE_WINDOW ticks the
+        circular mean of those phases is compared with PHASE_TARGET (half a period: measured
+        best, as later only waits longer for the same late samples); more than PHASE_TOLERANCE
+        of a period off, the tick grid moves later by the difference (mod one plant period).
+        The rate stays `rate`: only the phase moves. (On two hosts with offset clocks this
+        settles on some phase: no worse than none.)
+        """
+        period_ns = 1e9 / self.plant_rate
+        angle = 2.0 * math.pi * ((now_ns - self.latest_stamp_ns) % period_ns) / period_ns
+        self.phase_sum[0] += math.cos(angle)
+        self.phase_sum[1] += math.sin(angle)
+        self.phase_count += 1
+        if self.phase_count < PHASE_WINDOW:
+            return
+        mean = (math.atan2(self.phase_sum[1], self.phase_sum[0]) / (2.0 * math.pi)) % 1.0  # periods
+        self.phase_sum, self.phase_count = [0.0, 0.0], 0
+        error = mean - PHASE_TARGET
+        if abs(error) > PHASE_TOLERANCE:
+            self.tick_t0 += ((-error) % 1.0) / self.plant_rate
+            self.phase_moves += 1
 
 
 def main(args=None) -> int:

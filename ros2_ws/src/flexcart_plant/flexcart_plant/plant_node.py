@@ -7,7 +7,8 @@ state into EncoderCounts (what the Q4 counters count) and PlantState (ground tru
 Topics (relative, so `--ros-args -r __ns:=/rig2` runs a second rig):
     encoder (flexcart_msgs/EncoderCounts)   published every plant step (1 kHz default)
     plant_state (flexcart_msgs/PlantState)  published every plant step
-    /clock (rosgraph_msgs/Clock)            lockstep only: the plant owns time
+    /clock (rosgraph_msgs/Clock)            lockstep only: the plant owns time; once per controller
+                                            tick (every D-th sample) and at the last sample
     motor_command (flexcart_msgs/MotorCommand)  subscribed
 
 Modes:
@@ -42,6 +43,7 @@ import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.clock import Clock as RclpyClock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -51,6 +53,7 @@ from rclpy.task import Future
 from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
 from rosgraph_msgs.msg import Clock
 
+from .direct_wait import DirectWait, alone_in_executor
 from .node_params import NodeConfigError, declare_checked
 from .params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
 from .rig import Rig
@@ -67,6 +70,7 @@ ACK_TIMEOUT = 0.5
 MAX_CATCH_UP = 50       # realtime: most plant steps made up in one timer callback
 STARTUP_TIMEOUT = 60.0   # s wall the plant waits for the answer to sample 0 in lockstep
 PROGRESS_PERIOD = 0.5    # s wall between progress lines on stdout (parameter progress)
+DIRECT_SLICE = 0.02      # s wall of lockstep hand-offs outside the executor per command callback
 
 MODES = ('lockstep', 'realtime')
 
@@ -122,6 +126,7 @@ class PlantNode(Node):
                           if self.mode == 'lockstep' else None)
         self.sub_command = self.create_subscription(MotorCommand, 'motor_command', self._on_command,
                                                     COMMAND_QOS)
+        self.direct_command = DirectWait(self, self.sub_command)
 
         # Command state.
         self.command = 0.0                 # last accepted command (V), before D/A
@@ -149,7 +154,10 @@ class PlantNode(Node):
 
         self.declared_subscriber_wait = self.wait_subscribers
         if self.mode == 'realtime':
-            self.timer = self.create_timer(self.dt, self._on_realtime_tick)
+            # Steady clock: the samples follow time.monotonic() (see _on_realtime_tick), and so
+            # does the controller's timer, so a system clock step moves neither.
+            self.timer = self.create_timer(self.dt, self._on_realtime_tick,
+                                           clock=RclpyClock(clock_type=ClockType.STEADY_TIME))
         else:
             self.timer = self.create_timer(min(self.republish_period, 0.01), self._on_lockstep_watchdog)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -157,6 +165,10 @@ class PlantNode(Node):
             f'plant up: {p.n_carts} carts, mode {self.mode}, {self.rate:g} Hz'
             + (f', controller {self.controller_rate:g} Hz (D = {self.decimation})' if self.mode == 'lockstep' else '')
             + (f', duration {self.duration:g} s' if self.duration > 0 else ''))
+
+    def destroy_node(self):
+        self.direct_command.destroy()
+        super().destroy_node()
 
     # ---------------------------------------------------------------- parameters
     def _declare(self, name, default, description, **kwargs):
@@ -237,6 +249,23 @@ class PlantNode(Node):
 
     # ---------------------------------------------------------------- commands
     def _on_command(self, msg: MotorCommand) -> None:
+        self._handle_command(msg)
+        if self.mode != 'lockstep' or not alone_in_executor(self):
+            return
+        # Lockstep fast path: wait for the next answers right here, for one slice of wall time,
+        # instead of one executor round per tick (see direct_wait.py). The watchdog and the
+        # parameter services run again when the slice ends or an answer is late.
+        end = time.monotonic() + DIRECT_SLICE
+        while self.pending is not None and not self.finished.done() and self.context.ok():
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+            nxt = self.direct_command.take(left)
+            if nxt is None:
+                break
+            self._handle_command(nxt)
+
+    def _handle_command(self, msg: MotorCommand) -> None:
         v = msg.voltage
         if not math.isfinite(v):
             self.rejected += 1
@@ -273,7 +302,7 @@ class PlantNode(Node):
                 and (self.pub_clock is None or self.pub_clock.get_subscription_count() >= w - 1))
 
     def _sample_messages(self, *, controller_tick: bool):
-        """(Clock or None, PlantState, EncoderCounts or None) of the current sample.
+        """(PlantState, EncoderCounts or None) of the current sample.
 
         The encoder message is None when the sample is dropped (drop_probability); in lockstep a
         dropped controller-tick sample is still sent, as the handshake, with the counts the
@@ -286,11 +315,6 @@ class PlantNode(Node):
         else:
             stamp = self.get_clock().now().to_msg()
             stamp_sec, stamp_nsec = stamp.sec, stamp.nanosec
-        clk = None
-        if self.pub_clock is not None:
-            clk = Clock()
-            clk.clock.sec, clk.clock.nanosec = stamp_sec, stamp_nsec
-
         st = PlantState()
         st.header.stamp.sec, st.header.stamp.nanosec = stamp_sec, stamp_nsec
         st.sample = int(s.sample)
@@ -310,7 +334,7 @@ class PlantNode(Node):
         if drop:
             self.dropped += 1
             if self.mode == 'realtime' or not controller_tick:
-                return clk, st, None
+                return st, None
             if self.last_published_counts is not None:
                 counts = self.last_published_counts
         enc = EncoderCounts()
@@ -319,20 +343,28 @@ class PlantNode(Node):
         enc.counts = counts
         self.last_published_counts = counts
         self._last_encoder_msg = enc
-        return clk, st, enc
+        return st, enc
 
     def _publish(self, batch) -> None:
-        """Publish sample messages, the controller's critical path first: the encoder sample of
-        the tick (the last of the batch, which the controller answers) goes out before the
-        off-tick ones and before /clock and plant_state, so the controller computes while the
-        plant publishes the rest. Order within a tick carries no information (every message has
-        its sample index and stamp)."""
-        encoders = [enc for _, _, enc in batch if enc is not None]
+        """Publish the messages of a batch of samples (one controller tick), the controller's
+        critical path first: the encoder sample of the tick (the last of the batch, which the
+        controller answers) goes out before the off-tick ones and before /clock and plant_state,
+        so the controller computes while the plant publishes the rest. Order within a tick
+        carries no information (every message has its sample index and stamp).
+
+        /clock goes out once per batch, at the batch's last sample: sim time advances in steps of
+        one controller period (2 ms), the resolution anything reading /clock can act on (the
+        controller runs at that rate; the plant itself is stepped by the handshake, not by
+        /clock). Half the messages of publishing it every sample, which the round trip pays for
+        in three processes."""
+        encoders = [enc for _, enc in batch if enc is not None]
         for enc in encoders[::-1]:
             self.pub_encoder.publish(enc)
-        for clk, st, _ in batch:
-            if clk is not None:
-                self.pub_clock.publish(clk)
+        if self.pub_clock is not None:
+            clk = Clock()
+            clk.clock = batch[-1][0].header.stamp
+            self.pub_clock.publish(clk)
+        for st, _ in batch:
             self.pub_state.publish(st)
 
     def _publish_sample(self, *, controller_tick: bool) -> None:
@@ -434,6 +466,28 @@ class PlantNode(Node):
             if self._start(now) and self.progress:
                 print('progress 0.000', flush=True)
             return
+        self._step_due(now)
+        if self.finished.done() or not alone_in_executor(self):
+            return
+        # Realtime fast path: for one slice of wall time, sleep until each sample is due in a
+        # wait on motor_command (taking commands the moment they arrive) instead of one executor
+        # round per sample: the samples go out on time (less period jitter, fresher samples for
+        # the controller) and the executor overhead is paid once per slice. Parameters and the
+        # rest are served when the slice ends.
+        end = now + DIRECT_SLICE
+        while not self.finished.done() and self.context.ok():
+            due_at = self.wall_start + (self.rig.sample + 1) / self.rate
+            if due_at > end:
+                break
+            while (left := due_at - time.monotonic()) > 0:
+                msg = self.direct_command.take(left)
+                if msg is None:
+                    break              # the sample is due (or Ctrl-C: the executor sees it next)
+                self._handle_command(msg)
+            self._step_due(time.monotonic())
+        self._report_progress()
+
+    def _step_due(self, now: float) -> None:
         # The rig's time follows the wall clock: a late timer (rclpy skips late periods) is made
         # up by stepping the samples that are due, so the plant runs at `rate` on average. More
         # than MAX_CATCH_UP behind (the process was stalled) the backlog is dropped and counted.
@@ -455,6 +509,7 @@ class PlantNode(Node):
                 self._finish()
                 return
         self._report_progress()
+
 
 def main(args=None) -> int:
     rclpy.init(args=args)
