@@ -1,14 +1,17 @@
 """Benchmark of the node graph (separate processes, Fast DDS on loopback).
 
 Lockstep (1 kHz plant / 500 Hz controller): simulated seconds per wall second with and
-without the recorder (target >= 3x, aim 10x), CPU per process, and the pure compute cost
-per controller tick (Rig.step x2 + DiscretePD.update) to show where the time goes.
+without the recorder (target >= 3x, aim 10x), each run --repeats times (the figures move by
++-15 % between runs on this 2-core VM; the median is the figure), CPU per process, and where
+the time of one controller tick goes: the pure compute (Rig.step x2 + DiscretePD.update), the
+plant's message building and publishing measured in this process without subscribers, and
+what is left, which is the middleware: delivery to the other processes and their wake-ups.
 Realtime: achieved rates of encoder and motor_command (target within 1 %), period jitter
 p50/p99, encoder-to-command age p50/p99 (MotorCommand stamp minus the stamp of the encoder
 sample it was computed from: transport latency plus the wait for the 500 Hz timer), messages
 lost (sample gaps), CPU per process.
 
-    python bench/bench_graph.py [--lockstep-seconds 10] [--realtime-seconds 60]
+    python bench/bench_graph.py [--lockstep-seconds 10] [--repeats 3] [--realtime-seconds 60]
 """
 import argparse
 import sys
@@ -41,21 +44,57 @@ def compute_cost(ticks: int = 5000) -> float:
     return (time.perf_counter() - t0) / ticks
 
 
-def lockstep(seconds: float, bag: Path | None) -> None:
-    r = run_graph(KP, KD, STEP, seconds, mode='lockstep', bag=bag, progress=False)
-    if not r.ok:
-        print(f'  lockstep run failed: {r.failed}: {r.message}')
-        return
-    speed = r.sim_time / r.sim_wall_time
-    ticks = r.sim_time * 500
-    cpu = ', '.join(f'{k} {v:.2f} s ({100 * v / r.wall_time:.0f} %)' for k, v in r.cpu_seconds.items())
-    print(f'  {"with" if bag else "without"} recorder: {r.sim_time:g} sim s in {r.sim_wall_time:.2f} wall s '
-          f'(first to last sample) = {speed:.2f}x real time; {1e3 * r.sim_wall_time / ticks:.3f} ms wall per '
-          f'controller tick; {r.wall_time:.2f} s with start-up and shutdown')
-    print(f'    CPU (incl. start-up ~0.5 s each): {cpu}')
-    if bag:
-        d = load_run(bag)
-        print(f'    bag: {d.samples}, complete {d.complete}, problems {d.problems or "none"}')
+def plant_side_costs(n: int = 3000) -> dict:
+    """Wall s, in this process, of what the plant does per sample besides waiting: a rig step,
+    building the sample's messages, publishing encoder and plant_state with no subscriber."""
+    import rclpy
+    from flexcart_plant.plant_node import PlantNode
+    rclpy.init()
+    node = PlantNode()
+    try:
+        out = {}
+        t0 = time.perf_counter()
+        for _ in range(n):
+            node.rig.step(1.0)
+        out['rig step'] = (time.perf_counter() - t0) / n
+        t0 = time.perf_counter()
+        for _ in range(n):
+            st, enc = node._sample_messages(controller_tick=True)
+        out['build messages'] = (time.perf_counter() - t0) / n
+        t0 = time.perf_counter()
+        for _ in range(n):
+            node.pub_encoder.publish(enc)
+            node.pub_state.publish(st)
+        out['publish encoder + plant_state, no subscriber'] = (time.perf_counter() - t0) / n
+        return out
+    finally:
+        node.destroy_node()
+        rclpy.shutdown()
+
+
+def lockstep(seconds: float, bag_dir: Path | None, repeats: int) -> float | None:
+    speeds = []
+    for i in range(repeats):
+        bag = bag_dir / f'lockstep-{i}' if bag_dir else None
+        r = run_graph(KP, KD, STEP, seconds, mode='lockstep', bag=bag, progress=False)
+        if not r.ok:
+            print(f'  lockstep run failed: {r.failed}: {r.message}')
+            return None
+        speed = r.sim_time / r.sim_wall_time
+        speeds.append(speed)
+        ticks = r.sim_time * 500
+        cpu = ', '.join(f'{k} {v:.2f} s ({100 * v / r.wall_time:.0f} %)' for k, v in r.cpu_seconds.items())
+        print(f'  {"with" if bag else "without"} recorder: {r.sim_time:g} sim s in {r.sim_wall_time:.2f} wall s '
+              f'(first to last sample) = {speed:.2f}x real time; {1e3 * r.sim_wall_time / ticks:.3f} ms wall per '
+              f'controller tick; {r.wall_time:.2f} s with start-up and shutdown')
+        print(f'    CPU (incl. start-up ~0.5 s each): {cpu}')
+        if bag:
+            d = load_run(bag)
+            print(f'    bag: {d.samples}, complete {d.complete}, problems {d.problems or "none"}')
+    median = float(np.median(speeds))
+    print(f'  => {"with" if bag_dir else "without"} recorder: median {median:.2f}x real time '
+          f'(min {min(speeds):.2f}x, max {max(speeds):.2f}x, {repeats} runs)')
+    return median
 
 
 def _period_stats(stamps_s: np.ndarray, nominal: float) -> str:
@@ -96,15 +135,27 @@ def realtime(seconds: float, bag: Path) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument('--lockstep-seconds', type=float, default=10.0)
+    ap.add_argument('--repeats', type=int, default=3)
     ap.add_argument('--realtime-seconds', type=float, default=60.0)
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix='flexcart-bench-graph-'))
     cost = compute_cost()
     print(f'pure compute per controller tick (2 rig steps + PD): {1e6 * cost:.1f} us '
           f'(alone it would run {2e-3 / cost:.0f}x real time)')
-    print('lockstep 1 kHz / 500 Hz:')
-    lockstep(args.lockstep_seconds, None)
-    lockstep(args.lockstep_seconds, tmp / 'lockstep')
+    plant = plant_side_costs()
+    print('plant, per sample, in this process: ' + ', '.join(f'{k} {1e6 * v:.1f} us' for k, v in plant.items()))
+    if args.lockstep_seconds > 0:
+        print('lockstep 1 kHz / 500 Hz:')
+        lockstep(args.lockstep_seconds, None, args.repeats)
+        median = lockstep(args.lockstep_seconds, tmp, args.repeats)
+        if median:
+            tick = 2e-3 / median
+            own = 2 * sum(plant.values()) + cost / 2
+            print(f'  where a controller tick goes (with recorder, median): {1e3 * tick:.3f} ms wall; the '
+                  f'plant\'s own Python for 2 samples + the PD {1e3 * own:.3f} ms; the rest '
+                  f'({1e3 * (tick - own):.3f} ms) is middleware: 10 deliveries a tick (encoder x2 to 2 '
+                  f'readers, plant_state x2, /clock x2 readers, motor_command x2 readers) and the '
+                  f'wake-ups of 3 processes sharing 2 cores')
     if args.realtime_seconds > 0:
         print(f'realtime {args.realtime_seconds:g} s:')
         realtime(args.realtime_seconds, tmp / 'realtime')

@@ -35,6 +35,7 @@ MSG_TYPES = {
 DEFAULT_TOPICS = tuple(MSG_TYPES)
 CUSTOM_MSGS = ('EncoderCounts', 'MotorCommand', 'PlantState')
 _STAMP = struct.Struct('<iI')
+CATCH_UP_BATCH = 200   # messages in one take that mean the recorder is behind: take again at once
 
 
 def msg_dir() -> Path:
@@ -160,7 +161,7 @@ def _message_class(msgtype: str):
 
 
 def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], namespace: str = '',
-        poll_period: float = 0.005) -> int:
+        poll_period: float = 0.02) -> int:
     import rclpy
     from rclpy.node import Node
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -212,8 +213,9 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
         # Poll instead of waking per message: the middleware queues what arrives (keep-all) and
         # the recorder takes it in batches, ~1/poll_period wake-ups a second instead of one per
         # message (3,500 a simulated second), which leaves the CPU to the plant and controller.
+        # Only a large batch (the recorder is behind) is followed by another take at once.
         while not stop['flag']:
-            if not take_all():
+            if take_all() < CATCH_UP_BATCH:
                 time.sleep(poll_period)
             if time.monotonic() - last_flush >= flush_interval:
                 rec.flush()
@@ -252,8 +254,8 @@ def main(argv=None) -> int:
                         help='seconds between commits; a SIGKILL loses at most this much (default 0.5)')
     parser.add_argument('--meta', action='append', metavar='KEY=VALUE',
                         help='run description stored in the bag metadata custom_data')
-    parser.add_argument('--poll-period', type=float, default=0.005,
-                        help='seconds between takes when nothing is queued (default 0.005)')
+    parser.add_argument('--poll-period', type=float, default=0.02,
+                        help='seconds between takes when little is queued (default 0.02)')
     parser.add_argument('--namespace', default='', help='namespace of the rig (relative topics resolve in it)')
     args = parser.parse_args(argv)
     bag = Path(args.bag)
