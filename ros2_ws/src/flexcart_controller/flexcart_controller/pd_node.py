@@ -7,14 +7,19 @@ Topics (relative): subscribes `encoder` (flexcart_msgs/EncoderCounts), publishes
 `motor_command` (flexcart_msgs/MotorCommand).
 
 Modes:
-    realtime  a wall timer at `rate` computes u from the latest encoder sample; no sample for
-              `encoder_timeout` (s) -> 0 V, logged once (and again when samples come back).
+    realtime  ticks on a grid at `rate` on the steady clock (an rclpy timer runs the due tick;
+              a late one is skipped, never bunched) compute u from the latest encoder sample;
+              the grid's phase is kept half a plant period after the plant's samples
+              (_track_phase). No sample for `encoder_timeout` (s) -> 0 V, logged once (and again
+              when samples come back).
     lockstep  every encoder sample k with k % D == 0 (D = plant_rate / rate) is answered with
               MotorCommand.sample = k, computed from that sample's counts: exactly the offline loop
               `if k % D == 0: u = pd.update(r, counts[-1] * resolution)`. A duplicate of a sample
               already answered is answered again with the same voltage (no second PD update), so
               the plant may re-publish a pending sample safely.
 Run-time changes (validated, the old value kept on refusal): kp, kd, setpoint.
+Alone in its executor the node waits for samples outside the executor for 20 ms slices
+(flexcart_plant.direct_wait); a parameter change then takes effect within one slice.
 """
 from __future__ import annotations
 
@@ -26,6 +31,7 @@ import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -369,6 +375,11 @@ def main(args=None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except _rclpy.RCLError:
+        # Ctrl-C shuts the context down from the signal handler, possibly between a callback's
+        # check and its publish ("publisher's context is invalid"): a clean stop, not a crash.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()

@@ -12,7 +12,9 @@ Topics (relative, so `--ros-args -r __ns:=/rig2` runs a second rig):
     motor_command (flexcart_msgs/MotorCommand)  subscribed
 
 Modes:
-    realtime  a wall-clock timer at `rate` steps the rig with the latest command; a command older
+    realtime  sample k is due at start + k / rate on the steady clock; a timer steps the due
+              samples with the latest command (then, alone in its executor, the node sleeps until
+              each next sample in a wait on motor_command for a 20 ms slice); a command older
               than `command_timeout` (s) drives the amplifier to 0 V, as the real rig does.
     lockstep  sample k = state after k plant steps. At each controller tick (k % D == 0,
               D = rate / controller_rate) the plant publishes sample k and waits for the
@@ -43,6 +45,7 @@ import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.clock import Clock as RclpyClock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
@@ -531,6 +534,11 @@ def main(args=None) -> int:
         code = int(node.finished.result() or 0) if node.finished.done() else 0
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
+    except _rclpy.RCLError:
+        # Ctrl-C shuts the context down from the signal handler, possibly between a callback's
+        # check and its publish ("publisher's context is invalid"): a clean stop, not a crash.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()
