@@ -206,15 +206,7 @@ class PDControllerNode(Node):
         # Lockstep fast path: wait for the plant's next samples right here, for one slice of
         # wall time, instead of one executor round per sample (see flexcart_plant.direct_wait);
         # timers, parameter changes and /clock are served when the slice ends.
-        end = time.monotonic() + DIRECT_SLICE
-        while self.context.ok():
-            left = end - time.monotonic()
-            if left <= 0:
-                break
-            got = self.direct_encoder.take(left)
-            if got is None:
-                break
-            self._handle_encoder(got)
+        self.direct_encoder.take_until(time.monotonic() + DIRECT_SLICE, self._handle_encoder)
 
     def _drain_encoder(self) -> None:
         # Take what else is already queued without a round through the executor; same order,
@@ -290,11 +282,7 @@ class PDControllerNode(Node):
             due_at = self.tick_t0 + self.ticks / self.rate
             if due_at > end:
                 break
-            while (left := due_at - time.monotonic()) > 0:
-                msg = self.direct_encoder.take(left)
-                if msg is None:
-                    break              # the tick is due (or Ctrl-C: the executor sees it next)
-                self._handle_encoder(msg)
+            self.direct_encoder.take_until(due_at, self._handle_encoder)
             self._run_due_tick(time.monotonic())
 
     def _run_due_tick(self, now: float) -> None:

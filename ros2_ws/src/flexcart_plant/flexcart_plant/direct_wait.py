@@ -14,6 +14,8 @@ executor (the node tests do that) would otherwise wait for each other until the 
 """
 from __future__ import annotations
 
+import time
+
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerGuardCondition
 
@@ -53,6 +55,15 @@ class DirectWait:
             if self._sub.handle.pointer not in ws.get_ready_entities('subscription'):
                 return None
         return self._take()
+
+    def take_until(self, deadline: float, handle) -> None:
+        """handle(msg) for every message that arrives before `deadline` (time.monotonic());
+        returns at the deadline, or at once on Ctrl-C."""
+        while (left := deadline - time.monotonic()) > 0:
+            msg = self.take(left)
+            if msg is None:
+                return
+            handle(msg)
 
     def destroy(self) -> None:
         self._sigint.destroy()

@@ -482,11 +482,7 @@ class PlantNode(Node):
             due_at = self.wall_start + (self.rig.sample + 1) / self.rate
             if due_at > end:
                 break
-            while (left := due_at - time.monotonic()) > 0:
-                msg = self.direct_command.take(left)
-                if msg is None:
-                    break              # the sample is due (or Ctrl-C: the executor sees it next)
-                self._handle_command(msg)
+            self.direct_command.take_until(due_at, self._handle_command)
             self._step_due(time.monotonic())
         self._report_progress()
 
