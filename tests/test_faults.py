@@ -239,10 +239,11 @@ def test_two_graphs_on_one_domain_in_different_namespaces_do_not_cross_talk(tmp_
 
 def test_realtime_nodes_stop_cleanly_on_sigint_mid_run():
     """Ctrl-C lands while the nodes publish at 1 kHz / 500 Hz: exit code 0 and no traceback.
-    (rclpy shuts the context down from the signal handler, so a publish already under way
-    failed with "publisher's context is invalid"; before the fix 2 of 4 such stops did.)"""
+    With rclpy's signal handler (it shuts the context down from inside the handler) about one
+    stop in six failed: RCLError "publisher's context is invalid", RuntimeError "Unable to
+    convert call argument" in a take, or a SIGSEGV destroying the node (node_main.py)."""
     env = {k: v for k, v in _env().items() if not k.startswith(('RMW_FASTRTPS', 'FASTRTPS', 'FASTDDS'))}
-    for round_ in range(4):
+    for round_ in range(6):
         # As `ros2 run` starts them: Fast DDS defaults (asynchronous publication).
         controller = subprocess.Popen([str(CONTROLLER_EXE), '--ros-args', '-p', 'mode:=realtime', '-p',
                                        'wait_subscribers:=0'], env=env, stdout=subprocess.PIPE,
@@ -250,13 +251,14 @@ def test_realtime_nodes_stop_cleanly_on_sigint_mid_run():
         plant = subprocess.Popen([str(PLANT_EXE), '--ros-args', '-p', 'mode:=realtime', '-p',
                                   'wait_subscribers:=1'], env=env, stdout=subprocess.PIPE,
                                  stderr=subprocess.STDOUT, text=True)
-        time.sleep(1.5 + 0.1 * round_)
+        time.sleep(1.0 + 0.1 * round_)
         for proc in (plant, controller):
             proc.send_signal(signal.SIGINT)
         for name, proc in (('plant', plant), ('controller', controller)):
             try:
                 proc.wait(10)
             except subprocess.TimeoutExpired:
-                proc.kill()
+                proc.kill()                # hung on the signal: fails below (returncode -9)
+                proc.wait(5)
             out = proc.stdout.read()
             assert proc.returncode == 0 and 'Traceback' not in out, f'{name}, round {round_}:\n{out[-2000:]}'

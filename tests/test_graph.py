@@ -35,7 +35,12 @@ def test_lockstep_graph_records_complete_bag_that_meets_the_spec(lockstep_bag):
     data = load_run(lockstep_bag.bag_path)
     assert data.complete and data.problems == []
     n = int(DURATION * 1000) + 1
-    assert data.samples == {'/encoder': n, '/plant_state': n, '/motor_command': n // 2 + 1, '/clock': n // 2 + 1}
+    # A sample the controller has not answered within republish_period (0.5 s wall: discovery
+    # on a loaded machine) is published again and answered again; load_run keeps one of each.
+    extra = data.samples['/encoder'] - n
+    assert 0 <= extra <= 10
+    assert data.samples == {'/encoder': n + extra, '/plant_state': n, '/motor_command': n // 2 + 1 + extra,
+                            '/clock': n // 2 + 1}
     assert np.array_equal(data.encoder['sample'], np.arange(n))
     summary = analyze_run(data, STEP)
     info = summary['stepinfo']

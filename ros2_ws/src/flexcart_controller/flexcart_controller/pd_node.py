@@ -30,14 +30,13 @@ import time
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from flexcart_msgs.msg import EncoderCounts, MotorCommand
 
 from flexcart_plant.direct_wait import DirectWait, alone_in_executor
+from flexcart_plant.node_main import run_node
 from flexcart_plant.node_params import NodeConfigError, declare_checked
 
 from .pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper
@@ -350,29 +349,7 @@ class PDControllerNode(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        try:
-            node = PDControllerNode()
-        except NodeConfigError as exc:
-            print(f'pd_controller: error: {exc}', file=sys.stderr, flush=True)
-            return 2
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except _rclpy.RCLError:
-        # Ctrl-C shuts the context down from the signal handler, possibly between a callback's
-        # check and its publish ("publisher's context is invalid"): a clean stop, not a crash.
-        if rclpy.ok():
-            raise
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(PDControllerNode, 'pd_controller', args)
 
 
 if __name__ == '__main__':

@@ -31,21 +31,30 @@ class DirectWait:
 
     def __init__(self, node, subscription):
         self._sub = subscription
+        self._context = node.context
         self._sigint = SignalHandlerGuardCondition(context=node.context)
-        # 1 subscription, 1 guard condition, no timers/clients/services/events.
-        self._wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, node.context.handle)
 
     def _take(self):
-        with self._sub.handle:
-            got = self._sub.handle.take_message(self._sub.msg_type, self._sub.raw)
+        try:
+            with self._sub.handle:
+                got = self._sub.handle.take_message(self._sub.msg_type, self._sub.raw)
+        except RuntimeError:
+            # Ctrl-C shuts the context down from the signal handler; a take under way then fails
+            # ("Unable to convert call argument"): that is the stop, not an error.
+            if self._context.ok():
+                raise
+            return None
         return None if got is None else got[0]
 
     def take(self, timeout_s: float):
         msg = self._take()             # already queued: no wait at all
-        if msg is not None or timeout_s <= 0:
+        if msg is not None or timeout_s <= 0 or not self._context.ok():
             return msg
-        ws = self._wait_set
-        with self._sub.handle, self._sigint.handle:
+        # A wait set per wait, holding the context, as the executor does: one kept across waits
+        # could outlive a context that Ctrl-C shut down (it crashed the process once in 12 stops).
+        with self._sub.handle, self._sigint.handle, self._context.handle:
+            # 1 subscription, 1 guard condition, no timers/clients/services/events.
+            ws = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, self._context.handle)
             ws.clear_entities()
             ws.add_subscription(self._sub.handle)
             ws.add_guard_condition(self._sigint.handle)

@@ -44,8 +44,6 @@ import time
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.clock import Clock as RclpyClock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
@@ -57,6 +55,7 @@ from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
 from rosgraph_msgs.msg import Clock
 
 from .direct_wait import DirectWait, alone_in_executor
+from .node_main import run_node
 from .node_params import NodeConfigError, declare_checked
 from .params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
 from .rig import Rig
@@ -511,35 +510,7 @@ class PlantNode(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        try:
-            node = PlantNode()
-        except NodeConfigError as exc:
-            print(f'plant_node: error: {exc}', file=sys.stderr, flush=True)
-            return 2
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        # spin_once in a loop, not spin_until_future_complete: with a 1 kHz timer the latter grows
-        # the process by ~12 MiB/min in rclpy 7.1.6 (measured by bench/bench_soak.py; a bare 1 kHz
-        # timer node: +3.0 MiB in 15 s with it, +0.0 MiB with spin_once).
-        while rclpy.ok() and not node.finished.done():
-            executor.spin_once(timeout_sec=0.1)
-        code = int(node.finished.result() or 0) if node.finished.done() else 0
-    except (KeyboardInterrupt, ExternalShutdownException):
-        code = 0
-    except _rclpy.RCLError:
-        # Ctrl-C shuts the context down from the signal handler, possibly between a callback's
-        # check and its publish ("publisher's context is invalid"): a clean stop, not a crash.
-        if rclpy.ok():
-            raise
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return run_node(PlantNode, 'plant_node', args)
 
 
 if __name__ == '__main__':

@@ -1,0 +1,49 @@
+"""The process main of the node executables (plant_node, pd_controller).
+
+Signals: a SIGINT/SIGTERM only sets a flag here; the spin loop ends within one spin_once
+(0.1 s) or one fast-path slice (20 ms), then the node is destroyed and rclpy shut down, in that
+order. rclpy's own handler shuts the context down from inside the signal handler instead, under
+whatever the node is doing: a callback publishing or taking at that moment failed (RCLError
+"publisher's context is invalid", RuntimeError "Unable to convert call argument") and
+destroying the node afterwards crashed in destroy_publisher (SIGSEGV) about once in 25 stops.
+"""
+from __future__ import annotations
+
+import signal
+import sys
+
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
+
+from .node_params import NodeConfigError
+
+
+def run_node(factory, prog: str, args=None) -> int:
+    """Create the node with factory() and spin it until a signal or node.finished; exit code."""
+    stop = []
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda s, frame: stop.append(s))
+    node = None
+    try:
+        try:
+            node = factory()
+        except NodeConfigError as exc:
+            print(f'{prog}: error: {exc}', file=sys.stderr, flush=True)
+            return 2
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        finished = getattr(node, 'finished', None)   # the plant ends after `duration`
+        # spin_once in a loop, not spin_until_future_complete: with a 1 kHz timer the latter grows
+        # the process by ~12 MiB/min in rclpy 7.1.6 (measured by bench/bench_soak.py; a bare 1 kHz
+        # timer node: +3.0 MiB in 15 s with it, +0.0 MiB with spin_once).
+        while not stop and rclpy.ok() and not (finished is not None and finished.done()):
+            executor.spin_once(timeout_sec=0.1)
+        if finished is not None and finished.done():
+            return int(finished.result() or 0)
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
