@@ -33,6 +33,12 @@ class DirectWait:
         self._sub = subscription
         self._context = node.context
         self._sigint = SignalHandlerGuardCondition(context=node.context)
+        # One wait set for all waits, not one per hand-off (no measurable difference either way
+        # in the lockstep speed here); each wait holds the context, and destroy() finalizes the
+        # wait set before the node goes. (The node executables shut the context down only after
+        # destroying the node: node_main.py.)
+        # 1 subscription, 1 guard condition, no timers/clients/services/events.
+        self._wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, node.context.handle)
 
     def _take(self):
         try:
@@ -50,11 +56,8 @@ class DirectWait:
         msg = self._take()             # already queued: no wait at all
         if msg is not None or timeout_s <= 0 or not self._context.ok():
             return msg
-        # A wait set per wait, holding the context, as the executor does: one kept across waits
-        # could outlive a context that Ctrl-C shut down (it crashed the process once in 12 stops).
+        ws = self._wait_set
         with self._sub.handle, self._sigint.handle, self._context.handle:
-            # 1 subscription, 1 guard condition, no timers/clients/services/events.
-            ws = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, self._context.handle)
             ws.clear_entities()
             ws.add_subscription(self._sub.handle)
             ws.add_guard_condition(self._sigint.handle)
@@ -75,4 +78,5 @@ class DirectWait:
             handle(msg)
 
     def destroy(self) -> None:
+        self._wait_set.destroy_when_not_in_use()
         self._sigint.destroy()
