@@ -167,6 +167,11 @@ def test_recorder_stopped_by_signal_leaves_a_complete_bag_with_every_message(tmp
     sent = _publish_for(1.0)
     proc.send_signal(sig)
     assert proc.wait(timeout=20) == 0
+    # Each recorded topic is reported once it has a publisher (the launcher waits for
+    # motor_command's before it starts the run).
+    out = proc.stdout.read()
+    for topic in ('/encoder', '/plant_state', '/motor_command'):
+        assert out.count(f'recorder: matched {topic}\n') == 1, out
     d = load_run(bag)
     assert d.complete
     assert d.samples == {'/encoder': sent, '/plant_state': sent, '/motor_command': sent}

@@ -124,6 +124,7 @@ class _Proc:
         self.first_progress = None    # wall time of the plant's first / last progress line
         self.last_progress = None
         self.ready = threading.Event()
+        self.matched: set[str] = set()   # recorder: topics it reported matched
         self.popen = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                       text=True, bufsize=1, start_new_session=True)
         self.thread = threading.Thread(target=self._pump, daemon=True)
@@ -159,6 +160,8 @@ class _Proc:
                 continue
             if line.startswith('recorder: ready'):
                 self.ready.set()
+            elif line.startswith('recorder: matched '):
+                self.matched.add(line.split(maxsplit=2)[2].strip())
             self.log.write(line)
             self.log.flush()
 
@@ -321,6 +324,22 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
         procs['controller'] = _Proc('controller', wrap('controller', [str(CONTROLLER_EXE)]
                                                        + ros_args(ctl_params, extra(controller_args))),
                                     env_of('controller'), log_dir)
+        if recording:
+            # The plant waits for its own readers (wait_subscribers); the controller's
+            # motor_command -> recorder match it cannot see. Discovery can take seconds on a
+            # loaded machine, and a realtime run would then miss its first commands in the bag.
+            command_topic = '/' + '/'.join(x for x in (namespace.strip('/'), 'motor_command') if x)
+            t0 = time.monotonic()
+            while command_topic not in procs['recorder'].matched:
+                if procs['controller'].poll() is not None:
+                    failed = 'controller'
+                    message = procs['controller'].last_line() or 'exited at start-up'
+                    raise _Abort()
+                if procs['recorder'].poll() is not None or time.monotonic() - t0 > READY_TIMEOUT:
+                    failed = 'recorder'
+                    message = procs['recorder'].last_line() or f'did not match {command_topic} within {READY_TIMEOUT:g} s'
+                    raise _Abort()
+                time.sleep(0.02)
         procs['plant'] = _Proc('plant', wrap('plant', [str(PLANT_EXE)] + ros_args(plant_params, extra(plant_args))),
                                env_of('plant'), log_dir)
         plant = procs['plant']

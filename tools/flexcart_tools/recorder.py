@@ -14,7 +14,8 @@ Bag timestamps are the messages' header stamps (/clock: its time), not arrival t
 lockstep they are sim time, so two identical runs record identical bags.
 
 SIGINT/SIGTERM: stop taking new work, drain what the middleware still holds, close the bag
-(final metadata.yaml). The recorder prints `recorder: ready` on stdout once subscribed.
+(final metadata.yaml). The recorder prints `recorder: ready` on stdout once subscribed, and
+`recorder: matched TOPIC` when a recorded topic first has a publisher.
 """
 from __future__ import annotations
 
@@ -208,6 +209,16 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
         return taken
 
     print('recorder: ready', flush=True)
+    # 'recorder: matched TOPIC' once a topic has a publisher: the launcher starts the run only
+    # when the controller's motor_command is matched, so a realtime bag has it from the start.
+    unmatched = [sub for sub, _, _ in subs]
+
+    def report_matches() -> None:
+        for sub in list(unmatched):
+            if sub.get_publisher_count() > 0:
+                print(f'recorder: matched {sub.topic_name}', flush=True)
+                unmatched.remove(sub)
+
     last_flush = time.monotonic()
     try:
         # Poll instead of waking per message: the middleware queues what arrives (keep-all) and
@@ -215,6 +226,8 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
         # message (3,500 a simulated second), which leaves the CPU to the plant and controller.
         # Only a large batch (the recorder is behind) is followed by another take at once.
         while not stop['flag']:
+            if unmatched:
+                report_matches()
             if take_all() < CATCH_UP_BATCH:
                 time.sleep(poll_period)
             if time.monotonic() - last_flush >= flush_interval:
