@@ -239,8 +239,8 @@ def test_two_graphs_on_one_domain_in_different_namespaces_do_not_cross_talk(tmp_
 
 def test_realtime_nodes_stop_cleanly_on_sigint_mid_run():
     """Ctrl-C lands while the nodes publish at 1 kHz / 500 Hz: exit code 0 and no traceback.
-    With rclpy's signal handler (it shuts the context down from inside the handler) about one
-    stop in six failed: RCLError "publisher's context is invalid", RuntimeError "Unable to
+    With rclpy's signal handler (it shuts the context down from inside the handler) 6 of 36
+    such stops failed: RCLError "publisher's context is invalid", RuntimeError "Unable to
     convert call argument" in a take, or a SIGSEGV destroying the node (node_main.py)."""
     env = {k: v for k, v in _env().items() if not k.startswith(('RMW_FASTRTPS', 'FASTRTPS', 'FASTDDS'))}
     for round_ in range(6):
