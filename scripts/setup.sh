@@ -83,6 +83,12 @@ WS_HASH=$( (cd ros2_ws/src && find . -type f \( -name '*.msg' -o -name '*.srv' -
     | sort -z | xargs -0 sha256sum) | sha256sum | cut -d' ' -f1)
 if [ "$(cat ros2_ws/.stamp-build 2>/dev/null)" != "$WS_HASH" ] || [ ! -d ros2_ws/install/flexcart_msgs ]; then
   say "colcon build (flexcart_msgs, flexcart_plant, flexcart_controller) ..."
+  # Earlier builds installed the executables as console-script wrappers (files); they are now
+  # symlinks to the packages' bin/ scripts, which colcon will not write over a file.
+  for exe in ros2_ws/install/flexcart_plant/lib/flexcart_plant/plant_node \
+             ros2_ws/install/flexcart_controller/lib/flexcart_controller/pd_controller; do
+    if [ -f "$exe" ] && [ ! -L "$exe" ]; then rm -f "$exe"; fi
+  done
   ( cd ros2_ws && AMENT_PREFIX_PATH="$VENV" PATH="$VENV/bin:$PATH" \
       "$VENV/bin/colcon" --log-base log build --symlink-install --base-paths src \
         --event-handlers console_cohesion- summary+ --cmake-args -DBUILD_TESTING=OFF -DPython3_EXECUTABLE="$PY" \

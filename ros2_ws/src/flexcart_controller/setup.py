@@ -9,6 +9,8 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
+        # The executable is a plain script (see bin/pd_controller), where `ros2 run` looks for it.
+        ('lib/' + package_name, ['bin/pd_controller']),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
@@ -17,9 +19,4 @@ setup(
     description='Non-collocated PD controller node for the flexcart rig.',
     license='Apache-2.0',
     tests_require=['pytest'],
-    entry_points={
-        'console_scripts': [
-            'pd_controller = flexcart_controller.pd_node:main',
-        ],
-    },
 )

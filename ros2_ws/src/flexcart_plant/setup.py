@@ -11,6 +11,8 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
+        # The executable is a plain script (see bin/plant_node), where `ros2 run` looks for it.
+        ('lib/' + package_name, ['bin/plant_node']),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
     ],
     install_requires=['setuptools'],
@@ -20,9 +22,4 @@ setup(
     description='The simulated Quanser IP02 + LFJ rig: model core and plant node.',
     license='Apache-2.0',
     tests_require=['pytest'],
-    entry_points={
-        'console_scripts': [
-            'plant_node = flexcart_plant.plant_node:main',
-        ],
-    },
 )

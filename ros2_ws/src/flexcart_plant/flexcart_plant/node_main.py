@@ -1,30 +1,31 @@
 """The process main of the node executables (plant_node, pd_controller).
 
-Signals: a SIGINT/SIGTERM only sets a flag here; the spin loop ends within one spin_once
-(0.1 s) or one fast-path slice (20 ms), then the node is destroyed and rclpy shut down, in that
-order. rclpy's own handler shuts the context down from inside the signal handler instead, under
+Signals: a SIGINT/SIGTERM only sets a flag here (node_entry.record_signals; the executables
+enter through node_entry, which took the signals over before the imports); the spin loop ends
+within one spin_once (0.1 s) or one fast-path slice (20 ms), then the node is destroyed and
+rclpy shut down, in that order. rclpy's own handler shuts the context down from inside the signal handler instead, under
 whatever the node is doing: a callback publishing or taking at that moment failed (RCLError
 "publisher's context is invalid", RuntimeError "Unable to convert call argument") and
 destroying the node afterwards crashed in destroy_publisher (SIGSEGV) about once in 25 stops.
 """
 from __future__ import annotations
 
-import signal
 import sys
 
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
+from .node_entry import record_signals
 from .node_params import NodeConfigError
 
 
 def run_node(factory, prog: str, args=None) -> int:
     """Create the node with factory() and spin it until a signal or node.finished; exit code."""
-    stop = []
+    stop = record_signals()     # also when started as `python -m` (not through node_entry)
+    if stop:
+        return 0
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda s, frame: stop.append(s))
     node = None
     try:
         try:

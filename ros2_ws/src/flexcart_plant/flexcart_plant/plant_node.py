@@ -58,7 +58,7 @@ from .direct_wait import DirectWait, alone_in_executor
 from .node_main import run_node
 from .node_params import NodeConfigError, declare_checked
 from .params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
-from .rig import Rig
+from .rig import Rig, event_root_finder
 
 # Reliable, deep keep-last: a recorder that falls behind by a few hundred samples loses nothing
 # (the recorder's reader is keep-all, so what reached it stays until it is taken).
@@ -129,6 +129,7 @@ class PlantNode(Node):
         self.sub_command = self.create_subscription(MotorCommand, 'motor_command', self._on_command,
                                                     COMMAND_QOS)
         self.direct_command = DirectWait(self, self.sub_command)
+        event_root_finder()   # the end-stop solver's import (~0.2 s) now, while discovery runs
 
         # Command state.
         self.command = 0.0                 # last accepted command (V), before D/A

@@ -45,7 +45,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
-import scipy.optimize
 
 from .model import plant_matrices
 from .params import RigParams
@@ -108,6 +107,14 @@ def counts_to_position(counts, params: RigParams, origin=0.0):
 # ---------------------------------------------------------------------------------------------
 # Exact discretization (cached)
 # ---------------------------------------------------------------------------------------------
+
+def event_root_finder():
+    """scipy.optimize.brentq, imported on first use: the import costs ~0.2 s (a third of the
+    plant node's start-up) and only a cart meeting an end stop needs it. The plant node calls
+    this once while discovery runs, so the first contact never stalls a realtime sample."""
+    import scipy.optimize
+    return scipy.optimize.brentq
+
 
 @functools.lru_cache(maxsize=64)
 def _constrained_matrices(params: RigParams, held: frozenset) -> tuple[np.ndarray, np.ndarray]:
@@ -372,7 +379,7 @@ class Rig:
                 if g0 >= 0.0:
                     t_event = 0.0
                 else:
-                    t_event = scipy.optimize.brentq(g, 0.0, remaining, xtol=_EVENT_TIME_TOL)
+                    t_event = event_root_finder()(g, 0.0, remaining, xtol=_EVENT_TIME_TOL)
                 if t_event < first_time or first is None:
                     first_time, first = t_event, (kind, k, side)
             kind, k, side = first
