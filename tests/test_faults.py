@@ -161,25 +161,46 @@ def test_controller_killed_plant_goes_to_zero_volts_within_command_timeout_and_r
         _stop(plant)
 
 
-def test_plant_killed_controller_commands_zero_volts_after_encoder_timeout_and_says_so(probe):
-    plant = _start(PLANT_EXE, 'mode:=realtime', 'wait_subscribers:=0', RATE)
+def test_controller_keeps_commanding_zero_volts_at_its_rate_through_repeated_plant_kills(probe):
+    """The plant is SIGKILLed four times under one controller; after each kill the controller goes
+    on publishing at its rate, 0 V once encoder_timeout has passed, and says so.
+
+    Issue 17: in 1 of ~8 full-suite runs not one command reached the probe for 2 s after a kill.
+    gdb of the silent controller: its publishing thread in pthread_mutex_timedlock under Fast DDS's
+    SharedMemManager::Port::try_push, i.e. the dead plant had died holding the mutex of its own
+    shared-memory port, and every send to that port waited out a 1 s lock timeout under the
+    participant's send lock (reproduced by bench-style kill loops: 2 stalls in 30 kills). The nodes
+    now carry user data over UDP (rosenv.fastdds_profiles); this test kills often enough, at
+    varied moments, to catch a return of that stall (> 1 s without a command).
+    """
+    rate = 250.0
     controller = _controller(0.05)     # 20 * 0.05 = 1 V while the cart is far from the setpoint
+    plant = None
     try:
-        assert probe.wait_for(lambda: any(m.voltage != 0.0 for _, m in probe.commands[-5:]), 30)
-        time.sleep(0.5)
-        plant.kill()
-        t_kill = time.time()
-        plant.wait(5)
-        # 2 s, not less: in 1 of ~7 full-suite runs no command reached the probe within 0.8 s of the
-        # kill (a transient stall while DDS drops the dead participant; not explained yet).
-        time.sleep(2.0)
-        late = [m for _, m in probe.commands if _stamp(m) > t_kill + 0.1 + 0.1]
-        assert len(late) > 50
-        assert all(m.voltage == 0.0 for m in late)
+        for round_ in range(4):
+            plant = _start(PLANT_EXE, 'mode:=realtime', 'wait_subscribers:=0', RATE)
+            t_plant = time.time()
+            assert probe.wait_for(lambda: any(m.voltage != 0.0 and _stamp(m) > t_plant
+                                              for _, m in probe.commands[-5:]), 60), f'round {round_}: no control'
+            time.sleep(0.2 + 0.15 * round_)
+            plant.kill()
+            t_kill = time.time()
+            plant.wait(5)
+            time.sleep(2.0)
+            # From encoder_timeout (0.1 s) plus one tick after the kill to 2 s after it.
+            window = (t_kill + 0.2, t_kill + 1.9)
+            late = sorted(_stamp(m) for _, m in probe.commands if window[0] < _stamp(m) < window[1])
+            expected = rate * (window[1] - window[0])
+            # Its rate, with room for ticks skipped on a loaded machine: at least half of them.
+            assert len(late) > 0.5 * expected, f'round {round_}: {len(late)} commands of {expected:.0f}'
+            gaps = np.diff([window[0]] + late + [window[1]])
+            assert gaps.max() < 0.5, f'round {round_}: the controller went silent for {gaps.max():.2f} s'
+            assert all(m.voltage == 0.0 for _, m in probe.commands if _stamp(m) > window[0])
     finally:
         out = _stop(controller)
-        _stop(plant)
-    assert 'no encoder sample for 0.1 s: commanding 0 V' in out
+        if plant is not None:
+            _stop(plant)
+    assert out.count('no encoder sample for 0.1 s: commanding 0 V') >= 4
 
 
 def test_lockstep_run_with_10_percent_encoder_drops_still_meets_the_spec(tmp_path):

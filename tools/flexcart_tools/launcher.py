@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import rosenv
+from .rosenv import fastdds_profiles_file
 from .errors import FlexcartError
 
 PLANT_EXE = rosenv.WS_INSTALL / 'flexcart_plant' / 'lib' / 'flexcart_plant' / 'plant_node'
@@ -58,33 +59,6 @@ class RunResult:
         return self.failed is None
 
 
-# Fast DDS defaults for every node the launcher starts. A reliable writer announces what it sent
-# with a heartbeat every 3 s by default, and a reader delivers in order: one sample lost in
-# transit (a full shared-memory port on a loaded machine) holds back everything after it until
-# the next heartbeat, and a writer that exits before it loses them all. 20 ms heartbeats bound
-# that stall, and make wait_for_all_acked() at the end of a run return promptly.
-FASTDDS_PROFILES = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <publisher profile_name="flexcart_writer" is_default_profile="true">
-    <times>
-      <heartbeatPeriod><sec>0</sec><nanosec>20000000</nanosec></heartbeatPeriod>
-      <nackResponseDelay><sec>0</sec><nanosec>0</nanosec></nackResponseDelay>
-    </times>
-  </publisher>
-  <subscriber profile_name="flexcart_reader" is_default_profile="true">
-    <times>
-      <heartbeatResponseDelay><sec>0</sec><nanosec>0</nanosec></heartbeatResponseDelay>
-    </times>
-  </subscriber>
-</profiles>
-"""
-
-
-def fastdds_profiles_file(directory: Path) -> Path:
-    """Write the Fast DDS profile above into `directory`; the file to point FASTRTPS_DEFAULT_PROFILES_FILE at."""
-    path = Path(directory) / 'fastdds_profiles.xml'
-    path.write_text(FASTDDS_PROFILES)
-    return path
 
 
 def pick_domain_id() -> int:
@@ -113,10 +87,28 @@ def parse_plant_arg(item: str) -> tuple[str, str]:
     return name, value
 
 
+NODE_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def popen_holding_stop_signals(argv: list[str], **kwargs) -> subprocess.Popen:
+    """subprocess.Popen with SIGINT/SIGTERM blocked in the child (a signal mask survives exec).
+
+    The node executables unblock them as soon as their own handlers are in
+    (flexcart_plant.node_entry), so a stop sent while a node is still starting (the interpreter,
+    its imports) waits for that moment and then ends it cleanly, instead of interrupting an
+    import with a traceback. Only for the node executables: a child that never unblocks would
+    ignore every stop until SIGKILL."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, NODE_STOP_SIGNALS)
+    try:
+        return subprocess.Popen(argv, **kwargs)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 class _Proc:
     """A child process with its output logged to a file and scanned for progress."""
 
-    def __init__(self, name: str, argv: list[str], env: dict, log_dir: Path):
+    def __init__(self, name: str, argv: list[str], env: dict, log_dir: Path, node: bool = False):
         self.name = name
         self.log_path = log_dir / f'{name}.log'
         self.log = open(self.log_path, 'w')
@@ -125,8 +117,9 @@ class _Proc:
         self.last_progress = None
         self.ready = threading.Event()
         self.matched: set[str] = set()   # recorder: topics it reported matched
-        self.popen = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                      text=True, bufsize=1, start_new_session=True)
+        start = popen_holding_stop_signals if node else subprocess.Popen
+        self.popen = start(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           text=True, bufsize=1, start_new_session=True)
         self.thread = threading.Thread(target=self._pump, daemon=True)
         self.thread.start()
         self.cpu = 0.0
@@ -204,7 +197,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
               plant_args: dict | list | tuple = (), controller_args: dict | list | tuple = (),
               progress: bool | None = None, timeout: float | None = None,
               log_dir: str | os.PathLike | None = None, namespace: str = '',
-              node_wrappers: dict | None = None, node_env: dict | None = None) -> RunResult:
+              node_wrappers: dict | None = None, node_env: dict | None = None,
+              shared_memory: bool = False) -> RunResult:
     """Run plant + PD controller (+ recorder) as separate processes for `duration` simulated s.
 
     kp (V/m), kd (V*s/m), setpoint (m, last cart, from its start position), duration (s > 0).
@@ -212,6 +206,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     node_wrappers: node name ('plant', 'controller', 'recorder') -> argv prefix, e.g.
     ['ip', 'netns', 'exec', 'hostA'] to start that node on another (namespaced) host; node_env:
     node name -> extra environment variables (e.g. ROS_STATIC_PEERS) for that node only.
+    shared_memory: let Fast DDS carry user data over shared memory (see FASTDDS profiles above:
+    off by default, because a SIGKILLed node can then silence its peers for seconds).
     Raises FlexcartError on bad arguments or when a node fails (naming it); returns RunResult.
     """
     for name, value in (('kp', kp), ('kd', kd), ('setpoint', setpoint), ('duration', duration),
@@ -275,7 +271,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
 
     # Synchronous publication: Fast DDS writes in the publishing thread instead of handing every
     # message to its asynchronous thread (less CPU per message at kHz rates, measured).
-    profiles = fastdds_profiles_file(log_dir)
+    profiles = fastdds_profiles_file(log_dir, shared_memory)
     env = rosenv.child_environment(ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED='1',
                                    RMW_FASTRTPS_PUBLICATION_MODE='SYNCHRONOUS',
                                    FASTRTPS_DEFAULT_PROFILES_FILE=str(profiles),
@@ -323,7 +319,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                     raise _Abort()
         procs['controller'] = _Proc('controller', wrap('controller', [str(CONTROLLER_EXE)]
                                                        + ros_args(ctl_params, extra(controller_args))),
-                                    env_of('controller'), log_dir)
+                                    env_of('controller'), log_dir, node=True)
         if recording:
             # The plant waits for its own readers (wait_subscribers); the controller's
             # motor_command -> recorder match it cannot see. Discovery can take seconds on a
@@ -341,7 +337,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                     raise _Abort()
                 time.sleep(0.02)
         procs['plant'] = _Proc('plant', wrap('plant', [str(PLANT_EXE)] + ros_args(plant_params, extra(plant_args))),
-                               env_of('plant'), log_dir)
+                               env_of('plant'), log_dir, node=True)
         plant = procs['plant']
         t_start = time.monotonic()
         last_print = 0.0

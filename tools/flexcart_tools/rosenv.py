@@ -27,6 +27,61 @@ MARKER = 'FLEXCART_ENV'
 DEFAULT_DISCOVERY_RANGE = 'LOCALHOST'
 
 
+# Fast DDS defaults for every flexcart process (environment() points FAST*_DEFAULT_PROFILES_FILE
+# at them; the launcher writes its own copy into each run's log folder).
+# Heartbeats: a reliable writer announces what it sent with a heartbeat every 3 s by default, and
+# a reader delivers in order: one sample lost in transit holds back everything after it until the
+# next heartbeat, and a writer that exits before it loses them all. 20 ms heartbeats bound that
+# stall, and make wait_for_all_acked() at the end of a run return promptly.
+# Transport: user data over UDP on the loopback, not Fast DDS's shared memory. A shared-memory
+# port is guarded by a mutex that lives in /dev/shm; a process SIGKILLed while it holds the mutex
+# of its own port (its receive thread takes it for every message) leaves it locked, and every
+# send to that port then waits for the 1 s lock timeout, again and again, inside the sender's
+# publish() and under its participant's send lock, so the sender reaches nobody for seconds
+# (gdb of a silent controller after its plant was killed: the publishing thread in
+# pthread_mutex_timedlock under SharedMemManager::Port::try_push, the event and receive threads
+# waiting for it; issue 17). A dead process's UDP socket holds no lock anyone else needs. (With
+# ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, rmw_fastrtps adds the shared-memory transport itself,
+# so it cannot be removed here; a default unicast locator list of UDPv4 alone keeps the nodes
+# from listening on it, and discovery already runs over UDP.) `shared_memory=True` keeps the old
+# transport, for comparison in the benchmarks. A user's own node on the graph (a probe, a
+# viewer) run in `flexcart env` gets the same profile, so the plant's death cannot stall it either.
+_HEARTBEATS = """  <publisher profile_name="flexcart_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>20000000</nanosec></heartbeatPeriod>
+      <nackResponseDelay><sec>0</sec><nanosec>0</nanosec></nackResponseDelay>
+    </times>
+  </publisher>
+  <subscriber profile_name="flexcart_reader" is_default_profile="true">
+    <times>
+      <heartbeatResponseDelay><sec>0</sec><nanosec>0</nanosec></heartbeatResponseDelay>
+    </times>
+  </subscriber>
+"""
+_UDP_ONLY = """  <participant profile_name="flexcart_participant" is_default_profile="true">
+    <rtps>
+      <defaultUnicastLocatorList>
+        <locator><udpv4/></locator>
+      </defaultUnicastLocatorList>
+    </rtps>
+  </participant>
+"""
+
+
+def fastdds_profiles(shared_memory: bool = False) -> str:
+    """The Fast DDS XML profile of the nodes (see above)."""
+    return ('<?xml version="1.0" encoding="UTF-8" ?>\n'
+            '<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">\n'
+            + ('' if shared_memory else _UDP_ONLY) + _HEARTBEATS + '</profiles>\n')
+
+
+def fastdds_profiles_file(directory: Path, shared_memory: bool = False) -> Path:
+    """Write the Fast DDS profile into `directory`; the file to point FASTRTPS_DEFAULT_PROFILES_FILE at."""
+    path = Path(directory) / 'fastdds_profiles.xml'
+    path.write_text(fastdds_profiles(shared_memory))
+    return path
+
+
 def _join(front: list[str], existing: str | None) -> str:
     parts = [p for p in front if p]
     for p in (existing or '').split(os.pathsep):
@@ -65,8 +120,28 @@ def environment(base: dict[str, str] | None = None, discovery_range: str | None 
                                             or DEFAULT_DISCOVERY_RANGE)
     env.pop('ROS_LOCALHOST_ONLY', None)  # deprecated; the range above says it
     env.pop(BOOTSTRAP_GUARD, None)
+    # The project's Fast DDS profile, unless the user points Fast DDS at one of their own.
+    ours = str(ROOT / '.cache' / 'fastdds_profiles.xml')
+    if env.get('FASTRTPS_DEFAULT_PROFILES_FILE', ours) in ('', ours):
+        env['FASTRTPS_DEFAULT_PROFILES_FILE'] = env['FASTDDS_DEFAULT_PROFILES_FILE'] = str(_shared_profiles_file())
     env[MARKER] = str(ROOT)
     return env
+
+
+def _shared_profiles_file() -> Path:
+    """ROOT/.cache/fastdds_profiles.xml with the current profile (rewritten only when it differs)."""
+    path = ROOT / '.cache' / 'fastdds_profiles.xml'
+    text = fastdds_profiles()
+    try:
+        if path.read_text() == text:
+            return path
+    except OSError:
+        pass
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f'{path.name}.{os.getpid()}')
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
 
 
 def ensure_environment() -> None:
@@ -84,7 +159,8 @@ def child_environment(**overrides: str) -> dict[str, str]:
 
 
 EXPORTED = ('AMENT_PREFIX_PATH', 'PYTHONPATH', 'LD_LIBRARY_PATH', 'PATH', 'RMW_IMPLEMENTATION',
-            'ROS_AUTOMATIC_DISCOVERY_RANGE', MARKER)
+            'ROS_AUTOMATIC_DISCOVERY_RANGE', 'FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE',
+            MARKER)
 
 
 def shell_exports(env: dict[str, str] | None = None) -> str:
