@@ -1,6 +1,7 @@
 """The set-up is real: custom messages import and cross a real rclpy publisher/subscriber pair,
 and the node executables are installed where `ros2 run` looks for them."""
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -14,10 +15,14 @@ INSTALL = ROOT / 'ros2_ws' / 'install'
 
 
 def test_node_executables_are_where_ros2_run_looks():
+    # Plain scripts (bin/), run by the python3 of the ROS environment: in `flexcart env` (the
+    # environment the nodes need anyway, for the workspace's PYTHONPATH) that is the venv's.
+    venv_python3 = shutil.which('python3', path=os.environ['PATH'])
+    assert Path(venv_python3).parent == ROOT / '.venv' / 'bin'
     for pkg, exe in (('flexcart_plant', 'plant_node'), ('flexcart_controller', 'pd_controller')):
         path = INSTALL / pkg / 'lib' / pkg / exe
         assert path.is_file() and os.access(path, os.X_OK), path
-        assert path.read_text().startswith('#!' + str(ROOT / '.venv' / 'bin' / 'python')), path
+        assert path.read_text().startswith('#!/usr/bin/env python3\n'), path
 
 
 def test_parameters_file_is_installed_in_share():

@@ -39,6 +39,7 @@ from __future__ import annotations
 import collections
 import math
 import sys
+import threading
 import time
 
 import numpy as np
@@ -129,7 +130,9 @@ class PlantNode(Node):
         self.sub_command = self.create_subscription(MotorCommand, 'motor_command', self._on_command,
                                                     COMMAND_QOS)
         self.direct_command = DirectWait(self, self.sub_command)
-        event_root_finder()   # the end-stop solver's import (~0.2 s) now, while discovery runs
+        # The end-stop solver's import (~0.2 s), off the start-up path but long before a cart can
+        # reach a stop; a contact before it is done waits for it (the import lock).
+        threading.Thread(target=event_root_finder, name='import end-stop solver', daemon=True).start()
 
         # Command state.
         self.command = 0.0                 # last accepted command (V), before D/A

@@ -111,7 +111,7 @@ def counts_to_position(counts, params: RigParams, origin=0.0):
 def event_root_finder():
     """scipy.optimize.brentq, imported on first use: the import costs ~0.2 s (a third of the
     plant node's start-up) and only a cart meeting an end stop needs it. The plant node calls
-    this once while discovery runs, so the first contact never stalls a realtime sample."""
+    this in a thread of its own at start-up, so the first contact never stalls a realtime sample."""
     import scipy.optimize
     return scipy.optimize.brentq
 
