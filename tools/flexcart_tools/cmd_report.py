@@ -20,8 +20,12 @@ def register(sub) -> None:
     p.add_argument('--form', choices=['filtered-derivative', 'filtered-pd'], default='filtered-derivative',
                    help='PD form (default filtered-derivative: Kp + Kd s/(tau s + 1))')
     p.add_argument('--step', type=float, default=0.1, help='reference step of the closed-loop simulation (m, default 0.1)')
-    p.add_argument('--scan-points', type=int, nargs=2, metavar=('NKP', 'NKD'), default=(81, 81),
-                   help='grid of the gain-plane scan over Kp in [-200, 200] x Kd in [-10, 10] (default 81 81)')
+    p.add_argument('--plant', choices=['derived', 'seed'], default='derived',
+                   help="G1 of the transfer-function sections: 'derived' from the parameters (default) or 'seed', "
+                        "the seed's printed G1 (the time simulations always use the parameters)")
+    p.add_argument('--scan-points', type=int, nargs=2, metavar=('NKP', 'NKD'), default=(401, 201),
+                   help='grid of the gain-plane scan over Kp in [-200, 200] x Kd in [-10, 10] (default 401 201: '
+                        'the grid of flexcart scan, steps 1 V/m and 0.1 V*s/m)')
     p.add_argument('--chain-points', type=int, nargs=2, metavar=('NKP', 'NKD'), default=(401, 201),
                    help='grid of the Q5 chain comparison over the same plane (default 401 201)')
     p.add_argument('--chain-carts', type=int, nargs='+', metavar='N', default=(2, 3, 4),
@@ -55,9 +59,12 @@ def run(args) -> int:
         raise FlexcartError(f'--scan-points needs at least 2 points per axis, got {args.scan_points}')
     if min(args.chain_points) < 2:
         raise FlexcartError(f'--chain-points needs at least 2 points per axis, got {list(args.chain_points)}')
+    if args.plant == 'seed' and params.n_carts != 2:
+        raise FlexcartError("--plant seed is the seed's 2-cart G1; it cannot be combined with --carts other than 2")
     if min(args.chain_carts) < 1:
         raise FlexcartError(f'--chain-carts must all be >= 1, got {list(args.chain_carts)}')
     ctx = report.ReportContext(params, kp=args.kp, kd=args.kd, tau=args.tau, form=args.form, step_size=args.step,
+                               plant=args.plant,
                                scan_kp=(-200.0, 200.0, args.scan_points[0]), scan_kd=(-10.0, 10.0, args.scan_points[1]),
                                chain_carts=tuple(args.chain_carts), chain_kp=(-200.0, 200.0, args.chain_points[0]),
                                chain_kd=(-10.0, 10.0, args.chain_points[1]))
@@ -67,5 +74,5 @@ def run(args) -> int:
     except OSError as exc:
         raise FlexcartError(f'cannot write the report to {args.out}: {exc.strerror}') from None
     missing = ctx.cache.get('missing_sections', [])
-    print(f'wrote {path}' + (f' (sections not available in this build: {", ".join(missing)})' if missing else ''))
+    print(f'wrote {path}' + (f' (sections not produced for these inputs: {", ".join(missing)})' if missing else ''))
     return 0
