@@ -61,7 +61,7 @@ table{border-collapse:collapse;margin:0.6em 0}td,th{border:1px solid #bbb;paddin
 table.num td{font-family:monospace;text-align:right}th{background:#eee}
 table.formula td:nth-child(2){text-align:left;font-family:inherit}table.coef{font-size:90%}
 .tf{display:flex;flex-wrap:wrap;gap:1.5em;align-items:center}.tf>div{flex:1 1 420px}.unit{color:#555;font-size:90%}
-math[display=block]{margin:0.5em 0;font-size:115%}
+math[display=block]{margin:0.5em 0;font-size:115%}.wide{overflow-x:auto;max-width:100%}
 figure{margin:1em 0}img{max-width:100%}figcaption{font-size:90%;color:#555}
 .ok{color:#1b5e20}.fail{color:#b71c1c}
 .missing{background:#fff3e0;border-left:4px solid #e65100;padding:0.5em 1em}h2{border-bottom:1px solid #ccc}"""

@@ -106,7 +106,7 @@ def velocity_step(t, analytic, simulated, rig, settling_time: float, final: floa
                                 label=f'settling time {settling_time:.3f} s'))
         ax2.plot(t, np.asarray(simulated) - np.asarray(analytic), color=MODEL['ode'])
         ax.set_xlim(0, t_max)
-        ax.set_title(f'first {t_max:g} s (the transient)' if col == 0 else f'the whole run ({t_max:g} s)', fontsize=10)
+        ax.set_title(f'first {t_max:.3g} s (the transient)' if col == 0 else f'the whole run ({t_max:g} s)', fontsize=10)
         ax.set_ylabel('passive-cart velocity (m/s)')
         ax2.set_ylabel('simulated - analytic (m/s)')
         ax2.set_xlabel('time (s)')
@@ -159,9 +159,10 @@ def gain_map(kp, kd, code, regions, title: str, marks=()) -> bytes:
     return png(fig)
 
 
-def surface(kp, kd, values, stable, zlabel: str, title: str, clip: float) -> bytes:
+def surface(kp, kd, values, stable, zlabel: str, title: str, clip: float, spec: float) -> bytes:
     """A 3-D surface over the stable region's bounding box at the scan's full resolution; values
-    above `clip` are drawn at `clip` (a flat top) so the useful region stays readable."""
+    above `clip` are drawn at `clip` (a flat top) so the useful region stays readable; the red line
+    on the floor is where the value crosses the requirement `spec`."""
     plt = _plt()
     KP, KD = np.meshgrid(kp, kd, indexing='ij')
     v = np.where(stable, np.minimum(values, clip), np.nan)
@@ -175,6 +176,8 @@ def surface(kp, kd, values, stable, zlabel: str, title: str, clip: float) -> byt
     lo, hi = (float(np.nanmin(v)), float(np.nanmax(v))) if finite.any() else (0.0, 1.0)
     ax.plot_surface(KP, KD, np.ma.masked_invalid(v), rstride=1, cstride=1, cmap='viridis', linewidth=0,
                     antialiased=False, vmin=lo, vmax=hi, rasterized=True)
+    if finite.any() and lo < spec < hi:
+        ax.contour(KP, KD, np.where(finite, v, hi), levels=[spec], zdir='z', offset=lo, colors='red', linewidths=1.2)
     ax.set_xlabel('Kp (V/m)')
     ax.set_ylabel('Kd (V s/m)')
     ax.set_zlabel(zlabel)

@@ -2,7 +2,6 @@
 offline, with no script."""
 from __future__ import annotations
 
-import numpy as np
 import sympy as sp
 from sympy.printing.mathml import mathml
 
@@ -18,9 +17,10 @@ def inline(*parts: str) -> str:
     return f'<math xmlns="http://www.w3.org/1998/Math/MathML"><mrow>{"".join(parts)}</mrow></math>'
 
 
-def ml(expr) -> str:
-    """A sympy expression as presentation MathML."""
-    return mathml(expr, printer='presentation')
+def ml(expr, dot: bool = False) -> str:
+    """A sympy expression as presentation MathML (dot: a centred dot between factors, for the
+    products of multi-letter parameter names)."""
+    return mathml(expr, printer='presentation', mul_symbol='dot' if dot else None)
 
 
 def lhs(name: str, sub: str, arg: str = 's') -> str:
@@ -33,12 +33,22 @@ def op(text: str) -> str:
     return f'<mo>{text}</mo>'
 
 
-def poly(coeffs, digits: int = 6):
-    """sum c_k s^k (highest power first) with the coefficients rounded to `digits` significant digits."""
+def terms(pairs, dot: bool = False) -> str:
+    """sum of coefficient * s^k in the given order (highest power first), as MathML; pairs:
+    (sympy coefficient, power). Negative numbers are written as a minus sign."""
+    out = []
+    for coef, k in pairs:
+        negative = coef.is_number and bool(coef < 0)
+        term = (-coef if negative else coef) * s ** k if coef != 1 or k == 0 else s ** k
+        out.append(('<mo>&minus;</mo>' if negative else ('<mo>+</mo>' if out else '')) + ml(term, dot))
+    return '<mrow>' + ''.join(out) + '</mrow>'
+
+
+def poly(coeffs, digits: int = 6) -> str:
+    """sum c_k s^k (highest power first), the coefficients rounded to `digits` significant digits."""
     c = [float(x) for x in coeffs]
     n = len(c) - 1
-    return sp.Add(*[sp.Float(x, digits) * s ** (n - i) if x != 1.0 else s ** (n - i)
-                    for i, x in enumerate(c) if x != 0.0], evaluate=True)
+    return terms([(sp.Float(x, digits) if x != 1.0 else sp.Integer(1), n - i) for i, x in enumerate(c) if x != 0.0])
 
 
 def fraction(num, den) -> str:
@@ -48,7 +58,7 @@ def fraction(num, den) -> str:
 
 def tf(num, den, digits: int = 6) -> str:
     """A transfer function with numeric coefficients as a MathML fraction."""
-    return fraction(ml(poly(num, digits)), ml(poly(den, digits)))
+    return fraction(poly(num, digits), poly(den, digits))
 
 
 def coefficient_names(num, den, num_letter: str = 'b', den_letter: str = 'a') -> tuple[list, list]:
@@ -60,14 +70,15 @@ def coefficient_names(num, den, num_letter: str = 'b', den_letter: str = 'a') ->
     return bn, an
 
 
-def general_tf(num, den, num_letter: str = 'b', den_letter: str = 'a') -> str:
-    """num/den in named coefficients: (b1 s + b0)/(s^5 + a4 s^4 + ... + a1 s), for a monic den."""
-    bn, an = coefficient_names(num, den, num_letter, den_letter)
+def general_tf(num, den, num_letter: str = 'b', den_letter: str = 'a', names=None) -> str:
+    """num/den in named coefficients: (b1 s + b0)/(s^5 + a4 s^4 + ... + a1 s), for a monic den;
+    names: (bn, an) to use instead (G2 keeps the names of G1's coefficients)."""
+    bn, an = names or coefficient_names(num, den, num_letter, den_letter)
     nb, na = len(num) - 1, len(den) - 1
-    top = sp.Add(*[sp.Symbol(f'{name[0]}_{name[1:]}') * s ** (nb - i) for i, name in enumerate(bn) if name])
-    bottom = sp.Add(*([] if an[0] else [s ** na]), *[sp.Symbol(f'{name[0]}_{name[1:]}') * s ** (na - i)
-                                                     for i, name in enumerate(an) if name])
-    return fraction(ml(top), ml(bottom))
+    top = [(sp.Symbol(f'{name[0]}_{name[1:]}'), nb - i) for i, name in enumerate(bn) if name]
+    bottom = ([] if an[0] else [(sp.Integer(1), na)]) + [(sp.Symbol(f'{name[0]}_{name[1:]}'), na - i)
+                                                         for i, name in enumerate(an) if name]
+    return fraction(terms(top), terms(bottom))
 
 
 def symbolic_g1(n_carts: int) -> dict:
@@ -76,17 +87,14 @@ def symbolic_g1(n_carts: int) -> dict:
     from flexcart_plant import symbolic
     d = symbolic.derive(n_carts)
     num_expr = sp.factor(sum(c * s ** (len(d.num) - 1 - i) for i, c in enumerate(d.num)))
-    den_expr = sp.collect(sp.expand(sum(c * s ** (len(d.den) - 1 - i) for i, c in enumerate(d.den))), s)
+    den = terms([(sp.factor(c), len(d.den) - 1 - i) for i, c in enumerate(d.den) if c != 0], dot=True)
     nb, na = len(d.num_monic) - 1, len(d.den_monic) - 1
-    coeffs = [(f'b{nb - i}', ml(c)) for i, c in enumerate(d.num_monic)]
-    coeffs += [(f'a{na - i}', ml(c)) for i, c in enumerate(d.den_monic) if i > 0 and c != 0]
-    return {'g1': fraction(ml(num_expr), ml(den_expr)), 'coefficients': coeffs}
+    coeffs = [(f'b{nb - i}', ml(c, dot=True)) for i, c in enumerate(d.num_monic)]
+    coeffs += [(f'a{na - i}', ml(c, dot=True)) for i, c in enumerate(d.den_monic) if i > 0 and c != 0]
+    return {'g1': fraction(ml(num_expr, dot=True), den), 'coefficients': coeffs}
 
 
 def symbol(name: str) -> str:
     """b1 -> <msub><mi>b</mi><mn>1</mn></msub>."""
     return ml(sp.Symbol(f'{name[0]}_{name[1:]}')) if len(name) > 1 else ml(sp.Symbol(name))
 
-
-def numeric_poly_values(coeffs) -> list[float]:
-    return [float(c) for c in np.asarray(coeffs, float)]

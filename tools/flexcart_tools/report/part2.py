@@ -68,13 +68,18 @@ def surfaces_data(ctx: ReportContext) -> dict:
         out['settling'] = {'min': float(np.nanmin(ts)), 'max': float(np.nanmax(ts)),
                            'argmin': (float(r.kp_values[i]), float(r.kd_values[j]))}
         out['overshoot'] = {'min': float(np.nanmin(os_)), 'max': float(np.nanmax(os_))}
-    cap_ts = f'Settling time (2 % band) over the stable region, clipped at {SETTLING_CLIP:g} s'
-    cap_os = f'Overshoot over the stable region, clipped at {OVERSHOOT_CLIP:g} %'
+    from ..closedloop import SPEC_OVERSHOOT, SPEC_SETTLING_TIME
+    cap_ts = (f'Settling time (2 % band) over the stable region, clipped at {SETTLING_CLIP:g} s; red on the floor: '
+              f'the {SPEC_SETTLING_TIME:g} s requirement')
+    cap_os = (f'Overshoot over the stable region, clipped at {OVERSHOOT_CLIP:g} %; red on the floor: the '
+              f'{SPEC_OVERSHOOT:g} % requirement')
     out['figures'] = [
         figures.Figure(cap_ts, lambda: figures.surface(r.kp_values, r.kd_values, r.settling_time, r.stable,
-                                                       'settling time (s)', cap_ts, SETTLING_CLIP)),
+                                                       'settling time (s)', cap_ts, SETTLING_CLIP,
+                                                       SPEC_SETTLING_TIME)),
         figures.Figure(cap_os, lambda: figures.surface(r.kp_values, r.kd_values, r.overshoot, r.stable,
-                                                       'overshoot (%)', cap_os, OVERSHOOT_CLIP))]
+                                                       'overshoot (%)', cap_os, OVERSHOOT_CLIP,
+                                                       SPEC_OVERSHOOT))]
     return out
 
 

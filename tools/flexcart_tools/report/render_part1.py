@@ -5,22 +5,23 @@ from . import mathml as m
 from .html import esc, figures, fmt, table
 
 
-def coefficient_table(num, den, num_letter: str = 'b', den_letter: str = 'a') -> str:
-    bn, an = m.coefficient_names(num, den, num_letter, den_letter)
+def coefficient_table(num, den, num_letter: str = 'b', den_letter: str = 'a', names=None) -> str:
+    bn, an = names or m.coefficient_names(num, den, num_letter, den_letter)
     rows = [[m.inline(m.symbol(n)), fmt(v, 9)] for n, v in zip(bn + an, list(num) + list(den)) if n]
     return table(['coefficient', 'value'], rows, 'num coef')
 
 
-def tf_block(name: str, sub: str, num, den, unit: str) -> str:
+def tf_block(name: str, sub: str, num, den, unit: str, names=None) -> str:
     """A transfer function in named coefficients with their values beside it, and in numbers."""
     return ('<div class="tf"><div>'
-            + m.block(m.lhs(name, sub), m.general_tf(num, den)) + m.block(m.lhs(name, sub), m.tf(num, den))
-            + f'<p class="unit">{unit}</p></div>' + coefficient_table(num, den) + '</div>')
+            + m.block(m.lhs(name, sub), m.general_tf(num, den, names=names)) + m.block(m.lhs(name, sub), m.tf(num, den))
+            + f'<p class="unit">{unit}</p></div>' + coefficient_table(num, den, names=names) + '</div>')
 
 
 def model(d: dict) -> str:
     num, den = d['g1']
     n = d['n_carts']
+    bn, an = m.coefficient_names(num, den)
     source = ('Derived from the equations of motion' if d['plant'] == 'derived' else
               'The seed&rsquo;s printed G1 (--plant seed); the reflected quantities below are from the parameters. '
               'Derivation')
@@ -30,8 +31,8 @@ def model(d: dict) -> str:
             f'{fmt(d["reflected_mass"])} kg and friction Bm N&sup2;/rg&sup2; = {fmt(d["reflected_friction"])} '
             f'N&middot;s/m on the active cart; the motor pushes N Kt/rg = {fmt(d["force_per_ampere"])} N per ampere.</p>'
             f'<p><b>G1(s) = X{n}(s)/Va(s)</b> (m/V):</p>' + tf_block('G', '1', num, den, 'm/V')
-            + '<p><b>G2(s) = s G1(s)</b> ((m/s)/V), the same numerator:</p>'
-            + tf_block('G', '2', num, den[:-1], '(m/s)/V')
+            + '<p><b>G2(s) = s G1(s)</b> ((m/s)/V): the same numerator and coefficients, one power of s less:</p>'
+            + tf_block('G', '2', num, den[:-1], '(m/s)/V', names=(bn, an[:-1]))
             + '<details><summary>Parameters used (SI)</summary>' + table(['parameter', 'value'], rows) + '</details>')
 
 
@@ -130,11 +131,12 @@ def bonus(d: dict) -> str:
     if sym is not None:
         rows = [[m.inline(m.symbol(name)), m.inline(expr), fmt(value, 9)] for name, expr, value in sym['coefficients']]
         parts.append('<p>sympy solves the Laplace-domain equations (unknowns Ia, &Theta;g, Fc, X1..Xn) by Cramer&rsquo;s '
-                     'rule:</p>' + m.block(m.lhs('G', '1'), sym['g1_mathml'])
+                     'rule:</p><div class="wide">' + m.block(m.lhs('G', '1'), sym['g1_mathml']) + '</div>'
+                     + '<p>and G2(s) = s&middot;G1(s): the same numerator over the denominator divided by s.</p>'
                      + '<p>Normalized (leading denominator coefficient 1), each coefficient as a formula and, beside '
                        'it, its value for these parameters; substituting the parameters reproduces the numerical G1 '
                        f'to a relative {fmt(sym["agreement"], 2)}:</p>'
-                     + table(['coefficient', 'formula', 'value'], rows, 'num formula'))
+                     + '<div class="wide">' + table(['coefficient', 'formula', 'value'], rows, 'num formula') + '</div>')
     seed = d['seed']
     if seed is not None:
         rows = [[k, fmt(c['derived'], 10), fmt(c['seed'], 10), f'{c["rel_error"]:+.2e}', f'{c["print_resolution"]:.1e}']

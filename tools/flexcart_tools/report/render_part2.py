@@ -13,8 +13,10 @@ CLOSED_LOOP = ('<msub><mi>C</mi><mi>n</mi></msub><mo>&InvisibleTimes;</mo><msub>
 def _controller_ml(form: str) -> str:
     import sympy as sp
     kp, kd, tau, s = sp.symbols('K_p K_d tau s')
-    expr = kp + kd * s / (tau * s + 1) if form == 'filtered-derivative' else (kp + kd * s) / (tau * s + 1)
-    return m.block(m.lhs('C', ''), m.ml(expr))
+    den = m.terms([(tau, 1), (sp.Integer(1), 0)])
+    if form == 'filtered-derivative':
+        return m.block(m.lhs('C', ''), m.ml(kp), '<mo>+</mo>', m.fraction(m.ml(kd * s), den))
+    return m.block(m.lhs('C', ''), m.fraction(m.terms([(kd, 1), (kp, 0)]), den))
 
 
 def closed_loop(d: dict) -> str:
