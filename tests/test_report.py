@@ -75,10 +75,12 @@ def test_page_answers_every_question(page):
                 'p2-closed-loop', 'p2-stability', 'p2-surfaces', 'p2-sse', 'p2-feasible', 'p2-simulation',
                 'p2-signals', 'ladder', 'q5-chains'):
         assert f'<section id="{key}">' in page, key
-    assert 'Not available in this build' not in page
+    assert 'Not produced for these inputs' not in page
     # pole-zero map, velocity step, stability map, 2 surfaces, feasible map, rig and linear signals,
-    # Q5 regions side by side and Q5 pole-zero maps, ladder overlays (as designed, remedy)
-    assert page.count('data:image/png;base64,') == 12
+    # Q5 regions side by side and Q5 pole-zero maps, ladder overlays (as designed, remedy; transient
+    # and, collapsed, the whole run)
+    assert page.count('data:image/png;base64,') == 14
+    assert page.count('<details><summary>the whole 6 s run') == 2
     # The seed finding and the chosen gains appear with their numbers.
     assert 'passive cart viscous friction B2 left out' in page
     assert 'Kp = 30 V/m, Kd = 2 V&middot;s/m' in page
@@ -95,7 +97,7 @@ def test_page_stability_count_matches_routh_hurwitz(page):
         for kd in np.linspace(-10, 10, 11):
             char = np.polyadd(np.polymul([tau, 1.0], den), np.polymul([kp * tau + kd, kp], num))
             stable += bool(np.all(np.roots(char).real < 0))
-    assert f'<b>{stable} of 121 points are stable</b>' in page
+    assert f'<b><span class="count" data-key="stable_count">{stable}</span> of 121 points are stable</b>' in page
 
 
 def chain_g1(n):
@@ -157,31 +159,6 @@ def test_q5_table_carries_independent_counts_orders_and_crossover(page):
     assert 'What stays the same' in sec and 'What changes' in sec
 
 
-def test_missing_module_section_says_so_without_numbers():
-    ctx = report.ReportContext(load_params(), kp=30.0, kd=2.0)
-
-    def needs_absent_module(ctx):
-        report._require('module_that_does_not_exist')
-        return '<p>42.0</p>'
-    html = report.build_html(ctx, [report.Section('x-missing', 'Missing', needs_absent_module)])
-    assert 'Not available in this build' in html and 'module_that_does_not_exist' in html
-    assert '42.0' not in html
-    assert ctx.cache['missing_sections'] == ['x-missing']
-
-
-def test_sections_can_be_appended_by_later_work():
-    before = list(report.SECTIONS)
-    try:
-        report.add_section('q5-chain', 'Q5 &mdash; more carts', lambda ctx: f'<p>{ctx.params.n_carts} carts</p>')
-        assert report.SECTIONS[-1].key == 'q5-chain'
-        report.add_section('q5-after-model', 'inserted', lambda ctx: '<p>x</p>', after='p1-model')
-        assert [s.key for s in report.SECTIONS].index('q5-after-model') == 1
-        html = report.build_html(report.ReportContext(load_params()), [report.SECTIONS[-1]])
-        assert '<p>2 carts</p>' in html
-    finally:
-        report.SECTIONS[:] = before
-
-
 def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
     assert cli.main(['report', '--out', str(tmp_path), '--kp', '30']) == 2
     assert 'flexcart: error: --kp and --kd go together' in capsys.readouterr().err
@@ -192,6 +169,9 @@ def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
     assert capsys.readouterr().err == 'flexcart: error: --chain-points needs at least 2 points per axis, got [1, 5]\n'
     assert cli.main(['report', '--out', str(tmp_path), '--chain-carts', '0', '2']) == 2
     assert capsys.readouterr().err == 'flexcart: error: --chain-carts must all be >= 1, got [0, 2]\n'
+    assert cli.main(['report', '--out', str(tmp_path), '--plant', 'seed', '--carts', '3']) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("flexcart: error: --plant seed is the seed's 2-cart G1") and err.count('\n') == 1
 
 
 def test_q5_section_says_why_when_a_one_cart_file_cannot_be_extended():
@@ -200,3 +180,113 @@ def test_q5_section_says_why_when_a_one_cart_file_cannot_be_extended():
     html = report.build_html(ctx, [s for s in report.SECTIONS if s.key == 'q5-chains'])
     assert 'a 1-cart file has no coupling to repeat' in html and '<table' not in html
     assert ctx.cache['missing_sections'] == ['q5-chains']
+
+
+# ---------------------------------------------------------------------------------------------
+# The report as data: the sections' numbers, checked as numbers.
+
+def hand_char_stable(num, den, kp_values, kd_values, tau=0.005):
+    """Stable points of the PD loop on the grid by the eigenvalues of the companion matrices of
+    the closed-loop characteristic polynomial (tau s + 1) Gd + ((Kp tau + Kd) s + Kp) Gn, built
+    here (numpy), independent of the scan's Routh/residue code."""
+    KP, KD = np.meshgrid(kp_values, kd_values, indexing='ij')
+    base = np.polymul([tau, 1.0], den)
+    n = base.size - 1
+    char = np.tile(base, (KP.size, 1))
+    char[:, -(num.size + 1):-1] += (KP.ravel() * tau + KD.ravel())[:, None] * num
+    char[:, -num.size:] += KP.ravel()[:, None] * num
+    monic = char[:, 1:] / char[:, :1]
+    comp = np.zeros((KP.size, n, n))
+    comp[:, 0, :] = -monic
+    comp[:, np.arange(1, n), np.arange(n - 1)] = 1.0
+    return (np.linalg.eigvals(comp).real.max(axis=1) < 0).reshape(KP.shape)
+
+
+def scan_json(plant, tmp_path, capsys):
+    assert cli.main(['scan', '--json', '--no-figures', '--plant', plant, '--out', str(tmp_path / plant)]) == 0
+    import json
+    return json.loads(capsys.readouterr().out)
+
+
+@pytest.mark.parametrize('plant', ['derived', 'seed'])
+def test_gain_plane_sections_equal_flexcart_scan_json(plant, tmp_path, capsys):
+    from flexcart_plant import model
+    from flexcart_tools import cmd_scan
+    ctx = report.ReportContext(load_params(), plant=plant)
+    # The report's grid is the assignment's, the one `flexcart scan` uses by default.
+    assert ctx.scan_kp == cmd_scan.DEFAULT_KP == (-200.0, 200.0, 401)
+    assert ctx.scan_kd == cmd_scan.DEFAULT_KD == (-10.0, 10.0, 201)
+    sections = {s.key: s for s in report.SECTIONS}
+    stab = report.section_data(ctx, sections['p2-stability'])
+    feas = report.section_data(ctx, sections['p2-feasible'])
+    ref = scan_json(plant, tmp_path, capsys)
+    assert stab['points'] == feas['points'] == ref['grid']['points'] == 401 * 201
+    assert stab['stable_count'] == feas['stable_count'] == ref['stable_count']
+    assert feas['feasible_count'] == ref['feasible_count']
+    assert feas['feasible_kp_range'] == ref['feasible_kp_range']
+    assert feas['feasible_kd_range'] == ref['feasible_kd_range']
+    best = feas['best_feasible']
+    assert (best['kp'], best['kd']) == (ref['best_feasible']['kp'], ref['best_feasible']['kd'])
+    assert best['settling_time'] == pytest.approx(ref['best_feasible']['settling_time'], rel=1e-12)
+    # The stable count against an independent criterion on the whole grid.
+    num, den = hand_g1() if plant == 'derived' else (np.array(model.SEED_G1_NUM), np.array(model.SEED_G1_DEN))
+    num, den = num / den[0], den / den[0]
+    stable = hand_char_stable(num, den, np.linspace(-200, 200, 401), np.linspace(-10, 10, 201))
+    assert stab['stable_count'] == int(stable.sum())
+    # stable Kp/Kd extent of the independent map
+    i, j = np.nonzero(stable)
+    assert stab['stable_kp_range'] == {'min': -200 + float(i.min()), 'max': -200 + float(i.max())}
+    assert stab['stable_kd_range']['min'] == pytest.approx(-10 + 0.1 * j.min(), abs=1e-9)
+    if plant == 'derived':
+        # The assignment-grid figures quoted in the issue (17,635 stable, 4,996 feasible, best (40, 1.8)).
+        assert (stab['stable_count'], feas['feasible_count']) == (17635, 4996)
+        assert (best['kp'], best['kd']) == pytest.approx((40.0, 1.8))
+
+
+def test_model_section_carries_the_hand_coefficients_and_mathml():
+    ctx = report.ReportContext(load_params(), kp=30.0, kd=2.0)
+    sections = {s.key: s for s in report.SECTIONS}
+    d = report.section_data(ctx, sections['p1-model'])
+    num, den = hand_g1()
+    np.testing.assert_allclose(d['g1'][0], num / den[0], rtol=1e-12)
+    np.testing.assert_allclose(d['g1'][1], den / den[0], rtol=1e-12, atol=1e-300)
+    html = report.TEMPLATES['p1-model'](d)
+    assert html.count('<math xmlns="http://www.w3.org/1998/Math/MathML"') >= 4
+    # the coefficients beside the formula: b1 = Bf F/den0 to 9 digits
+    assert f'<td>{num[0] / den[0]:.9g}</td>' in html
+    bonus = report.section_data(ctx, sections['p1-bonus'])
+    values = {name: v for name, _, v in bonus['symbolic']['coefficients']}
+    assert values['b0'] == pytest.approx(num[1] / den[0], rel=1e-12)
+    assert values['a1'] == pytest.approx(den[4] / den[0], rel=1e-12)
+    assert all(m.startswith('<m') for _, m, _ in bonus['symbolic']['coefficients'])
+
+
+def test_closed_loop_section_numbers_are_the_hand_polynomials():
+    ctx = report.ReportContext(load_params(), kp=30.0, kd=2.0)
+    d = report.section_data(ctx, {s.key: s for s in report.SECTIONS}['p2-closed-loop'])
+    num, den = hand_g1()
+    tau = 0.005
+    char = np.polyadd(np.polymul([tau, 1.0], den), np.polymul([30 * tau + 2.0, 30.0], num))
+    np.testing.assert_allclose(d['den'] / d['den'][-1], char / char[-1], rtol=1e-9)
+    assert sorted(p['pole'].real for p in d['poles']) == pytest.approx(sorted(np.roots(char).real), rel=1e-7)
+
+
+def test_ladder_table_leaves_out_rungs_not_run_and_says_so_once(page):
+    start = page.index('<section id="ladder">')
+    sec = page[start:page.index('</section>', start)]
+    assert 'not run' not in sec.split('<table')[1]          # no row of a rung that did not run
+    assert 'NaN</td><td>NaN' not in sec
+    assert sec.count('are not run for this page') == 1
+    rows = re.findall(r'<td>(\d)\. [^<]*</td>', sec)
+    assert sorted(set(rows)) == ['1', '2', '3', '4'] and len(rows) == 16   # 2 variants x 2 steps x rungs 1-4
+
+
+def test_no_report_module_imports_a_command_module():
+    import ast
+    from pathlib import Path
+    pkg = Path(report.__file__).parent
+    for path in [*pkg.glob('*.py'), pkg.parent / 'modelfacts.py']:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                names = [node.module or ''] + [a.name for a in node.names]
+                assert not any(n.split('.')[-1].startswith('cmd_') for n in names), (path, names)

@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from .common import add_plant_args, plant_from_args, print_json
 from .errors import FlexcartError
 from .modelfacts import model_facts
