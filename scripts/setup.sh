@@ -94,4 +94,16 @@ for exe in ros2_ws/install/flexcart_plant/lib/flexcart_plant/plant_node \
            ros2_ws/install/flexcart_controller/lib/flexcart_controller/pd_controller; do
   [ -x "$exe" ] || fail "$exe missing after the build"
 done
+step="chromium for the report's browser test"
+# Debian's chromium + chromium-driver: tests/test_report_browser.py renders the HTML report in
+# headless Chromium. Installed with apt-get when missing (root only; otherwise that test skips).
+if ! { command -v chromium && command -v chromedriver; } >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    say "installing chromium and chromium-driver (apt-get) ..."
+    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver; } \
+      > "$ROOT/.cache/apt-chromium.log" 2>&1 || fail "apt-get install chromium chromium-driver failed (see .cache/apt-chromium.log)"
+  else
+    say "chromium or chromedriver missing and not root: tests/test_report_browser.py will be skipped"
+  fi
+fi
 say "ready (.venv $(du -sh "$VENV" 2>/dev/null | cut -f1))"

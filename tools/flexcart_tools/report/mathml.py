@@ -48,7 +48,13 @@ def poly(coeffs, digits: int = 6) -> str:
     """sum c_k s^k (highest power first), the coefficients rounded to `digits` significant digits."""
     c = [float(x) for x in coeffs]
     n = len(c) - 1
-    return terms([(sp.Float(x, digits) if x != 1.0 else sp.Integer(1), n - i) for i, x in enumerate(c) if x != 0.0])
+    return terms([(_number(x, digits), n - i) for i, x in enumerate(c) if x != 0.0])
+
+
+def _number(x: float, digits: int):
+    """x rounded to `digits` significant digits; whole numbers below 10^digits without '.0'."""
+    v = float(f'{x:.{digits}g}')
+    return sp.Integer(int(v)) if v == int(v) and abs(v) < 10 ** digits else sp.Float(v, digits)
 
 
 def fraction(num, den) -> str:
