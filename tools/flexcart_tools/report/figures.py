@@ -159,10 +159,13 @@ def gain_map(kp, kd, code, regions, title: str, marks=()) -> bytes:
     return png(fig)
 
 
-def surface(kp, kd, values, stable, zlabel: str, title: str, clip: float, spec: float) -> bytes:
+def surface(kp, kd, values, stable, zlabel: str, title: str, clip: float, spec: float, *, log: bool = False,
+            azim: float = -125.0) -> bytes:
     """A 3-D surface over the stable region's bounding box at the scan's full resolution; values
     above `clip` are drawn at `clip` (a flat top) so the useful region stays readable; the red line
-    on the floor is where the value crosses the requirement `spec`."""
+    on the floor is where the value crosses the requirement `spec`. log: a logarithmic z axis
+    (ticks in the value's unit), so the low valley where the requirement holds is not flattened
+    by the walls near the stability boundary."""
     plt = _plt()
     KP, KD = np.meshgrid(kp, kd, indexing='ij')
     v = np.where(stable, np.minimum(values, clip), np.nan)
@@ -170,6 +173,9 @@ def surface(kp, kd, values, stable, zlabel: str, title: str, clip: float, spec: 
         i, j = np.nonzero(stable)
         si, sj = slice(max(i.min() - 1, 0), i.max() + 2), slice(max(j.min() - 1, 0), j.max() + 2)
         KP, KD, v = KP[si, sj], KD[si, sj], v[si, sj]
+    if log:
+        v = np.log10(np.maximum(v, 1e-3 * clip))
+        spec = math.log10(spec)
     fig = plt.figure(figsize=(8, 6))
     ax = fig.add_subplot(projection='3d')
     finite = np.isfinite(v)
@@ -178,12 +184,16 @@ def surface(kp, kd, values, stable, zlabel: str, title: str, clip: float, spec: 
                     antialiased=False, vmin=lo, vmax=hi, rasterized=True)
     if finite.any() and lo < spec < hi:
         ax.contour(KP, KD, np.where(finite, v, hi), levels=[spec], zdir='z', offset=lo, colors='red', linewidths=1.2)
+    if log:
+        ticks = [x for x in (0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100) if lo - 1e-9 <= math.log10(x) <= hi + 1e-9]
+        ax.set_zticks(np.log10(ticks))
+        ax.set_zticklabels([f'{x:g}' for x in ticks])
     ax.set_xlabel('Kp (V/m)')
     ax.set_ylabel('Kd (V s/m)')
-    ax.set_zlabel(zlabel)
+    ax.set_zlabel(zlabel + (', log axis' if log else ''))
     ax.set_zlim(lo, hi)
     ax.set_title(title, fontsize=10)
-    ax.view_init(elev=28, azim=-125)
+    ax.view_init(elev=28 if log else 30, azim=azim)
     return png(fig)
 
 

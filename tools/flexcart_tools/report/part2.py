@@ -76,10 +76,10 @@ def surfaces_data(ctx: ReportContext) -> dict:
     out['figures'] = [
         figures.Figure(cap_ts, lambda: figures.surface(r.kp_values, r.kd_values, r.settling_time, r.stable,
                                                        'settling time (s)', cap_ts, SETTLING_CLIP,
-                                                       SPEC_SETTLING_TIME)),
+                                                       SPEC_SETTLING_TIME, log=True)),
         figures.Figure(cap_os, lambda: figures.surface(r.kp_values, r.kd_values, r.overshoot, r.stable,
                                                        'overshoot (%)', cap_os, OVERSHOOT_CLIP,
-                                                       SPEC_OVERSHOOT))]
+                                                       SPEC_OVERSHOOT, azim=35.0))]
     return out
 
 

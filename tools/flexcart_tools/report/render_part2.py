@@ -68,7 +68,8 @@ def surfaces(d: dict) -> str:
                f'{fmt(ts["argmin"][1])}) to {fmt(ts["max"], 4)} s; overshoot from {fmt(os_["min"], 4)} % to '
                f'{fmt(os_["max"], 4)} %. Near the stability boundary a closed-loop pole approaches the imaginary '
                f'axis, so both grow without bound there; the surfaces draw values above {fmt(d["settling_clip"])} s '
-               f'and {fmt(d["overshoot_clip"])} % at that level (a flat top) to keep the useful region readable. '
+               f'and {fmt(d["overshoot_clip"])} % at that level (a flat top) to keep the useful region readable; the '
+               'settling time on a logarithmic axis, the overshoot turned to show its low floor. '
                f'Exact metrics (MATLAB stepinfo definitions) at every point; {d["fallback_points"]} point(s) needed '
                'the per-point exact stepinfo instead of the batched evaluation.</p>')
     return out + figures(d)
