@@ -23,7 +23,8 @@ from flexcart_msgs.msg import MotorCommand, PlantState
 
 from flexcart_tools.bags import load_run
 from flexcart_tools.cmd_analyze import analyze_run
-from flexcart_tools.launcher import CONTROLLER_EXE, PLANT_EXE, fastdds_profiles_file, pick_domain_id, run_graph
+from flexcart_tools.launcher import (CONTROLLER_EXE, PLANT_EXE, fastdds_profiles_file, pick_domain_id,
+                                     popen_holding_stop_signals, run_graph)
 
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 TRAVEL_HALF = 0.814 / 2
@@ -265,13 +266,16 @@ def test_realtime_nodes_stop_cleanly_on_sigint_mid_run():
     convert call argument" in a take, or a SIGSEGV destroying the node (node_main.py)."""
     env = {k: v for k, v in _env().items() if not k.startswith(('RMW_FASTRTPS', 'FASTRTPS', 'FASTDDS'))}
     for round_ in range(6):
-        # As `ros2 run` starts them: Fast DDS defaults (asynchronous publication).
-        controller = subprocess.Popen([str(CONTROLLER_EXE), '--ros-args', '-p', 'mode:=realtime', '-p',
-                                       'wait_subscribers:=0'], env=env, stdout=subprocess.PIPE,
-                                      stderr=subprocess.STDOUT, text=True)
-        plant = subprocess.Popen([str(PLANT_EXE), '--ros-args', '-p', 'mode:=realtime', '-p',
-                                  'wait_subscribers:=1'], env=env, stdout=subprocess.PIPE,
-                                 stderr=subprocess.STDOUT, text=True)
+        # Fast DDS defaults (asynchronous publication), as `ros2 run` gives them; started with the
+        # stop signals held until the node takes them (as `flexcart run` does), so that on a
+        # loaded machine the SIGINT cannot land in the interpreter's own start-up, before any line
+        # of the node runs (that moment is test_node_signals.py's).
+        controller = popen_holding_stop_signals([str(CONTROLLER_EXE), '--ros-args', '-p', 'mode:=realtime', '-p',
+                                                 'wait_subscribers:=0'], env=env, stdout=subprocess.PIPE,
+                                                stderr=subprocess.STDOUT, text=True)
+        plant = popen_holding_stop_signals([str(PLANT_EXE), '--ros-args', '-p', 'mode:=realtime', '-p',
+                                            'wait_subscribers:=1'], env=env, stdout=subprocess.PIPE,
+                                           stderr=subprocess.STDOUT, text=True)
         time.sleep(1.0 + 0.1 * round_)
         for proc in (plant, controller):
             proc.send_signal(signal.SIGINT)
