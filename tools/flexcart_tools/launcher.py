@@ -305,7 +305,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                     'encoder_resolution': params.encoder_resolution,
                     'params_file': str(Path(params_file).resolve()) if params_file else '',
                     'plant_args': ' '.join(extra(plant_args)), 'controller_args': ' '.join(extra(controller_args))}
-            argv = [sys.executable, '-m', 'flexcart_tools.recorder', '--bag', str(bag_path)]
+            # -X faulthandler: a crash of the recorder leaves its Python stack in recorder.log.
+            argv = [sys.executable, '-X', 'faulthandler', '-m', 'flexcart_tools.recorder', '--bag', str(bag_path)]
             for k, v in meta.items():
                 argv += ['--meta', f'{k}={v!r}' if isinstance(v, float) else f'{k}={v}']
             if namespace:

@@ -17,6 +17,7 @@ first line of this module (~0.1 s) is Python's, as for any Python program.
 """
 from __future__ import annotations
 
+import faulthandler
 import importlib
 import os
 import signal
@@ -46,6 +47,7 @@ def record_signals() -> list[int]:
 
 def run(module: str, args=None) -> int:
     """Import `module` under the start-up handler, then return its main(args)."""
+    faulthandler.enable()        # a crash in the middleware leaves the Python stack in the log
     for signum in HANDLED:
         signal.signal(signum, _exit_at_once)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, HANDLED)   # a signal held by the launcher lands here
