@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .stepinfo import lti_stepinfo, nan_stepinfo
+from .stepinfo import lti_stepinfo, nan_stepinfo, strictly_stable
 
 PD_FORMS = ('filtered-derivative', 'filtered-pd')
 DEFAULT_TAU = 0.005          # s, the seed's 1/200 s filter
@@ -67,7 +67,7 @@ class ClosedLoop:
     num: np.ndarray              # closed-loop numerator Cn*Gn, highest power first
     den: np.ndarray              # characteristic polynomial Cd*Gd + Cn*Gn (= closed-loop den)
     poles: np.ndarray            # roots of den (complex)
-    stable: bool                 # every pole strictly in the left half plane
+    stable: bool                 # every pole strictly in the left half plane (stepinfo.STABILITY_TOL)
     sse: float                   # unit-step steady-state error 1 - T(0) (final value theorem); NaN if unstable
     stepinfo: dict = field(default_factory=nan_stepinfo)
     meets_spec: dict = field(default_factory=dict)
@@ -99,7 +99,7 @@ def closed_loop(plant_num, plant_den, kp: float, kd: float, tau: float = DEFAULT
     char = _trim(_poly_add(open_den, open_num))
     num = _trim(open_num)
     poles = np.roots(char) if char.size > 1 else np.array([], dtype=complex)
-    stable = bool(char.size > 1 and np.all(poles.real < 0.0))
+    stable = bool(char.size > 1 and strictly_stable(poles))
     if stable:
         # Final value theorem, unit step: e_ss = lim_{s->0} (1 - T(s)) = open_den(0)/char(0).
         sse = float(open_den[-1] / char[-1])

@@ -27,6 +27,8 @@ def register(sub) -> None:
     add_monte_carlo_args(p, samples=200)
     add_controller_args(p, gains=False)
     common.add_plant_args(p)
+    from .cluster import add_backend_args
+    add_backend_args(p)
     p.set_defaults(func=run)
 
 
@@ -35,9 +37,12 @@ def run(args) -> int:
     kp = grid_from_args(args.kp, DESIGN_KP, '--kp')
     kd = grid_from_args(args.kd, DESIGN_KD, '--kd')
     plant, uncertainty = monte_carlo_setup(args)
+    from .cluster import backend_from_args, progress_from_args
     from .robust import design_figure, design_gains
-    result = design_gains(plant.num, plant.den, plant.params, kp, kd, samples=args.samples, seed=args.seed,
-                          uncertainty=uncertainty, tau=args.tau, form=args.pd_form)
+    with backend_from_args(args) as backend:
+        result = design_gains(plant.num, plant.den, plant.params, kp, kd, samples=args.samples, seed=args.seed,
+                              uncertainty=uncertainty, tau=args.tau, form=args.pd_form, backend=backend,
+                              progress_factory=lambda total, label: progress_from_args(args, total, label))
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -35,15 +35,20 @@ def register(sub) -> None:
     add_controller_args(p)
     add_monte_carlo_args(p, samples=1000)
     common.add_plant_args(p)
+    from .cluster import add_backend_args
+    add_backend_args(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     check_controller_args(args)
     plant, uncertainty = monte_carlo_setup(args)
+    from .cluster import backend_from_args, progress_from_args, tile
     from .robust import robust_check
-    rep = robust_check(plant.params, args.kp, args.kd, samples=args.samples, seed=args.seed,
-                       uncertainty=uncertainty, tau=args.tau, form=args.pd_form)
+    with backend_from_args(args) as backend:
+        rep = robust_check(plant.params, args.kp, args.kd, samples=args.samples, seed=args.seed,
+                           uncertainty=uncertainty, tau=args.tau, form=args.pd_form, backend=backend,
+                           progress=progress_from_args(args, len(tile(args.samples, 1)), 'monte carlo'))
     if args.json:
         common.print_json(rep)
         return 0

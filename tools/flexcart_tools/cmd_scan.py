@@ -52,6 +52,8 @@ def register(sub) -> None:
     p.add_argument('--no-figures', action='store_true', help='skip the PNG figures (json and npz only)')
     add_controller_args(p, gains=False)
     common.add_plant_args(p)
+    from .cluster import add_backend_args
+    add_backend_args(p)
     p.set_defaults(func=run)
 
 
@@ -62,12 +64,19 @@ def run(args) -> int:
     if kp.size * kd.size > MAX_POINTS:
         raise FlexcartError(f'grid of {kp.size * kd.size} points is larger than {MAX_POINTS}')
     plant = common.plant_from_args(args)
+    from .cluster import TASK_ROWS, backend_from_args, progress_from_args
     from .scan import scan_gain_plane, write_scan_outputs
-    cpu0 = time.process_time()
-    result = scan_gain_plane(plant.num, plant.den, kp, kd, args.tau, args.pd_form)
-    cpu = time.process_time() - cpu0
+    with backend_from_args(args) as backend:
+        cpu0 = time.process_time()
+        wall0 = time.perf_counter()
+        result = scan_gain_plane(plant.num, plant.den, kp, kd, args.tau, args.pd_form, backend=backend,
+                                 progress=progress_from_args(args, -(-kp.size * kd.size // TASK_ROWS), 'scan'))
+        cpu = time.process_time() - cpu0
+        wall = time.perf_counter() - wall0
+        workers = backend.workers
     try:
-        summary, files = write_scan_outputs(result, args.out, {'plant': plant.source, 'cpu_time_s': cpu},
+        summary, files = write_scan_outputs(result, args.out, {'plant': plant.source, 'cpu_time_s': cpu, 'wall_time_s': wall,
+                                                     'backend': backend.name, 'workers': workers},
                                             figures=not args.no_figures)
     except OSError as exc:
         raise FlexcartError(f'cannot write to --out {args.out}: {exc.strerror or exc}') from None
@@ -78,7 +87,8 @@ def run(args) -> int:
         return 0
     best = summary['best_feasible']
     print(f'gain-plane scan ({plant.source} plant, PD {args.pd_form}, tau = {args.tau:g} s): '
-          f'{kp.size} Kp x {kd.size} Kd = {kp.size * kd.size} points in {cpu:.3f} s CPU')
+          f'{kp.size} Kp x {kd.size} Kd = {kp.size * kd.size} points in '
+          + (f'{cpu:.3f} s CPU' if backend.name == 'serial' else f'{wall:.3f} s on {workers} Dask workers'))
     print(f'stable: {summary["stable_count"]} points; feasible (Ts < 5 s, OS < 10 %, |SSE| < 5 %): '
           f'{summary["feasible_count"]} points')
     if best:

@@ -23,7 +23,7 @@ DEFAULT_UNCERTAINTY = {
     'spring_damping': 0.20,
     'armature_resistance': 0.10,
 }
-CHUNK_ROWS = 100_000     # rows (sample x gain pair) per batch: bounds the work arrays' memory
+# Rows per task: cluster.TASK_ROWS (the same split serial and distributed).
 
 
 def parse_uncertainty(items, params) -> dict:
@@ -92,52 +92,108 @@ def sample_plants(params, samples: int, uncertainty: dict | None = None, seed: i
     return PlantSamples(num_arr, den_arr, values, dict(uncertainty), seed)
 
 
-def evaluate_gains(plants: PlantSamples, kp, kd, tau: float = DEFAULT_TAU, form: str = 'filtered-derivative',
-                   timings: dict | None = None) -> dict:
-    """Metrics for every (sample, gain pair): arrays of shape (S, P) for P gain pairs."""
+METRIC_KEYS = ('stable', 'settling_time', 'overshoot', 'sse', 'feasible')
+SPEC_KEYS = ('stable', 'settling', 'overshoot', 'sse', 'all')
+
+
+def _block_metrics(num, den, kp, kd, tau, form, timings):
+    """Metrics of every (sample, gain pair) of a block: (Sb, Pb) arrays (rows sample-major)."""
+    Sb, Pb = num.shape[0], kp.size
+    si = np.repeat(np.arange(Sb), Pb)
+    gi = np.tile(np.arange(Pb), Sb)
+    t0 = time.perf_counter()
+    open_num, char, sse = pd_loop_polynomials(num[si], den[si], kp[gi], kd[gi], tau, form)
+    timings['polynomials'] = timings.get('polynomials', 0.0) + time.perf_counter() - t0
+    res = loop_metrics(open_num, char, sse, timings=timings)
+    out = {k: res[k].reshape(Sb, Pb) for k in METRIC_KEYS}
+    out['fallback_count'] = res['fallback_count']
+    return out
+
+
+def robust_block(num, den, kp, kd, tau: float, form: str, reduce: bool) -> dict:
+    """One task of the Monte Carlo: samples (num, den) x gain pairs (kp, kd).
+
+    reduce=False: the (Sb, Pb) metric arrays; reduce=True: per gain pair, the counts of samples
+    stable / meeting each requirement / all (SPEC_KEYS), int64 (Pb,)."""
+    timings: dict = {}
+    m = _block_metrics(num, den, kp, kd, tau, form, timings)
+    out = spec_counts(m) if reduce else {k: m[k] for k in METRIC_KEYS}
+    out['fallback_count'] = m['fallback_count']
+    out['timings'] = timings
+    return out
+
+
+def _run_blocks(plants: PlantSamples, kp, kd, tau, form, reduce, backend, progress, timings):
+    from .cluster import SerialBackend, tile
+    backend = backend if backend is not None else SerialBackend()
     kp = np.atleast_1d(np.asarray(kp, float)).ravel()
     kd = np.atleast_1d(np.asarray(kd, float)).ravel()
+    tiles = tile(plants.count, kp.size)
+    tasks = [(plants.num[s0:s1], plants.den[s0:s1], kp[g0:g1], kd[g0:g1], float(tau), form, reduce)
+             for (s0, s1), (g0, g1) in tiles]
+    parts = backend.map(robust_block, tasks, progress=progress)
+    if timings is not None:
+        for part in parts:
+            for k, v in part['timings'].items():
+                timings[k] = timings.get(k, 0.0) + v
+    return kp, kd, tiles, parts
+
+
+def evaluate_gains(plants: PlantSamples, kp, kd, tau: float = DEFAULT_TAU, form: str = 'filtered-derivative',
+                   timings: dict | None = None, *, backend=None, progress=None) -> dict:
+    """Metrics for every (sample, gain pair): arrays of shape (S, P) for P gain pairs.
+
+    Split into (samples x gains) tasks of <= cluster.TASK_ROWS loops, run on `backend`."""
+    kp, kd, tiles, parts = _run_blocks(plants, kp, kd, tau, form, False, backend, progress, timings)
     S, P = plants.count, kp.size
-    rows = S * P
-    keys = ('stable', 'settling_time', 'overshoot', 'sse', 'feasible')
-    out = {k: np.empty(rows, dtype=bool if k in ('stable', 'feasible') else float) for k in keys}
-    sample_idx = np.repeat(np.arange(S), P)
-    gain_idx = np.tile(np.arange(P), S)
-    fallback = 0
-    for start in range(0, rows, CHUNK_ROWS):
-        sl = slice(start, min(rows, start + CHUNK_ROWS))
-        si, gi = sample_idx[sl], gain_idx[sl]
-        t0 = time.perf_counter()
-        open_num, char, sse = pd_loop_polynomials(plants.num[si], plants.den[si], kp[gi], kd[gi], tau, form)
-        if timings is not None:
-            timings['polynomials'] = timings.get('polynomials', 0.0) + time.perf_counter() - t0
-        res = loop_metrics(open_num, char, sse, timings=timings)
-        for k in keys:
-            out[k][sl] = res[k]
-        fallback += res['fallback_count']
-    result = {k: v.reshape(S, P) for k, v in out.items()}
-    result['fallback_count'] = fallback
+    result = {k: np.empty((S, P), dtype=bool if k in ('stable', 'feasible') else float) for k in METRIC_KEYS}
+    for ((s0, s1), (g0, g1)), part in zip(tiles, parts):
+        for k in METRIC_KEYS:
+            result[k][s0:s1, g0:g1] = part[k]
+    result['fallback_count'] = int(sum(p['fallback_count'] for p in parts))
     return result
 
 
-def spec_fractions(m: dict) -> dict:
-    """Shares of samples (axis 0) stable / meeting each requirement / all, per gain pair."""
+def spec_counts(m: dict) -> dict:
+    """Numbers of samples (axis 0) stable / meeting each requirement / all, per gain pair (int64)."""
     stable = m['stable']
     ts, os_, sse = m['settling_time'], m['overshoot'], m['sse']
     with np.errstate(invalid='ignore'):
         settling_ok = stable & (ts < SPEC_SETTLING_TIME)
         overshoot_ok = stable & (os_ < SPEC_OVERSHOOT)
         sse_ok = stable & (np.abs(np.nan_to_num(sse, nan=np.inf)) < SPEC_SSE)
-    return {'stable': stable.mean(axis=0), 'settling': settling_ok.mean(axis=0),
-            'overshoot': overshoot_ok.mean(axis=0), 'sse': sse_ok.mean(axis=0),
-            'all': m['feasible'].mean(axis=0)}
+    return {'stable': stable.sum(axis=0, dtype=np.int64), 'settling': settling_ok.sum(axis=0, dtype=np.int64),
+            'overshoot': overshoot_ok.sum(axis=0, dtype=np.int64), 'sse': sse_ok.sum(axis=0, dtype=np.int64),
+            'all': m['feasible'].sum(axis=0, dtype=np.int64)}
+
+
+def spec_fractions(m: dict) -> dict:
+    """Shares of samples (axis 0) stable / meeting each requirement / all, per gain pair."""
+    samples = m['stable'].shape[0]
+    return {k: v / samples for k, v in spec_counts(m).items()}
+
+
+def robust_shares(plants: PlantSamples, kp, kd, tau: float = DEFAULT_TAU, form: str = 'filtered-derivative',
+                  timings: dict | None = None, *, backend=None, progress=None) -> dict:
+    """spec_fractions of every gain pair without the (S, P) arrays: each task returns its
+    samples' counts per gain pair; the counts are summed (exact integers, any order)."""
+    kp, kd, tiles, parts = _run_blocks(plants, kp, kd, tau, form, True, backend, progress, timings)
+    counts = {k: np.zeros(kp.size, np.int64) for k in SPEC_KEYS}
+    for (_, (g0, g1)), part in zip(tiles, parts):
+        for k in SPEC_KEYS:
+            counts[k][g0:g1] += part[k]
+    out = {k: v / plants.count for k, v in counts.items()}
+    out['counts'] = counts
+    out['fallback_count'] = int(sum(p['fallback_count'] for p in parts))
+    return out
 
 
 def robust_check(params, kp: float, kd: float, *, samples: int = 1000, seed: int | None = 0,
-                 uncertainty: dict | None = None, tau: float = DEFAULT_TAU, form: str = 'filtered-derivative') -> dict:
+                 uncertainty: dict | None = None, tau: float = DEFAULT_TAU, form: str = 'filtered-derivative',
+                 backend=None, progress=None) -> dict:
     """Monte Carlo report of one gain pair: fractions and the worst case."""
     plants = sample_plants(params, samples, uncertainty, seed)
-    m = evaluate_gains(plants, [kp], [kd], tau, form)
+    m = evaluate_gains(plants, [kp], [kd], tau, form, backend=backend, progress=progress)
     frac = {k: float(v[0]) for k, v in spec_fractions(m).items()}
     stable = m['stable'][:, 0]
     ts = m['settling_time'][:, 0]
@@ -196,12 +252,16 @@ class DesignResult:
 
 def design_gains(plant_num, plant_den, params, kp_values, kd_values, *, samples: int = 200, seed: int | None = 0,
                  uncertainty: dict | None = None, tau: float = DEFAULT_TAU,
-                 form: str = 'filtered-derivative') -> DesignResult:
+                 form: str = 'filtered-derivative', backend=None, progress_factory=None) -> DesignResult:
     """Gains on the nominal-feasible grid points maximising the share of samples meeting the spec;
     ties broken by the shortest nominal settling time."""
     timings: dict = {}
     t0 = time.perf_counter()
-    nominal = scan_gain_plane(plant_num, plant_den, kp_values, kd_values, tau, form)
+    mk = progress_factory or (lambda total, label: None)
+    from .cluster import TASK_ROWS
+    n_grid = np.size(kp_values) * np.size(kd_values)
+    nominal = scan_gain_plane(plant_num, plant_den, kp_values, kd_values, tau, form, backend=backend,
+                              progress=mk(-(-n_grid // TASK_ROWS), 'nominal scan'))
     timings['nominal_scan'] = time.perf_counter() - t0
     share = np.full(nominal.stable.shape, np.nan)
     cand = np.argwhere(nominal.feasible)
@@ -213,9 +273,10 @@ def design_gains(plant_num, plant_den, params, kp_values, kd_values, *, samples:
     ts_best = os_best = math.nan
     if cand.size:
         t0 = time.perf_counter()
-        m = evaluate_gains(plants, nominal.kp_values[cand[:, 0]], nominal.kd_values[cand[:, 1]], tau, form)
+        from .cluster import tile
+        frac = robust_shares(plants, nominal.kp_values[cand[:, 0]], nominal.kd_values[cand[:, 1]], tau, form,
+                             backend=backend, progress=mk(len(tile(plants.count, len(cand))), 'monte carlo'))['all']
         timings['monte_carlo'] = time.perf_counter() - t0
-        frac = spec_fractions(m)['all']
         share[cand[:, 0], cand[:, 1]] = frac
         ts_nom = nominal.settling_time[cand[:, 0], cand[:, 1]]
         order = np.lexsort((ts_nom, -frac))      # max share first, then shortest nominal Ts

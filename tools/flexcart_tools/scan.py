@@ -8,7 +8,9 @@ vectorized pass over all points (no Python loop per point):
 2. roots        a vectorized Routh table rules out the points that are unstable for sure
                 (a coefficient or a first-column entry clearly negative); the others get
                 np.linalg.eigvals of their batched companion matrices (M, n, n).
-3. stability    every root strictly in the left half plane.
+3. stability    every root strictly in the left half plane: Re(p) < -STABILITY_TOL * max(1, max|p|)
+                (stepinfo.strictly_stable); marginal loops (pole at 0, pair on the axis) are
+                not stable, here and in closed-loop alike.
 4. residues     e(t) = y(t) - y_final = sum_k r_k e^{p_k t}, r_k = N(p_k)/(p_k D'(p_k)).
 5. settling     a vectorized march in time (per-point step from the poles that still matter)
                 finds the last sample outside the 2 % band and near-band local maxima; the
@@ -29,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .closedloop import DEFAULT_TAU, PD_FORMS, SPEC_OVERSHOOT, SPEC_SETTLING_TIME, SPEC_SSE
-from .stepinfo import lti_stepinfo
+from .stepinfo import lti_stepinfo, strictly_stable
 
 # 'march' is the shared time march that brackets both the band exit and the peaks.
 STAGES = ('polynomials', 'roots', 'stability', 'residues', 'march', 'settling', 'overshoot', 'fallback')
@@ -132,7 +134,10 @@ def hurwitz_candidates(monic: np.ndarray) -> np.ndarray:
     first = routh_first_column(monic)
     scale = np.max(np.abs(monic), axis=1, keepdims=True)
     clearly_negative = np.any(first < -1e-9 * scale, axis=1)
-    return np.all(monic > 0.0, axis=1) & ~clearly_negative
+    # Zero-row rule: an exact zero in the first column makes the next row 0/0 (NaN, or inf);
+    # such a polynomial has roots on the axis (or to its right): not Hurwitz.
+    undefined = ~np.all(np.isfinite(first), axis=1)
+    return np.all(monic > 0.0, axis=1) & ~clearly_negative & ~undefined
 
 
 # ------------------------------------------------------------------------------------------
@@ -495,7 +500,7 @@ def loop_metrics(open_num: np.ndarray, char: np.ndarray, sse: np.ndarray, *,
     timings['roots'] = timings.get('roots', 0.0) + time.perf_counter() - t0
     t0 = time.perf_counter()
     stable = np.zeros(monic.shape[0], bool)
-    stable[candidates] = np.all(roots[candidates].real < 0.0, axis=1)
+    stable[candidates] = strictly_stable(roots[candidates])
     timings['stability'] = timings.get('stability', 0.0) + time.perf_counter() - t0
     settling, overshoot, fallback = step_metrics(num, roots, stable, settling_band=settling_band, timings=timings)
     t0 = time.perf_counter()
@@ -607,26 +612,51 @@ class ScanResult:
                             poles=self.poles, tau=self.tau, pd_form=self.form)
 
 
+def scan_block(plant_num, plant_den, kp, kd, tau: float, form: str, settling_band: float = 0.02) -> dict:
+    """One task of a scan: loop_metrics for the grid points (kp[i], kd[i]) (flattened)."""
+    timings: dict = {}
+    t0 = time.perf_counter()
+    open_num, char, sse = pd_loop_polynomials(plant_num, plant_den, kp, kd, tau, form)
+    timings['polynomials'] = time.perf_counter() - t0
+    out = loop_metrics(open_num, char, sse, settling_band=settling_band, timings=timings)
+    out['timings'] = timings
+    return out
+
+
 def scan_gain_plane(plant_num, plant_den, kp_values, kd_values, tau: float = DEFAULT_TAU,
-                    form: str = 'filtered-derivative', *, settling_band: float = 0.02) -> ScanResult:
-    """Scan the (Kp, Kd) grid for the PD loop around G1 = plant_num/plant_den (unity feedback)."""
+                    form: str = 'filtered-derivative', *, settling_band: float = 0.02,
+                    backend=None, progress=None) -> ScanResult:
+    """Scan the (Kp, Kd) grid for the PD loop around G1 = plant_num/plant_den (unity feedback).
+
+    The grid points are split into tasks of cluster.TASK_ROWS points (the same split for every
+    backend); backend: cluster.SerialBackend (default) or cluster.DaskBackend; progress: a
+    cluster.Progress (or None). timings_s sums the tasks' stage times (on whatever ran them)."""
+    from .cluster import TASK_ROWS, SerialBackend, blocks
     kp_values = np.asarray(kp_values, dtype=float).ravel()
     kd_values = np.asarray(kd_values, dtype=float).ravel()
-    timings: dict = {}
+    backend = backend if backend is not None else SerialBackend()
     t_all = time.perf_counter()
-    t0 = time.perf_counter()
     KP, KD = np.meshgrid(kp_values, kd_values, indexing='ij')
-    open_num, char, sse = pd_loop_polynomials(plant_num, plant_den, KP.ravel(), KD.ravel(), tau, form)
-    timings['polynomials'] = time.perf_counter() - t0
-    out = chunked_loop_metrics(open_num, char, sse, settling_band=settling_band, timings=timings)
+    KP, KD = KP.ravel(), KD.ravel()
+    pn = np.asarray(plant_num, dtype=float)
+    pd = np.asarray(plant_den, dtype=float)
+    tasks = [(pn, pd, KP[a:b], KD[a:b], float(tau), form, settling_band) for a, b in blocks(KP.size, TASK_ROWS)]
+    parts = backend.map(scan_block, tasks, progress=progress)
+    timings: dict = {}
+    for part in parts:
+        for k, v in part['timings'].items():
+            timings[k] = timings.get(k, 0.0) + v
+    out = {k: np.concatenate([p[k] for p in parts]) for k in ('roots', 'stable', 'settling_time', 'overshoot',
+                                                              'damping_ratio', 'sse', 'feasible')}
     timings['total'] = time.perf_counter() - t_all
     shape = (kp_values.size, kd_values.size)
     return ScanResult(kp_values=kp_values, kd_values=kd_values, tau=float(tau), form=form,
                       stable=out['stable'].reshape(shape), settling_time=out['settling_time'].reshape(shape),
                       overshoot=out['overshoot'].reshape(shape), damping_ratio=out['damping_ratio'].reshape(shape),
                       sse=out['sse'].reshape(shape), feasible=out['feasible'].reshape(shape),
-                      poles=out['roots'].reshape(shape + (-1,)), fallback_count=out['fallback_count'],
-                      eig_rows=out['eig_rows'], timings=timings)
+                      poles=out['roots'].reshape(shape + (-1,)),
+                      fallback_count=int(sum(p['fallback_count'] for p in parts)),
+                      eig_rows=int(sum(p['eig_rows'] for p in parts)), timings=timings)
 
 
 # ------------------------------------------------------------------------------------------

@@ -11,7 +11,8 @@ Definitions (Δ = y_final - y_initial, s = sign(Δ)):
     Peak          max_t |y - y_initial| (for an LTI step, y_initial = 0: the peak |y|)
     PeakTime      time of Peak (s); inf when the supremum is only approached as t -> inf
                   (a response that creeps up to its final value without overshoot)
-Unstable or marginally stable systems (no finite final value) give NaN for every field.
+Unstable or marginally stable systems (no finite final value) give NaN for every field; a root
+with Re(p) >= -STABILITY_TOL * max(1, max|p|) counts as marginal (see strictly_stable).
 
 `lti_stepinfo` is exact (no time-grid limit): the response of a balanced state-space
 realization is propagated with the matrix exponential (exact at any t, repeated poles
@@ -36,6 +37,24 @@ ALIVE_DECAY = 30.0
 STEP_FRACTION = 0.25
 MIN_POINTS = 4000
 MAX_POINTS = 4_000_000
+# Marginal stability: a root counts as in the open left half plane only if
+# Re(p) < -STABILITY_TOL * max(1, max_k |p_k|). Roots on the imaginary axis come out of the
+# eigenvalue solvers with real parts of round-off size (~1e-16 of the root scale, either sign);
+# 1e-9 of the scale is far above that and far below any damping that settles in finite time
+# here. Marginally stable loops (a pole at 0, a pair on the axis) are reported NOT stable.
+STABILITY_TOL = 1e-9
+
+
+def strictly_stable(roots) -> np.ndarray:
+    """Rows of roots (..., n) all strictly in the left half plane, with the STABILITY_TOL margin.
+
+    An empty root set (a constant polynomial) is not stable. NaN roots are not stable."""
+    r = np.asarray(roots, dtype=complex)
+    if r.shape[-1] == 0:
+        return np.zeros(r.shape[:-1], bool)
+    with np.errstate(invalid='ignore'):
+        scale = np.maximum(1.0, np.max(np.abs(r), axis=-1, keepdims=True))
+        return np.all(r.real < -STABILITY_TOL * scale, axis=-1)
 
 
 def nan_stepinfo() -> dict:
@@ -169,7 +188,7 @@ def lti_stepinfo(num, den, *, settling_band: float = 0.02) -> dict:
     if den_monic.size == 1:
         return nan_stepinfo()
     poles = np.roots(den_monic)
-    if not np.all(poles.real < 0.0):
+    if not bool(strictly_stable(poles)):
         return nan_stepinfo()
     y_final = float(num[-1] / den_monic[-1])
     y_initial = 0.0
