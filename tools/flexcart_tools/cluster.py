@@ -16,8 +16,9 @@ gain-pair counts over the task's samples (the client never holds samples x gains
 
 Backends:
     SerialBackend()                 tasks one after the other in this process
-    DaskBackend.local(n)            a LocalCluster of n worker processes (1 thread each), the
-                                    scheduler and workers bound to 127.0.0.1, no dashboard
+    DaskBackend.local(n)            a LocalCluster of n worker processes (1 thread each); the
+                                    scheduler, workers, nannies and their HTTP endpoints all
+                                    listen on 127.0.0.1 (random ports)
     DaskBackend.connect(address)    an existing cluster (`dask scheduler` + `dask worker`);
                                     its workers must import flexcart_tools (the flexcart env)
 A worker lost mid-run (killed, out of memory) is the engine's business: the scheduler
@@ -140,7 +141,7 @@ class DaskBackend:
 
         from distributed import Client, LocalCluster
         kw = dict(n_workers=int(n_workers), threads_per_worker=1, processes=True, host='127.0.0.1',
-                  scheduler_port=0, dashboard_address=None, silence_logs=logging.ERROR)
+                  scheduler_port=0, dashboard_address='127.0.0.1:0', silence_logs=logging.ERROR)
         kw.update(cluster_kwargs)
         cluster = LocalCluster(**kw)
         try:
@@ -246,4 +247,12 @@ def add_backend_args(parser) -> None:
 
 
 def progress_from_args(args, total: int, label: str) -> Progress:
-    return Progress(total, label, enabled=not (getattr(args, 'json', False) or getattr(args, 'no_progress', False)))
+    """The bar on stderr, quiet under --json / --no-progress. FLEXCART_PROGRESS_DELAY (s, default
+    1) is how long a run must last before the bar shows."""
+    import os
+    try:
+        delay = float(os.environ.get('FLEXCART_PROGRESS_DELAY', '1'))
+    except ValueError:
+        delay = 1.0
+    return Progress(total, label, enabled=not (getattr(args, 'json', False) or getattr(args, 'no_progress', False)),
+                    delay=delay)
