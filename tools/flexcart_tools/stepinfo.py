@@ -163,10 +163,117 @@ def _time_grid_segments(poles: np.ndarray, horizon: float):
             h = min(h, STEP_FRACTION / float(speed[alive].max()))
         steps = max(1, int(math.ceil((b - a) / h)))
         segments.append((a, (b - a) / steps, steps))
-    total = sum(s for _, _, s in segments)
-    if total > MAX_POINTS:
-        raise ValueError(f'step response needs {total} grid points (lightly damped fast mode); refusing')
     return segments
+
+
+def _samples_between(segments, u: float, v: float):
+    """[(t0, h, count)]: the grid samples a + k h (k < steps) of the segments with u <= t < v."""
+    out = []
+    for a, h, steps in segments:
+        end = a + h * steps
+        if end <= u or a >= v:
+            continue
+        k0 = max(0, int(math.ceil((u - a) / h - 1e-9)))
+        k1 = min(steps, int(math.ceil((v - a) / h - 1e-9)))
+        if k1 > k0:
+            out.append((a + k0 * h, h, k1 - k0))
+    return out
+
+
+def _step_at(segments, u: float) -> float:
+    for a, h, steps in segments:
+        if a <= u < a + h * steps:
+            return h
+    return segments[-1][1]
+
+
+def _propagate_samples(resp, pieces, t_from: float, z_from: np.ndarray):
+    """Times and augmented states of the sample pieces, propagated exactly from (t_from, z_from)."""
+    times, states = [], []
+    t_prev, z_prev = t_from, z_from
+    for t0, h, count in pieces:
+        z_start = resp.state_at(t_prev, z_prev, t0) if t0 != t_prev else z_prev
+        zs = resp.propagate(z_start, h, count - 1) if count > 1 else z_start[None, :]
+        times.append(t0 + h * np.arange(count))
+        states.append(zs)
+        t_prev, z_prev = float(times[-1][-1]), zs[-1]
+    if not times:
+        return np.empty(0), np.empty((0, z_from.size)), t_from, z_from
+    return np.concatenate(times), np.concatenate(states), t_prev, z_prev
+
+
+WINDOW_POINTS = 250_000      # samples per window of the windowed grid (memory per step)
+TAIL_NEGLIGIBLE = 1e-9       # of |Δ|: modes below this are dropped from the tail argument
+
+
+def _windowed_grid(resp, eigvals, residues, segments, delta: float, band: float):
+    """A grid with a gap, for responses whose full grid is too long (a lightly damped mode that
+    lives for thousands of seconds). Exact at every sample like the full grid:
+
+    W1 [0, T1]: the head, until the extremes are settled: T1 is past the first 90 % sample and
+        either (a) the envelope bound sum |r_k| e^{-sigma_k t} is below every extreme deviation
+        found after the rise (nothing later can beat them), or (b) every mode but the slowest
+        (pair or real pole) is below TAIL_NEGLIGIBLE |Δ| and a full period of the slowest mode
+        has passed since then (a single damped mode's extremes only shrink, period after period).
+    W2 [T2, Tb]: the end, ending at the band horizon Tb (bound <= band: inside for good), long
+        enough to hold samples outside the band (the last exit, i.e. the settling time).
+    Returns (t, Z) with the samples of W1 then W2 then Tb; None if W1 + W2 would exceed
+    MAX_POINTS samples (the caller refuses)."""
+    n = resp.n
+    amp = abs(delta)
+    s = 1.0 if delta > 0 else -1.0
+    sigma = -eigvals.real
+    mag = np.abs(residues)
+    bound = lambda t: float(np.sum(mag * np.exp(-sigma * t)))     # noqa: E731
+    # (b): the slowest mode group and the time the others fall below TAIL_NEGLIGIBLE |Δ|.
+    slow = sigma <= sigma.min() * (1.0 + 1e-6)
+    t_tail = math.inf
+    if np.any(~slow) and np.count_nonzero(slow) <= 2:
+        period = 2.0 * math.pi / max(float(np.max(np.abs(eigvals[slow].imag))), 1e-300) \
+            if np.any(np.abs(eigvals[slow].imag) > 0) else 0.0
+        t_tail = _horizon(eigvals[~slow], residues[~slow], TAIL_NEGLIGIBLE * amp) + period
+    elif np.all(slow) and np.count_nonzero(slow) <= 2:
+        period = 2.0 * math.pi / float(np.max(np.abs(eigvals.imag))) if np.any(eigvals.imag != 0) else 0.0
+        t_tail = period
+    horizon_b = _horizon(eigvals, residues, band)
+    z = np.zeros(n + 1)
+    z[n] = 1.0
+    t1, z1 = 0.0, z
+    head_t, head_z = [np.zeros(1)], [z[None, :]]
+    used = 1
+    while True:
+        h = _step_at(segments, t1)
+        v = t1 + WINDOW_POINTS * h
+        tw, zw, t1, z1 = _propagate_samples(resp, _samples_between(segments, t1 + 0.5 * h, v), t1, z1)
+        head_t.append(tw)
+        head_z.append(zw)
+        used += tw.size
+        T = np.concatenate(head_t)
+        y = resp.y_of(np.concatenate(head_z))
+        risen = np.flatnonzero(s * y >= 0.9 * amp)
+        if risen.size:
+            err = y[risen[0]:] - (y[0] + delta)
+            level = max(min(float(err.max()), float(-err.min()), amp), 1e-7 * amp)
+            if bound(t1) <= level or t1 >= t_tail:
+                break
+        if used > MAX_POINTS or tw.size == 0:
+            return None
+    t = np.concatenate(head_t)
+    Z = np.concatenate(head_z)
+    # W2: from Tb backwards until a sample outside the band is held (or W1 is reached).
+    span = 4000 * _step_at(segments, horizon_b)
+    while True:
+        t2 = max(t1, horizon_b - span)
+        pieces = _samples_between(segments, t2 + (0.5 * _step_at(segments, t2) if t2 == t1 else 0.0), horizon_b)
+        if used + sum(c for _, _, c in pieces) > MAX_POINTS:
+            return None
+        tw, zw, t_end, z_end = _propagate_samples(resp, pieces, t1, z1)
+        yw = resp.y_of(zw)
+        if t2 <= t1 or np.any(np.abs(yw - (delta)) > band):
+            break
+        span *= 4.0
+    zb = resp.state_at(t_end, z_end, horizon_b) if tw.size else resp.state_at(t1, z1, horizon_b)
+    return (np.concatenate([t, tw, [horizon_b]]), np.concatenate([Z, zw, zb[None, :]]))
 
 
 def lti_stepinfo(num, den, *, settling_band: float = 0.02) -> dict:
@@ -211,20 +318,30 @@ def lti_stepinfo(num, den, *, settling_band: float = 0.02) -> dict:
     # Long enough for the band (settling) and for any late overshoot above 1e-7 |Δ|.
     horizon = _horizon(eigvals, residues, min(0.05 * band, 1e-7 * abs(delta))) * 1.05 + 1e-12
 
-    # Grid propagation.
-    times, states = [], []
-    z = np.zeros(resp.n + 1)
-    z[resp.n] = 1.0
-    for a, h, steps in _time_grid_segments(eigvals, horizon):
-        zs = resp.propagate(z, h, steps)
-        t = a + h * np.arange(steps + 1)
-        times.append(t[:-1])
-        states.append(zs[:-1])
-        z = zs[-1]
-    times.append(np.array([horizon]))
-    states.append(z[None, :])
-    t = np.concatenate(times)
-    Z = np.concatenate(states)
+    # Grid propagation: the whole grid when it is short enough, else a grid with a gap (the head
+    # and the end of a very long response, see _windowed_grid).
+    segments = _time_grid_segments(eigvals, horizon)
+    total = sum(st for _, _, st in segments)
+    if total <= MAX_POINTS:
+        times, states = [], []
+        z = np.zeros(resp.n + 1)
+        z[resp.n] = 1.0
+        for a, h, steps in segments:
+            zs = resp.propagate(z, h, steps)
+            t = a + h * np.arange(steps + 1)
+            times.append(t[:-1])
+            states.append(zs[:-1])
+            z = zs[-1]
+        times.append(np.array([horizon]))
+        states.append(z[None, :])
+        t = np.concatenate(times)
+        Z = np.concatenate(states)
+    else:
+        grid = _windowed_grid(resp, eigvals, residues, segments, delta, band)
+        if grid is None:
+            raise ValueError(f'step response needs more than {MAX_POINTS} grid points even with the windowed grid '
+                             '(two or more lightly damped slow modes); refusing')
+        t, Z = grid
     y = resp.y_of(Z)
     ydot = resp.ydot_of(Z)
     s = 1.0 if delta > 0 else -1.0
