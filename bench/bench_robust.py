@@ -1,18 +1,30 @@
-"""Benchmark: Monte Carlo robustness on the batched core, 1000 samples x the default gain grid.
+"""Benchmark: the Monte Carlo and the fine scan, serial vs a local Dask cluster (issue 15).
 
 Run (in the flexcart environment, preferably on a quiet machine):
-    cd /work/main && eval "$(tools/flexcart env)" && nice python bench/bench_robust.py
+    cd /work/main && eval "$(tools/flexcart env)" && python bench/bench_robust.py
+    python bench/bench_robust.py --samples 1000      # the full 1000 x 401 x 201 (~10 min serial)
 
-1000 samples x 80,601 grid points is 80.6 million closed loops. This script times, for real,
-(a) --samples samples x a random subset of the grid and (b) a few samples x the whole grid,
-and extrapolates each linearly (the core is linear in rows; the mix of stable and unstable rows
-matters, which (b) has exactly) to 1000 x 80,601. CPU seconds of this process.
+(A) --samples parameter samples x the full default grid 401 x 201 (the design's reduced path:
+    counts per gain pair), serial (tasks in this process) vs --workers N worker processes.
+(B) a 1268 x 636 scan of the seed plant, serial vs --workers N.
+Both: the same tasks in both runs (bit-identical results, checked), wall-clock seconds, median
+of --repeats runs, speed-up = serial / distributed, efficiency = speed-up / N, the cluster's
+start-up time apart, peak RSS of every worker, and the peak traced memory of one task.
+(C) a paper projection to 64 workers from the measured per-task cost c (serial wall / tasks)
+    and the measured per-task overhead o (N * distributed wall - serial wall) / tasks:
+    T(64) = ceil(tasks / 64) * (c + o) + fixed, fixed = the round trip of one empty task.
+    This assumes 64 dedicated cores, the scheduler keeping up (about 1 ms of scheduler time per
+    task, i.e. <= 1000 tasks/s), and the measured c; it is arithmetic, not a measurement.
 """
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import statistics
 import sys
 import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -21,57 +33,169 @@ ROOT = Path(__file__).resolve().parents[1]
 for p in (ROOT / 'tools', ROOT / 'ros2_ws' / 'src' / 'flexcart_plant'):
     sys.path.insert(0, str(p))
 
+from flexcart_plant import model  # noqa: E402
 from flexcart_plant.params import load_params  # noqa: E402
-from flexcart_tools.robust import evaluate_gains, sample_plants, spec_fractions  # noqa: E402
-from flexcart_tools.scan import STAGES  # noqa: E402
+from flexcart_tools import cluster  # noqa: E402
+from flexcart_tools.robust import robust_block, robust_shares, sample_plants  # noqa: E402
+from flexcart_tools.scan import scan_gain_plane  # noqa: E402
+
+
+def _peak_rss_mb() -> float:
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _noop(x):
+    return x
+
+
+def _warm(_):
+    """Import the core and run one tiny task (a worker's first task pays its imports)."""
+    from flexcart_tools.scan import scan_block
+    scan_block(np.array(model.SEED_G1_NUM, float), np.array(model.SEED_G1_DEN, float),
+               np.array([40.0, 10.0]), np.array([1.8, 0.5]), 0.005, 'filtered-derivative')
+    return os.getpid()
+
+
+def worst_task_memory_mb(params) -> float:
+    """Peak traced memory of one full task in the stable region (every loop marched: the most)."""
+    num = np.tile(np.array(model.SEED_G1_NUM, float), (4, 1))
+    den = np.tile(np.array(model.SEED_G1_DEN, float), (4, 1))
+    kp, kd = np.linspace(5, 60, 100), np.linspace(-3, 10, 50)
+    KP, KD = [g.ravel() for g in np.meshgrid(kp, kd, indexing='ij')]
+    tracemalloc.start()
+    out = robust_block(num, den, KP, KD, 0.005, 'filtered-derivative', True)
+    peak = tracemalloc.get_traced_memory()[1] / 2 ** 20
+    tracemalloc.stop()
+    return peak, float(out['stable'].mean() / 4)
+
+
+def _cpu():
+    return time.process_time()
+
+
+def timed(fn, repeats: int, client=None):
+    """(median wall, walls, last result, median CPU s of this process, median CPU s per worker)."""
+    walls, cpus, wcpus, out = [], [], [], None
+    for _ in range(repeats):
+        w0 = client.run(_cpu) if client is not None else {}
+        c0 = time.process_time()
+        t0 = time.perf_counter()
+        out = fn()
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+        w1 = client.run(_cpu) if client is not None else {}
+        wcpus.append([w1[k] - w0[k] for k in w1 if k in w0])
+    per_worker = [statistics.median(x) for x in zip(*wcpus)] if wcpus and wcpus[0] else []
+    return statistics.median(walls), walls, out, statistics.median(cpus), per_worker
+
+
+def same(a, b) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def report(name, tasks, serial, dist, workers, worker_rss, task_peak_mb, identical):
+    speedup = serial[0] / dist[0]
+    cpu_bound = serial[3] / max(dist[4]) if dist[4] else math.nan
+    c = serial[0] / tasks
+    o = max(0.0, (workers * dist[0] - serial[0]) / tasks)
+    print(f'{name}: {tasks} tasks')
+    print(f'  serial      median {serial[0]:8.2f} s  (runs: {", ".join(f"{w:.2f}" for w in serial[1])})')
+    print(f'  {workers} workers   median {dist[0]:8.2f} s  (runs: {", ".join(f"{w:.2f}" for w in dist[1])})')
+    print(f'  speed-up {speedup:.2f}x, efficiency {100 * speedup / workers:.0f} % '
+          f'(target >= 1.8x on 2 cores: {"met" if speedup >= 1.8 else "NOT met"}); bit-identical: {identical}')
+    print(f'  CPU: serial {serial[3]:.2f} s (wall/CPU {serial[0] / serial[3]:.2f}: the share of a core this process got); '
+          f'workers ' + ', '.join(f'{c:.2f} s' for c in dist[4]) + f', client {dist[3]:.2f} s; '
+          f'speed-up if every worker had its own core (serial CPU / busiest worker CPU): {cpu_bound:.2f}x')
+    print(f'  per task: cost c = {1e3 * c:.1f} ms, overhead o = {1e3 * o:.1f} ms; '
+          f'peak traced memory of one task {task_peak_mb:.1f} MB; worker peak RSS '
+          + ', '.join(f'{r:.0f} MB' for r in worker_rss))
+    return c, o, speedup
+
+
+def project(name, tasks_full, c, o, fixed, workers=64):
+    t1 = tasks_full * c
+    tn = math.ceil(tasks_full / workers) * (c + o) + fixed
+    sched = tasks_full * 1e-3        # the scheduler's ~1 ms per task, spread over the run
+    tn = max(tn, sched)
+    print(f'  projection ({name}, {tasks_full} tasks): 1 core {t1:.0f} s; {workers} workers '
+          f'~{tn:.1f} s (speed-up ~{t1 / tn:.0f}x, efficiency ~{100 * t1 / tn / workers:.0f} %)')
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--samples', type=int, default=1000)
-    ap.add_argument('--subset', type=int, default=400, help='grid points for run (a) (default 400)')
-    ap.add_argument('--full-grid-samples', type=int, default=10, help='samples for run (b) (default 10)')
+    ap.add_argument('--samples', type=int, default=16, help='Monte Carlo samples for (A) (default 16; the issue: 1000)')
+    ap.add_argument('--workers', type=int, default=2)
+    ap.add_argument('--repeats', type=int, default=3)
     ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--skip-mc', action='store_true')
+    ap.add_argument('--skip-scan', action='store_true')
     args = ap.parse_args()
+    print(f'machine: {os.cpu_count()} CPUs, load average {", ".join(f"{x:.1f}" for x in os.getloadavg())} '
+          f'(other processes share the cores: the figures are what this run got)')
+    print(f'task size: <= {cluster.TASK_ROWS} loops; {args.repeats} runs each, median')
+
     params = load_params()
     kp = np.linspace(-200, 200, 401)
     kd = np.linspace(-10, 10, 201)
-    KP, KD = np.meshgrid(kp, kd, indexing='ij')
-    KP, KD = KP.ravel(), KD.ravel()
-    n_grid = KP.size
-    target = args.samples * n_grid
+    KP, KD = [g.ravel() for g in np.meshgrid(kp, kd, indexing='ij')]
 
-    c0 = time.process_time()
-    plants = sample_plants(params, args.samples, seed=args.seed)
-    t_sample = time.process_time() - c0
-    print(f'{args.samples} parameter samples -> G1 from the physics: {t_sample:.3f} s CPU')
-
-    # (a) all samples x a random subset of the grid.
-    rng = np.random.default_rng(args.seed)
-    pick = rng.choice(n_grid, args.subset, replace=False)
-    timings: dict = {}
-    c0 = time.process_time()
-    m = evaluate_gains(plants, KP[pick], KD[pick], timings=timings)
-    t_a = time.process_time() - c0
-    rows_a = args.samples * args.subset
-    frac = spec_fractions(m)
-    print(f'(a) {args.samples} samples x {args.subset} random grid points = {rows_a} loops: {t_a:.2f} s CPU '
-          f'({1e6 * t_a / rows_a:.2f} us per loop); stable share {frac["stable"].mean():.3f}')
-    print('    stages: ' + ', '.join(f'{k} {timings.get(k, 0.0):.2f}' for k in STAGES))
-    print(f'    extrapolated to {args.samples} x {n_grid} = {target} loops: {t_a * target / rows_a:.0f} s CPU')
-
-    # (b) a few samples x the whole grid.
-    few = sample_plants(params, args.full_grid_samples, seed=args.seed + 1)
-    timings = {}
-    c0 = time.process_time()
-    evaluate_gains(few, KP, KD, timings=timings)
-    t_b = time.process_time() - c0
-    rows_b = args.full_grid_samples * n_grid
-    print(f'(b) {args.full_grid_samples} samples x {n_grid} grid points = {rows_b} loops: {t_b:.2f} s CPU '
-          f'({1e6 * t_b / rows_b:.2f} us per loop)')
-    print('    stages: ' + ', '.join(f'{k} {timings.get(k, 0.0):.2f}' for k in STAGES))
-    print(f'    extrapolated to {target} loops: {t_b * target / rows_b:.0f} s CPU on one core '
-          f'(~{t_b * target / rows_b / 60:.1f} min); embarrassingly parallel over samples')
+    t0 = time.perf_counter()
+    backend = cluster.DaskBackend.local(args.workers)
+    startup = time.perf_counter() - t0
+    print(f'local cluster of {args.workers} workers (127.0.0.1) started in {startup:.1f} s (not in the figures)')
+    serial_backend = cluster.SerialBackend()
+    try:
+        backend.map(_warm, [(i,) for i in range(4 * args.workers)])
+        fixed = timed(lambda: backend.map(_noop, [(0,)]), 5)[0]
+        heavy, share = worst_task_memory_mb(params)
+        print(f'peak traced memory of one {cluster.TASK_ROWS}-loop task in the stable region ({100 * share:.0f} % '
+              f'stable, marched): {heavy:.1f} MB ({1e3 * heavy / cluster.TASK_ROWS:.2f} kB per loop)')
+        print(f'round trip of one empty task: {1e3 * fixed:.1f} ms (the fixed cost in the projection)')
+        if not args.skip_mc:
+            plants = sample_plants(params, args.samples, seed=args.seed)
+            tiles = cluster.tile(plants.count, KP.size, cluster.TASK_ROWS)
+            # One task's memory, traced (numpy reports its buffers to tracemalloc).
+            (s0, s1), (g0, g1) = tiles[len(tiles) // 2]
+            tracemalloc.start()
+            robust_block(plants.num[s0:s1], plants.den[s0:s1], KP[g0:g1], KD[g0:g1], 0.005, 'filtered-derivative',
+                         True)
+            task_peak = tracemalloc.get_traced_memory()[1] / 2 ** 20
+            tracemalloc.stop()
+            serial = timed(lambda: robust_shares(plants, KP, KD, backend=serial_backend), args.repeats)
+            dist = timed(lambda: robust_shares(plants, KP, KD, backend=backend), args.repeats, backend.client)
+            identical = all(same(serial[2][k], dist[2][k]) for k in ('stable', 'settling', 'overshoot', 'sse', 'all'))
+            rss = sorted(backend.client.run(_peak_rss_mb).values())
+            rows = plants.count * KP.size
+            print(f'(A) Monte Carlo: {plants.count} samples x {KP.size} grid points = {rows} loops '
+                  f'({1e6 * serial[0] / rows:.2f} us per loop serial)')
+            c, o, _ = report('(A)', len(tiles), serial, dist, args.workers, rss, task_peak, identical)
+            full_tasks = len(cluster.tile(1000, KP.size, cluster.TASK_ROWS))
+            print(f'  1000 samples x the full grid from the measured per-loop cost: serial ~{serial[0] * 1000 / plants.count:.0f} s, '
+                  f'{args.workers} workers ~{dist[0] * 1000 / plants.count:.0f} s')
+            project('(A) at 1000 samples', full_tasks, c, o, fixed)
+        if not args.skip_scan:
+            num, den = np.array(model.SEED_G1_NUM, float), np.array(model.SEED_G1_DEN, float)
+            fkp, fkd = np.linspace(-200, 200, 1268), np.linspace(-10, 10, 636)
+            n_tasks = len(cluster.scan_tasks(fkp.size * fkd.size, cluster.TASK_ROWS))
+            FK, FD = [g.ravel() for g in np.meshgrid(fkp, fkd, indexing='ij')]
+            a, b = cluster.scan_tasks(FK.size, cluster.TASK_ROWS)[n_tasks // 2]
+            from flexcart_tools.scan import scan_block
+            tracemalloc.start()
+            scan_block(num, den, FK[a:b], FD[a:b], 0.005, 'filtered-derivative')
+            task_peak = tracemalloc.get_traced_memory()[1] / 2 ** 20
+            tracemalloc.stop()
+            serial = timed(lambda: scan_gain_plane(num, den, fkp, fkd, backend=serial_backend), args.repeats)
+            dist = timed(lambda: scan_gain_plane(num, den, fkp, fkd, backend=backend), args.repeats, backend.client)
+            identical = all(same(getattr(serial[2], k), getattr(dist[2], k))
+                            for k in ('stable', 'settling_time', 'overshoot', 'damping_ratio', 'sse', 'poles'))
+            rss = sorted(backend.client.run(_peak_rss_mb).values())
+            print(f'(B) scan 1268 x 636 = {fkp.size * fkd.size} points (seed plant)')
+            c, o, _ = report('(B)', n_tasks, serial, dist, args.workers, rss, task_peak, identical)
+            project('(B)', n_tasks, c, o, fixed)
+    finally:
+        backend.close()
     return 0
 
 

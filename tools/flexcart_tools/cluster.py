@@ -32,6 +32,7 @@ import sys
 import time
 
 TASK_ROWS = 20_000
+SCATTER_BYTES = 32_768       # task arguments at least this large are shipped once, not per task
 CONNECT_TIMEOUT_S = 10.0
 
 
@@ -43,11 +44,21 @@ def blocks(n: int, size: int) -> list[tuple[int, int]]:
 
 def tile(samples: int, gains: int, rows: int = TASK_ROWS) -> list[tuple[tuple[int, int], tuple[int, int]]]:
     """(sample block, gain block) tiles of at most `rows` loops each: whole gain rows of as many
-    samples as fit, or, when one sample's gains exceed `rows`, gain blocks of one sample."""
-    if gains >= rows:
-        return [((s, s + 1), g) for s in range(samples) for g in blocks(gains, rows)]
-    per = max(1, rows // gains)
+    samples as fit, or, when one sample's gains exceed `rows`, equal gain blocks of one sample."""
+    rows = max(1, int(rows))
+    if gains > rows:
+        nb = -(-gains // rows)
+        size = -(-gains // nb)
+        return [((s, s + 1), g) for s in range(samples) for g in blocks(gains, size)]
+    per = max(1, rows // max(gains, 1))
     return [(s, (0, gains)) for s in blocks(samples, per)]
+
+
+def scan_tasks(points: int, rows: int = TASK_ROWS) -> list[tuple[int, int]]:
+    """Equal blocks of at most `rows` grid points covering range(points)."""
+    rows = max(1, int(rows))
+    nb = max(1, -(-points // rows))
+    return blocks(points, -(-points // nb))
 
 
 class Progress:
@@ -177,7 +188,22 @@ class DaskBackend:
 
     def map(self, fn, tasks, *, progress: Progress | None = None, on_result=None) -> list:
         tasks = list(tasks)
-        futures = self.client.map(fn, *zip(*tasks), pure=True) if tasks else []
+        # Large arrays go to the cluster once each, as the result of a task that returns them, not
+        # once per task that uses them: the Monte Carlo's gain blocks are shared by every sample's
+        # tasks (the same array objects). A task (not scatter) keeps them recomputable when the
+        # worker holding them is lost.
+        import numpy as np
+        scattered: dict = {}
+
+        def ship(arg):
+            if isinstance(arg, np.ndarray) and arg.nbytes >= SCATTER_BYTES:
+                if id(arg) not in scattered:
+                    scattered[id(arg)] = (arg, self.client.submit(_identity, arg, pure=False))
+                return scattered[id(arg)][1]
+            return arg
+
+        tasks = [tuple(ship(a) for a in args) for args in tasks]
+        futures = self.client.map(fn, *zip(*tasks), pure=False) if tasks else []
         index = {id(f): i for i, f in enumerate(futures)}
         out: list = [None] * len(futures)
         try:
@@ -191,6 +217,8 @@ class DaskBackend:
         finally:
             for f in futures:
                 f.release()
+            for _, fut in scattered.values():
+                fut.release()
         return out
 
     def close(self) -> None:
@@ -206,6 +234,10 @@ class DaskBackend:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _identity(x):
+    return x
 
 
 def _completed(client, futures):

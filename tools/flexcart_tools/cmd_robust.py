@@ -43,12 +43,12 @@ def register(sub) -> None:
 def run(args) -> int:
     check_controller_args(args)
     plant, uncertainty = monte_carlo_setup(args)
-    from .cluster import backend_from_args, progress_from_args, tile
+    from .cluster import TASK_ROWS, backend_from_args, progress_from_args, tile
     from .robust import robust_check
     with backend_from_args(args) as backend:
         rep = robust_check(plant.params, args.kp, args.kd, samples=args.samples, seed=args.seed,
                            uncertainty=uncertainty, tau=args.tau, form=args.pd_form, backend=backend,
-                           progress=progress_from_args(args, len(tile(args.samples, 1)), 'monte carlo'))
+                           progress=progress_from_args(args, len(tile(args.samples, 1, TASK_ROWS)), 'monte carlo'))
     if args.json:
         common.print_json(rep)
         return 0

@@ -64,13 +64,13 @@ def run(args) -> int:
     if kp.size * kd.size > MAX_POINTS:
         raise FlexcartError(f'grid of {kp.size * kd.size} points is larger than {MAX_POINTS}')
     plant = common.plant_from_args(args)
-    from .cluster import TASK_ROWS, backend_from_args, progress_from_args
+    from .cluster import TASK_ROWS, backend_from_args, progress_from_args, scan_tasks
     from .scan import scan_gain_plane, write_scan_outputs
     with backend_from_args(args) as backend:
         cpu0 = time.process_time()
         wall0 = time.perf_counter()
         result = scan_gain_plane(plant.num, plant.den, kp, kd, args.tau, args.pd_form, backend=backend,
-                                 progress=progress_from_args(args, -(-kp.size * kd.size // TASK_ROWS), 'scan'))
+                                 progress=progress_from_args(args, len(scan_tasks(kp.size * kd.size, TASK_ROWS)), 'scan'))
         cpu = time.process_time() - cpu0
         wall = time.perf_counter() - wall0
         workers = backend.workers

@@ -124,13 +124,17 @@ def robust_block(num, den, kp, kd, tau: float, form: str, reduce: bool) -> dict:
 
 
 def _run_blocks(plants: PlantSamples, kp, kd, tau, form, reduce, backend, progress, timings):
-    from .cluster import SerialBackend, tile
-    backend = backend if backend is not None else SerialBackend()
+    from . import cluster
+    backend = backend if backend is not None else cluster.SerialBackend()
     kp = np.atleast_1d(np.asarray(kp, float)).ravel()
     kd = np.atleast_1d(np.asarray(kd, float)).ravel()
-    tiles = tile(plants.count, kp.size)
-    tasks = [(plants.num[s0:s1], plants.den[s0:s1], kp[g0:g1], kd[g0:g1], float(tau), form, reduce)
-             for (s0, s1), (g0, g1) in tiles]
+    tiles = cluster.tile(plants.count, kp.size, cluster.TASK_ROWS)
+    gain_blocks: dict = {}       # one array object per gain block, shared by every sample's task
+    for _, g in tiles:
+        if g not in gain_blocks:
+            gain_blocks[g] = (kp[g[0]:g[1]].copy(), kd[g[0]:g[1]].copy())
+    tasks = [(plants.num[s0:s1], plants.den[s0:s1], *gain_blocks[g], float(tau), form, reduce)
+             for (s0, s1), g in tiles]
     parts = backend.map(robust_block, tasks, progress=progress)
     if timings is not None:
         for part in parts:
@@ -258,10 +262,10 @@ def design_gains(plant_num, plant_den, params, kp_values, kd_values, *, samples:
     timings: dict = {}
     t0 = time.perf_counter()
     mk = progress_factory or (lambda total, label: None)
-    from .cluster import TASK_ROWS
+    from . import cluster
     n_grid = np.size(kp_values) * np.size(kd_values)
     nominal = scan_gain_plane(plant_num, plant_den, kp_values, kd_values, tau, form, backend=backend,
-                              progress=mk(-(-n_grid // TASK_ROWS), 'nominal scan'))
+                              progress=mk(len(cluster.scan_tasks(n_grid, cluster.TASK_ROWS)), 'nominal scan'))
     timings['nominal_scan'] = time.perf_counter() - t0
     share = np.full(nominal.stable.shape, np.nan)
     cand = np.argwhere(nominal.feasible)
@@ -273,9 +277,9 @@ def design_gains(plant_num, plant_den, params, kp_values, kd_values, *, samples:
     ts_best = os_best = math.nan
     if cand.size:
         t0 = time.perf_counter()
-        from .cluster import tile
         frac = robust_shares(plants, nominal.kp_values[cand[:, 0]], nominal.kd_values[cand[:, 1]], tau, form,
-                             backend=backend, progress=mk(len(tile(plants.count, len(cand))), 'monte carlo'))['all']
+                             backend=backend, progress=mk(len(cluster.tile(plants.count, len(cand), cluster.TASK_ROWS)),
+                                                          'monte carlo'))['all']
         timings['monte_carlo'] = time.perf_counter() - t0
         share[cand[:, 0], cand[:, 1]] = frac
         ts_nom = nominal.settling_time[cand[:, 0], cand[:, 1]]

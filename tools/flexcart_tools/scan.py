@@ -631,16 +631,17 @@ def scan_gain_plane(plant_num, plant_den, kp_values, kd_values, tau: float = DEF
     The grid points are split into tasks of cluster.TASK_ROWS points (the same split for every
     backend); backend: cluster.SerialBackend (default) or cluster.DaskBackend; progress: a
     cluster.Progress (or None). timings_s sums the tasks' stage times (on whatever ran them)."""
-    from .cluster import TASK_ROWS, SerialBackend, blocks
+    from . import cluster
     kp_values = np.asarray(kp_values, dtype=float).ravel()
     kd_values = np.asarray(kd_values, dtype=float).ravel()
-    backend = backend if backend is not None else SerialBackend()
+    backend = backend if backend is not None else cluster.SerialBackend()
     t_all = time.perf_counter()
     KP, KD = np.meshgrid(kp_values, kd_values, indexing='ij')
     KP, KD = KP.ravel(), KD.ravel()
     pn = np.asarray(plant_num, dtype=float)
     pd = np.asarray(plant_den, dtype=float)
-    tasks = [(pn, pd, KP[a:b], KD[a:b], float(tau), form, settling_band) for a, b in blocks(KP.size, TASK_ROWS)]
+    tasks = [(pn, pd, KP[a:b], KD[a:b], float(tau), form, settling_band)
+             for a, b in cluster.scan_tasks(KP.size, cluster.TASK_ROWS)]
     parts = backend.map(scan_block, tasks, progress=progress)
     timings: dict = {}
     for part in parts:
