@@ -8,7 +8,7 @@ Run (in the flexcart environment, preferably on a quiet machine):
     counts per gain pair), serial (tasks in this process) vs --workers N worker processes.
 (B) a 1268 x 636 scan of the seed plant, serial vs --workers N.
 Both: the same tasks in both runs (bit-identical results, checked), wall-clock seconds, median
-of --repeats runs, speed-up = serial / distributed, efficiency = speed-up / N, the cluster's
+of --repeats runs (serial and distributed alternated, so both see the same drift of the load), speed-up = serial / distributed, efficiency = speed-up / N, the cluster's
 start-up time apart, peak RSS of every worker, and the peak traced memory of one task.
 (C) a paper projection to 64 workers from the measured per-task cost c (serial wall / tasks)
     and the measured per-task overhead o (N * distributed wall - serial wall) / tasks:
@@ -90,6 +90,17 @@ def timed(fn, repeats: int, client=None):
     return statistics.median(walls), walls, out, statistics.median(cpus), per_worker
 
 
+def interleaved(serial_fn, dist_fn, repeats: int, client):
+    """Serial and distributed runs alternated (the machine's load drifts: both see the same)."""
+    runs = [(timed(serial_fn, 1), timed(dist_fn, 1, client)) for _ in range(repeats)]
+
+    def merge(items):
+        return (statistics.median(i[0] for i in items), [i[0] for i in items], items[-1][2],
+                statistics.median(i[3] for i in items),
+                [statistics.median(x) for x in zip(*[i[4] for i in items])] if items[0][4] else [])
+    return merge([r[0] for r in runs]), merge([r[1] for r in runs])
+
+
 def same(a, b) -> bool:
     a, b = np.asarray(a), np.asarray(b)
     return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
@@ -163,8 +174,9 @@ def main() -> int:
                          True)
             task_peak = tracemalloc.get_traced_memory()[1] / 2 ** 20
             tracemalloc.stop()
-            serial = timed(lambda: robust_shares(plants, KP, KD, backend=serial_backend), args.repeats)
-            dist = timed(lambda: robust_shares(plants, KP, KD, backend=backend), args.repeats, backend.client)
+            serial, dist = interleaved(lambda: robust_shares(plants, KP, KD, backend=serial_backend),
+                                       lambda: robust_shares(plants, KP, KD, backend=backend), args.repeats,
+                                       backend.client)
             identical = all(same(serial[2][k], dist[2][k]) for k in ('stable', 'settling', 'overshoot', 'sse', 'all'))
             rss = sorted(backend.client.run(_peak_rss_mb).values())
             rows = plants.count * KP.size
@@ -186,8 +198,9 @@ def main() -> int:
             scan_block(num, den, FK[a:b], FD[a:b], 0.005, 'filtered-derivative')
             task_peak = tracemalloc.get_traced_memory()[1] / 2 ** 20
             tracemalloc.stop()
-            serial = timed(lambda: scan_gain_plane(num, den, fkp, fkd, backend=serial_backend), args.repeats)
-            dist = timed(lambda: scan_gain_plane(num, den, fkp, fkd, backend=backend), args.repeats, backend.client)
+            serial, dist = interleaved(lambda: scan_gain_plane(num, den, fkp, fkd, backend=serial_backend),
+                                       lambda: scan_gain_plane(num, den, fkp, fkd, backend=backend), args.repeats,
+                                       backend.client)
             identical = all(same(getattr(serial[2], k), getattr(dist[2], k))
                             for k in ('stable', 'settling_time', 'overshoot', 'damping_ratio', 'sse', 'poles'))
             rss = sorted(backend.client.run(_peak_rss_mb).values())

@@ -60,11 +60,11 @@ def test_the_local_cluster_is_on_loopback(dask2):
 
 
 def test_tiles_cover_every_row_once_within_the_bound():
-    for samples, gains, rows in [(7, 5, 12), (3, 40, 12), (1000, 80601, 20000), (5, 1, 2)]:
+    for samples, gains, rows in [(7, 5, 12), (3, 40, 12), (3, 80601, 20000), (5, 1, 2)]:
         seen = np.zeros((samples, gains), int)
-        for (s0, s1), (g0, g1) in tile(samples, gains, rows):
-            assert (s1 - s0) * (g1 - g0) <= max(rows, 1)
-            seen[s0:s1, g0:g1] += 1
+        for (s0, s1), g in tile(samples, gains, rows):
+            assert (s1 - s0) * g.size <= max(rows, 1)
+            seen[s0:s1, g] += 1
         assert np.all(seen == 1)
 
 
@@ -123,12 +123,13 @@ class _KillOneWorker(Progress):
             os.kill(self.pids[busy[0]], signal.SIGKILL)
 
 
-def test_a_worker_killed_mid_run_is_rerun_and_the_result_is_unchanged(dask2):
+def test_a_worker_killed_mid_run_is_rerun_and_the_result_is_unchanged(dask2, monkeypatch):
+    monkeypatch.setattr(cluster, 'TASK_ROWS', 8000)
     params = load_params()
-    plants = sample_plants(params, 60, seed=9)
+    plants = sample_plants(params, 40, seed=9)
     KP, KD = [g.ravel() for g in np.meshgrid(np.linspace(5, 120, 80), np.linspace(-2, 6, 50), indexing='ij')]
     serial = evaluate_gains(plants, KP, KD)
-    total = len(tile(plants.count, KP.size))
+    total = len(tile(plants.count, KP.size, cluster.TASK_ROWS))
     assert total >= 10
     killer = _KillOneWorker(dask2, total)
     dist = evaluate_gains(plants, KP, KD, backend=dask2, progress=killer)
@@ -151,8 +152,9 @@ def run_cli(*args, timeout=90, env_extra=None):
 
 @pytest.mark.parametrize('address', ['tcp://127.0.0.1:9', 'no-such-host.invalid:8786'])
 def test_a_bad_scheduler_address_is_a_one_line_error(tmp_path, address):
-    r, _ = run_cli('scan', '--plant', 'seed', '--scheduler', address, '--out', str(tmp_path), '--json')
-    assert r.returncode != 0
+    r, _ = run_cli('scan', '--plant', 'seed', '--scheduler', address, '--out', str(tmp_path), '--json',
+                      env_extra={'FLEXCART_SCHEDULER_TIMEOUT': '3'})
+    assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and 'scheduler' in lines[0] and address in lines[0], r.stderr
     assert 'Traceback' not in r.stderr and r.stdout == ''

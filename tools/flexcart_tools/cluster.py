@@ -31,6 +31,8 @@ import math
 import sys
 import time
 
+import numpy as np
+
 TASK_ROWS = 20_000
 SCATTER_BYTES = 32_768       # task arguments at least this large are shipped once, not per task
 CONNECT_TIMEOUT_S = 10.0
@@ -42,23 +44,33 @@ def blocks(n: int, size: int) -> list[tuple[int, int]]:
     return [(a, min(n, a + size)) for a in range(0, n, size)]
 
 
-def tile(samples: int, gains: int, rows: int = TASK_ROWS) -> list[tuple[tuple[int, int], tuple[int, int]]]:
-    """(sample block, gain block) tiles of at most `rows` loops each: whole gain rows of as many
-    samples as fit, or, when one sample's gains exceed `rows`, equal gain blocks of one sample."""
+def strided(n: int, size: int) -> list:
+    """Index arrays of at most `size` covering range(n): block b holds b, b + nb, b + 2 nb, ...
+
+    Strided, not contiguous: on a gain grid the costly stable region is a band of Kp, and
+    contiguous blocks would put it all in a few tasks; interleaved blocks cost about the same
+    each, so the workers finish together."""
+    size = max(1, int(size))
+    nb = max(1, -(-n // size))
+    return [np.arange(b, n, nb) for b in range(nb)]
+
+
+def tile(samples: int, gains: int, rows: int = TASK_ROWS) -> list:
+    """(sample block (start, stop), gain index array) tiles of at most `rows` loops each: all the
+    gain pairs of as many samples as fit, or, when one sample's gains exceed `rows`, strided gain
+    blocks of one sample (see strided)."""
     rows = max(1, int(rows))
     if gains > rows:
-        nb = -(-gains // rows)
-        size = -(-gains // nb)
-        return [((s, s + 1), g) for s in range(samples) for g in blocks(gains, size)]
+        gblocks = strided(gains, rows)
+        return [((s, s + 1), g) for s in range(samples) for g in gblocks]
     per = max(1, rows // max(gains, 1))
-    return [(s, (0, gains)) for s in blocks(samples, per)]
+    every = np.arange(gains)
+    return [(s, every) for s in blocks(samples, per)]
 
 
-def scan_tasks(points: int, rows: int = TASK_ROWS) -> list[tuple[int, int]]:
-    """Equal blocks of at most `rows` grid points covering range(points)."""
-    rows = max(1, int(rows))
-    nb = max(1, -(-points // rows))
-    return blocks(points, -(-points // nb))
+def scan_tasks(points: int, rows: int = TASK_ROWS) -> list:
+    """Strided index blocks of at most `rows` grid points covering range(points)."""
+    return strided(points, rows)
 
 
 class Progress:
@@ -154,7 +166,12 @@ class DaskBackend:
         kw = dict(n_workers=int(n_workers), threads_per_worker=1, processes=True, host='127.0.0.1',
                   scheduler_port=0, dashboard_address='127.0.0.1:0', silence_logs=logging.ERROR)
         kw.update(cluster_kwargs)
-        cluster = LocalCluster(**kw)
+        import dask
+        # distributed's default MALLOC_TRIM_THRESHOLD_=65536 for workers switches glibc's dynamic
+        # mmap threshold off: every numpy temporary > 128 kB is then a fresh mmap (page faults),
+        # which cost the core ~50 % more CPU per task than in-process. Keep glibc's default.
+        with dask.config.set({'distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_': None}):
+            cluster = LocalCluster(**kw)
         try:
             client = Client(cluster, set_as_default=False)
         except Exception:
@@ -163,13 +180,20 @@ class DaskBackend:
         return cls(client, cluster)
 
     @classmethod
-    def connect(cls, address: str, timeout: float = CONNECT_TIMEOUT_S) -> 'DaskBackend':
+    def connect(cls, address: str, timeout: float | None = None) -> 'DaskBackend':
         """The existing cluster whose scheduler listens at `address` (e.g. tcp://10.0.0.5:8786).
 
         Raises FlexcartError (one line) if it cannot be reached within `timeout` seconds or has
-        no workers."""
-        from .errors import FlexcartError
+        no workers. Default timeout: FLEXCART_SCHEDULER_TIMEOUT (s) or CONNECT_TIMEOUT_S."""
         import logging
+        import os
+
+        from .errors import FlexcartError
+        if timeout is None:
+            try:
+                timeout = float(os.environ.get('FLEXCART_SCHEDULER_TIMEOUT', CONNECT_TIMEOUT_S))
+            except ValueError:
+                timeout = CONNECT_TIMEOUT_S
         for name in ('distributed.client', 'distributed.comm', 'distributed.core'):
             logging.getLogger(name).setLevel(logging.CRITICAL)
         from distributed import Client
@@ -192,7 +216,6 @@ class DaskBackend:
         # once per task that uses them: the Monte Carlo's gain blocks are shared by every sample's
         # tasks (the same array objects). A task (not scatter) keeps them recomputable when the
         # worker holding them is lost.
-        import numpy as np
         scattered: dict = {}
 
         def ship(arg):
@@ -209,7 +232,12 @@ class DaskBackend:
         try:
             for fut in _completed(self.client, futures):
                 i = index[id(fut)]
-                out[i] = fut.result()
+                try:
+                    out[i] = fut.result()
+                except ImportError as exc:
+                    from .errors import FlexcartError
+                    raise FlexcartError(f'a Dask worker cannot import the flexcart core ({exc}); start the '
+                                        'workers in the flexcart env: eval "$(tools/flexcart env)"') from None
                 if progress is not None:
                     progress.update()
                 if on_result is not None:

@@ -131,9 +131,9 @@ def _run_blocks(plants: PlantSamples, kp, kd, tau, form, reduce, backend, progre
     tiles = cluster.tile(plants.count, kp.size, cluster.TASK_ROWS)
     gain_blocks: dict = {}       # one array object per gain block, shared by every sample's task
     for _, g in tiles:
-        if g not in gain_blocks:
-            gain_blocks[g] = (kp[g[0]:g[1]].copy(), kd[g[0]:g[1]].copy())
-    tasks = [(plants.num[s0:s1], plants.den[s0:s1], *gain_blocks[g], float(tau), form, reduce)
+        if id(g) not in gain_blocks:
+            gain_blocks[id(g)] = (kp[g], kd[g])
+    tasks = [(plants.num[s0:s1], plants.den[s0:s1], *gain_blocks[id(g)], float(tau), form, reduce)
              for (s0, s1), g in tiles]
     parts = backend.map(robust_block, tasks, progress=progress)
     if timings is not None:
@@ -151,9 +151,9 @@ def evaluate_gains(plants: PlantSamples, kp, kd, tau: float = DEFAULT_TAU, form:
     kp, kd, tiles, parts = _run_blocks(plants, kp, kd, tau, form, False, backend, progress, timings)
     S, P = plants.count, kp.size
     result = {k: np.empty((S, P), dtype=bool if k in ('stable', 'feasible') else float) for k in METRIC_KEYS}
-    for ((s0, s1), (g0, g1)), part in zip(tiles, parts):
+    for ((s0, s1), g), part in zip(tiles, parts):
         for k in METRIC_KEYS:
-            result[k][s0:s1, g0:g1] = part[k]
+            result[k][s0:s1, g] = part[k]
     result['fallback_count'] = int(sum(p['fallback_count'] for p in parts))
     return result
 
@@ -183,9 +183,9 @@ def robust_shares(plants: PlantSamples, kp, kd, tau: float = DEFAULT_TAU, form: 
     samples' counts per gain pair; the counts are summed (exact integers, any order)."""
     kp, kd, tiles, parts = _run_blocks(plants, kp, kd, tau, form, True, backend, progress, timings)
     counts = {k: np.zeros(kp.size, np.int64) for k in SPEC_KEYS}
-    for (_, (g0, g1)), part in zip(tiles, parts):
+    for (_, g), part in zip(tiles, parts):
         for k in SPEC_KEYS:
-            counts[k][g0:g1] += part[k]
+            counts[k][g] += part[k]
     out = {k: v / plants.count for k, v in counts.items()}
     out['counts'] = counts
     out['fallback_count'] = int(sum(p['fallback_count'] for p in parts))

@@ -640,15 +640,19 @@ def scan_gain_plane(plant_num, plant_den, kp_values, kd_values, tau: float = DEF
     KP, KD = KP.ravel(), KD.ravel()
     pn = np.asarray(plant_num, dtype=float)
     pd = np.asarray(plant_den, dtype=float)
-    tasks = [(pn, pd, KP[a:b], KD[a:b], float(tau), form, settling_band)
-             for a, b in cluster.scan_tasks(KP.size, cluster.TASK_ROWS)]
+    index = cluster.scan_tasks(KP.size, cluster.TASK_ROWS)
+    tasks = [(pn, pd, KP[ix], KD[ix], float(tau), form, settling_band) for ix in index]
     parts = backend.map(scan_block, tasks, progress=progress)
     timings: dict = {}
     for part in parts:
         for k, v in part['timings'].items():
             timings[k] = timings.get(k, 0.0) + v
-    out = {k: np.concatenate([p[k] for p in parts]) for k in ('roots', 'stable', 'settling_time', 'overshoot',
-                                                              'damping_ratio', 'sse', 'feasible')}
+    out = {}
+    for k in ('roots', 'stable', 'settling_time', 'overshoot', 'damping_ratio', 'sse', 'feasible'):
+        first = parts[0][k]
+        out[k] = np.empty((KP.size,) + first.shape[1:], dtype=first.dtype)
+        for ix, part in zip(index, parts):
+            out[k][ix] = part[k]
     timings['total'] = time.perf_counter() - t_all
     shape = (kp_values.size, kd_values.size)
     return ScanResult(kp_values=kp_values, kd_values=kd_values, tau=float(tau), form=form,
