@@ -168,9 +168,9 @@ def main() -> int:
             plants = sample_plants(params, args.samples, seed=args.seed)
             tiles = cluster.tile(plants.count, KP.size, cluster.TASK_ROWS)
             # One task's memory, traced (numpy reports its buffers to tracemalloc).
-            (s0, s1), (g0, g1) = tiles[len(tiles) // 2]
+            (s0, s1), g = tiles[len(tiles) // 2]
             tracemalloc.start()
-            robust_block(plants.num[s0:s1], plants.den[s0:s1], KP[g0:g1], KD[g0:g1], 0.005, 'filtered-derivative',
+            robust_block(plants.num[s0:s1], plants.den[s0:s1], KP[g], KD[g], 0.005, 'filtered-derivative',
                          True)
             task_peak = tracemalloc.get_traced_memory()[1] / 2 ** 20
             tracemalloc.stop()
@@ -192,10 +192,10 @@ def main() -> int:
             fkp, fkd = np.linspace(-200, 200, 1268), np.linspace(-10, 10, 636)
             n_tasks = len(cluster.scan_tasks(fkp.size * fkd.size, cluster.TASK_ROWS))
             FK, FD = [g.ravel() for g in np.meshgrid(fkp, fkd, indexing='ij')]
-            a, b = cluster.scan_tasks(FK.size, cluster.TASK_ROWS)[n_tasks // 2]
+            ix = cluster.scan_tasks(FK.size, cluster.TASK_ROWS)[n_tasks // 2]
             from flexcart_tools.scan import scan_block
             tracemalloc.start()
-            scan_block(num, den, FK[a:b], FD[a:b], 0.005, 'filtered-derivative')
+            scan_block(num, den, FK[ix], FD[ix], 0.005, 'filtered-derivative')
             task_peak = tracemalloc.get_traced_memory()[1] / 2 ** 20
             tracemalloc.stop()
             serial, dist = interleaved(lambda: scan_gain_plane(num, den, fkp, fkd, backend=serial_backend),
