@@ -94,4 +94,18 @@ for exe in ros2_ws/install/flexcart_plant/lib/flexcart_plant/plant_node \
            ros2_ws/install/flexcart_controller/lib/flexcart_controller/pd_controller; do
   [ -x "$exe" ] || fail "$exe missing after the build"
 done
+step="headless chromium for the scope's browser test"
+# `flexcart scope` is tested in a real browser: Debian's chromium + chromium-driver (selenium,
+# pinned in requirements, drives them through /usr/bin/chromedriver; nothing is downloaded).
+if ! { command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1; }; then
+  command -v apt-get >/dev/null 2>&1 || fail "chromium and chromedriver missing and no apt-get: install Debian's chromium chromium-driver"
+  say "installing chromium and chromium-driver (apt-get) ..."
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get -o DPkg::Lock::Timeout=600 install -y chromium chromium-driver >"$ROOT/.cache/apt-chromium.log" 2>&1 \
+    || { apt-get -o DPkg::Lock::Timeout=600 update >>"$ROOT/.cache/apt-chromium.log" 2>&1 \
+         && apt-get -o DPkg::Lock::Timeout=600 install -y chromium chromium-driver >>"$ROOT/.cache/apt-chromium.log" 2>&1; } \
+    || fail "apt-get install chromium chromium-driver failed (see .cache/apt-chromium.log)"
+  { command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1; } \
+    || fail "chromium/chromedriver still missing after apt-get"
+fi
 say "ready (.venv $(du -sh "$VENV" 2>/dev/null | cut -f1))"
