@@ -26,6 +26,9 @@ def register(subparsers) -> None:
     p.add_argument('--controller-arg', action='append', default=[], metavar='NAME:=VALUE',
                    help='extra controller node parameter (repeatable)')
     p.add_argument('--json', action='store_true', help='print the run result as JSON')
+    p.add_argument('--live', nargs='?', type=int, const=5006, metavar='PORT',
+                   help='also serve the live scope page (`flexcart scope`) on http://127.0.0.1:PORT '
+                        '(default 5006) for the length of the run; best with --mode realtime')
     p.set_defaults(func=run)
 
 
@@ -34,10 +37,42 @@ def run(args) -> int:
     from .launcher import run_graph
     if args.carts is not None and args.carts < 1:
         raise FlexcartError(f'--carts must be >= 1, got {args.carts}')
-    result = run_graph(args.kp, args.kd, args.setpoint, args.duration, mode=args.mode, bag=args.bag,
+    live = _start_live(args) if args.live is not None else None
+    try:
+        result = _run(args, run_graph, live)
+    finally:
+        if live is not None:
+            live.stop()
+    return _report(args, result, print_json)
+
+
+def _start_live(args):
+    """The scope beside the run: on the run's domain, up (and subscribed) before the plant starts."""
+    import sys
+    import tempfile
+    from pathlib import Path
+    from .cmd_scope import check_scope_args
+    from .launcher import pick_domain_id
+    from .scope_server import LiveScope
+    check_scope_args(args.live, '127.0.0.1', 10.0)
+    if args.domain_id is None:
+        args.domain_id = pick_domain_id()
+    log = Path(tempfile.mkdtemp(prefix='flexcart-scope-')) / 'scope.log'
+    live = LiveScope(domain_id=args.domain_id, port=args.live, log_path=log)
+    url = live.start()
+    print(f'flexcart run: live scope on {url} (log {log})', file=sys.stderr, flush=True)
+    return live
+
+
+def _run(args, run_graph, live):
+    return run_graph(args.kp, args.kd, args.setpoint, args.duration, mode=args.mode, bag=args.bag,
                        domain_id=args.domain_id, params_file=args.params, n_carts=args.carts, tau=args.tau,
                        pd_form=args.pd_form, derivative_on=args.derivative_on, plant_args=args.plant_arg,
-                       controller_args=args.controller_arg, progress=not args.json)
+                       controller_args=args.controller_arg, progress=not args.json,
+                       extra_readers=1 if live is not None else 0)
+
+
+def _report(args, result, print_json) -> int:
     if args.json:
         print_json({'ok': result.ok, 'failed': result.failed, 'message': result.message,
                     'bag': str(result.bag_path) if result.bag_path else None, 'returncodes': result.returncodes,

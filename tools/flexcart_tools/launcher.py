@@ -204,7 +204,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
               plant_args: dict | list | tuple = (), controller_args: dict | list | tuple = (),
               progress: bool | None = None, timeout: float | None = None,
               log_dir: str | os.PathLike | None = None, namespace: str = '',
-              node_wrappers: dict | None = None, node_env: dict | None = None) -> RunResult:
+              node_wrappers: dict | None = None, node_env: dict | None = None,
+              extra_readers: int = 0) -> RunResult:
     """Run plant + PD controller (+ recorder) as separate processes for `duration` simulated s.
 
     kp (V/m), kd (V*s/m), setpoint (m, last cart, from its start position), duration (s > 0).
@@ -212,6 +213,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     node_wrappers: node name ('plant', 'controller', 'recorder') -> argv prefix, e.g.
     ['ip', 'netns', 'exec', 'hostA'] to start that node on another (namespaced) host; node_env:
     node name -> extra environment variables (e.g. ROS_STATIC_PEERS) for that node only.
+    extra_readers: readers of `encoder` and `plant_state` besides the recorder and the controller
+    (the live scope of `flexcart run --live`) that the plant waits for before its first sample.
     Raises FlexcartError on bad arguments or when a node fails (naming it); returns RunResult.
     """
     for name, value in (('kp', kp), ('kd', kd), ('setpoint', setpoint), ('duration', duration),
@@ -253,7 +256,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     waiters = 2 if recording else 1
     common = {'mode': mode}
     plant_params = dict(common, rate=float(plant_rate), controller_rate=float(controller_rate),
-                        duration=float(duration), wait_subscribers=waiters, progress=True,
+                        duration=float(duration), wait_subscribers=waiters + int(extra_readers), progress=True,
                         n_carts=params.n_carts)
     if params_file is not None:
         plant_params['params_file'] = str(Path(params_file).resolve())

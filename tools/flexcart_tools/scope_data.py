@@ -3,14 +3,13 @@
 The scope node takes every EncoderCounts and PlantState sample (1 kHz each) and hands them here.
 This module
 
-- decimates them for the page (`Decimator`: one point per `period` of run time, the last
-  sample of each bucket; the flags of every sample in the bucket are OR-ed into it, so a
-  1 ms saturation or end-stop contact is never decimated away),
+- decimates them for the page (`Decimator`: one point per `period` of run time, the first
+  sample of each bucket, forwarded at once),
 - follows the latest step of the setpoint at the full rate (`LiveStep`: MATLAB stepinfo of the
   samples since the step, the SSE and the spec check of `closedloop.spec_checks`, recomputed
   whenever asked, so it updates as the response settles),
 - says when the supply saturates, the current passes the recommendation or a cart is at an end
-  stop (`ScopeData.notes`).
+  stop (`ScopeData.notes`), from every sample (a 1 ms saturation is never decimated away).
 
 Time is *run time*: sample index / plant rate (s since the plant's sample 0), the same in
 lockstep and realtime. Positions are the encoder's (counts * resolution, m from the start-up
@@ -37,12 +36,12 @@ HISTORY = 60.0            # s of decimated points kept for the pages (the longes
 
 
 class Decimator:
-    """One output point per `period` (s of run time): the last sample of each bucket.
+    """At most one output point per `period` (s of run time): the first sample of each bucket.
 
-    `add(t, values, flags=0)` returns the finished point of the previous bucket when `t`
-    opens a new one (else None); `flush()` returns the open bucket's point. A point is
-    (t, values, flags) with flags the OR of the flags of every sample in its bucket.
-    Samples older than the open bucket (out of order) are dropped.
+    `add(t, values)` returns the point (t, values) when `t` opens a new bucket, at once (a
+    page sees a sample as soon as it arrives, not one bucket later), else None. Samples older
+    than the current bucket (out of order) are dropped. What a decimated trace can miss (a
+    1 ms saturation or end-stop contact) the notes catch: `ScopeData` checks every sample.
     """
 
     def __init__(self, period: float):
@@ -50,31 +49,16 @@ class Decimator:
             raise ValueError(f'decimation period must be > 0 s, got {period!r}')
         self.period = float(period)
         self._bucket = None
-        self._last = None
-        self._flags = 0
 
-    def add(self, t: float, values: tuple, flags: int = 0):
+    def add(self, t: float, values: tuple):
         bucket = math.floor(t / self.period)
-        out = None
-        if self._bucket is not None and bucket < self._bucket:
+        if self._bucket is not None and bucket <= self._bucket:
             return None
-        if self._bucket is not None and bucket != self._bucket:
-            out = (self._last[0], self._last[1], self._flags)
-            self._flags = 0
         self._bucket = bucket
-        self._last = (t, values)
-        self._flags |= flags
-        return out
-
-    def flush(self):
-        if self._last is None:
-            return None
-        out = (self._last[0], self._last[1], self._flags)
-        self._bucket, self._last, self._flags = self._bucket + 1 if self._bucket is not None else None, None, 0
-        return out
+        return (t, values)
 
     def reset(self) -> None:
-        self._bucket, self._last, self._flags = None, None, 0
+        self._bucket = None
 
 
 class LiveStep:
@@ -239,7 +223,7 @@ class ScopeData:
             for f in NOTE_TEXT:
                 if flags & f:
                     self._flag_times[f] = t
-            point = self.el_dec.add(t, (commanded, voltage, current), flags)
+            point = self.el_dec.add(t, (commanded, voltage, current))
             if point is not None:
                 self._emit('electric', point)
 
@@ -284,7 +268,7 @@ class ScopeData:
         return self.setpoint if not self._changes else math.nan
 
     def _emit(self, kind: str, point) -> None:
-        t, values, _flags = point
+        t, values = point
         self._rows[kind].append((t,) + tuple(float(v) for v in values))
         self._count[kind] += 1
 
@@ -311,9 +295,9 @@ class ScopeData:
             for flag, text in NOTE_TEXT.items():
                 seen = self._flag_times[flag]
                 if seen > -math.inf and self.latest_t - seen <= self.window:
-                    ago = max(0.0, self.latest_t - seen)
+                    # Last seen to 0.1 s: the text changes only when it happens again.
                     out.append(text.format(v=self.limits.voltage_limit, i=self.limits.max_current)
-                               + (' (now)' if ago < 0.05 else f' ({ago:.1f} s ago)'))
+                               + f' (last at t = {seen:.1f} s)')
             return out
 
 

@@ -9,8 +9,8 @@
             setpoint; the plant's (`flexcart_plant`) GetParameters once for its rate and limits.
 
 Cost to the graph: the two 1 kHz subscriptions live on a second node that no executor serves
-(as the recorder's), and a 20 ms timer takes what the middleware queued in one batch, so the
-scope wakes 50 times a second, not 2,000. Best effort: the plant's reliable writers keep no
+(as the recorder's), and a 10 ms timer takes what the middleware queued in one batch, so the
+scope wakes 100 times a second, not 2,000. Best effort: the plant's reliable writers keep no
 history for the scope and never wait for it.
 """
 from __future__ import annotations
@@ -39,7 +39,7 @@ CONTROLLER_PARAMETERS = ('kp', 'kd', 'setpoint', 'tau', 'pd_form', 'derivative_o
 SETTABLE = ('kp', 'kd', 'setpoint')
 PLANT_PARAMETERS = ('rate', 'mode', 'voltage_limit', 'max_current', 'encoder_resolution', 'n_carts')
 SAMPLE_QOS = QoSProfile(depth=500, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
-TAKE_PERIOD = 0.02      # s between batch takes of the samples
+TAKE_PERIOD = 0.01      # s between batch takes of the samples
 READBACK_PERIOD = 1.0   # s between read-backs of the controller's parameters (events make most)
 SERVICE_TIMEOUT = 3.0   # s a parameter call may take before the page says so
 

@@ -18,15 +18,17 @@ from __future__ import annotations
 import argparse
 import html
 import math
+import os
 import signal
 import sys
 import time
 
 from .scope_data import ELECTRIC_COLUMNS, POSITION_COLUMNS, ScopeData, format_step_info
 
-UPDATE_PERIOD_MS = 40       # page updates: 25 a second
+UPDATE_PERIOD_MS = int(os.environ.get('FLEXCART_SCOPE_UPDATE_MS', 40))       # page updates: 25 a second
 INFO_EVERY = 5              # stepinfo, notes, parameters: every 5th update (5 a second)
-POINT_PERIOD = 0.01         # s of run time per decimated point (100 points a second per trace)
+STATUS_EVERY = 5            # the status line (run time, sample age): every 5th of those (1 a second)
+POINT_PERIOD = float(os.environ.get('FLEXCART_SCOPE_POINT_PERIOD', 0.01))  # s of run time per point (100/s a trace)
 DEFAULT_PORT = 5006
 DEFAULT_WINDOW = 10.0
 WINDOW_RANGE = (1.0, 60.0)
@@ -34,14 +36,30 @@ WINDOW_RANGE = (1.0, 60.0)
 # Counts the page's stream updates and the age of the newest point (realtime stamps are the
 # system clock): window.flexcartScope, read by the browser test and the benchmark.
 _COUNT_JS = """
-const s = window.flexcartScope || (window.flexcartScope = {updates: 0, lags: []});
+const s = window.flexcartScope || (window.flexcartScope = {updates: 0, lags: [], transit: []});
 s.updates += 1;
-const w = source.data['wall'];
+const w = source.data['wall'], sent = source.data['sent'];
 if (w.length) {
-  s.lags.push(Date.now() / 1000 - w[w.length - 1]);
-  if (s.lags.length > 2000) s.lags.shift();
+  const now = Date.now() / 1000;
+  s.lags.push(now - w[w.length - 1]);
+  s.transit.push(now - sent[sent.length - 1]);
+  if (s.lags.length > 2000) { s.lags.shift(); s.transit.shift(); }
 }
 """
+
+
+def _page_template():
+    from jinja2 import Template
+    return Template('''{% extends base %}
+{% block contents %}
+<div style="display: flex; flex-direction: column; gap: 4px; font-family: sans-serif">
+  <div>{{ embed(roots.top) }}</div>
+  <div style="display: flex; gap: 16px; align-items: flex-start">
+    <div style="flex: 1 1 auto; min-width: 500px">{{ embed(roots.plots) }}</div>
+    <div style="flex: 0 0 360px">{{ embed(roots.controls) }}</div>
+  </div>
+</div>
+{% endblock %}''')
 
 
 def _fmt(v) -> str:
@@ -60,7 +78,8 @@ def make_app(node, data: ScopeData, *, window: float = DEFAULT_WINDOW, title: st
     def modify(doc):
         state = {'cursor': {'positions': 0, 'electric': 0}, 'ticks': 0, 'resets': data.resets,
                  'window': float(window)}
-        pos_src = ColumnDataSource({k: [] for k in POSITION_COLUMNS}, name='positions')
+        pos_cols = POSITION_COLUMNS + ('sent',)
+        pos_src = ColumnDataSource({k: [] for k in pos_cols}, name='positions')
         el_src = ColumnDataSource({k: [] for k in ELECTRIC_COLUMNS}, name='electric')
         pos_src.js_on_change('streaming', CustomJS(args={'source': pos_src}, code=_COUNT_JS))
         x_range = DataRange1d(follow='end', follow_interval=state['window'], range_padding=0)
@@ -72,7 +91,8 @@ def make_app(node, data: ScopeData, *, window: float = DEFAULT_WINDOW, title: st
             f.toolbar.logo = None
             return f
 
-        f_pos = fig('position (m, from start-up)', 260, title='cart positions (encoder)')
+        f_pos = fig('position (m, from start-up)', 260, title='cart positions (encoder)',
+                    y_range=DataRange1d(min_interval=0.004, range_padding=0.15))
         f_pos.line('t', 'setpoint', source=pos_src, color='#888888', line_dash='dashed', line_width=2,
                    legend_label='setpoint')
         f_pos.line('t', 'active', source=pos_src, color='#1f77b4', line_width=2, legend_label='active cart')
@@ -81,30 +101,35 @@ def make_app(node, data: ScopeData, *, window: float = DEFAULT_WINDOW, title: st
         vlim = data.limits.voltage_limit
         f_v = fig('voltage (V)', 210, title=f'commanded and motor voltage (±{vlim:g} V limits)',
                   y_range=Range1d(-1.15 * vlim, 1.15 * vlim))
-        f_v.line('t', 'commanded', source=el_src, color='#2ca02c', line_width=2, legend_label='commanded')
+        f_v.line('t', 'commanded', source=el_src, color='#2ca02c', line_width=4, alpha=0.6, legend_label='commanded')
         f_v.line('t', 'voltage', source=el_src, color='#9467bd', line_width=1.5, legend_label='motor')
         for loc in (vlim, -vlim):
             f_v.add_layout(Span(location=loc, dimension='width', line_color='#d62728', line_dash='dashed'))
         f_v.legend.location = 'top_left'
         ilim = data.limits.max_current
-        f_i = fig('current (A)', 190, title=f'motor current ({ilim:g} A recommended maximum)')
+        f_i = fig('current (A)', 190, title=f'motor current ({ilim:g} A recommended maximum)',
+                  y_range=DataRange1d(min_interval=2.4 * ilim, range_padding=0.1))
         f_i.line('t', 'current', source=el_src, color='#ff7f0e', line_width=2, legend_label='current')
         for loc in (ilim, -ilim):
             f_i.add_layout(Span(location=loc, dimension='width', line_color='#d62728', line_dash='dashed'))
         f_i.legend.location = 'top_left'
 
         header = Div(text=f'<b>{html.escape(title)}</b>', name='header')
-        status = Div(text='waiting for the graph…', name='status')
-        notes = Div(text='', name='notes', styles={'color': '#b00000', 'font-weight': 'bold'})
-        stepinfo = Div(text='', name='stepinfo', width=340)
-        params_div = Div(text='', name='params', width=340)
+        # Every text has a fixed size and is assigned only when it changed: a Div that changes
+        # makes BokehJS lay its root out again (measured: with the texts in the plots' root,
+        # rewritten 5 times a second, the page's lag went from ~60 ms to ~370 ms).
+        status = Div(text='waiting for the graph…', name='status', width=1000, height=20)
+        notes = Div(text='', name='notes', styles={'color': '#b00000', 'font-weight': 'bold'}, width=340,
+                    height=70)
+        stepinfo = Div(text='', name='stepinfo', width=340, height=150)
+        params_div = Div(text='', name='params', width=340, height=160)
 
         def control(name, label, button_label):
             box = TextInput(title=label, name=f'{name}_input', css_classes=[f'fc-{name}-input'], width=150)
             button = Button(label=button_label, name=f'{name}_button', css_classes=[f'fc-{name}-button'],
                             width=110, button_type='primary')
-            actual = Div(text='', name=f'{name}_actual', css_classes=[f'fc-{name}-actual'], width=320)
-            answer = Div(text='', name=f'{name}_status', css_classes=[f'fc-{name}-status'], width=320)
+            actual = Div(text='', name=f'{name}_actual', css_classes=[f'fc-{name}-actual'], width=320, height=18)
+            answer = Div(text='', name=f'{name}_status', css_classes=[f'fc-{name}-status'], width=320, height=36)
 
             def apply(*_):
                 text = (box.value or '').strip()
@@ -118,7 +143,7 @@ def make_app(node, data: ScopeData, *, window: float = DEFAULT_WINDOW, title: st
                 def done(ok, reason):
                     msg = (f'<span style="color:#006000">accepted: {name} = {_fmt(value)}</span>' if ok else
                            f'<span style="color:#b00000">refused by the controller: {html.escape(reason)}</span>')
-                    doc.add_next_tick_callback(lambda: setattr(answer, 'text', msg))
+                    doc.add_next_tick_callback(lambda: put(answer, msg))
                 node.set_parameter(name, value, done)
             button.on_click(apply)
             return column(row(box, button), actual, answer), actual
@@ -142,43 +167,62 @@ def make_app(node, data: ScopeData, *, window: float = DEFAULT_WINDOW, title: st
             return int(state['window'] / POINT_PERIOD * 1.1) + 10
 
         def update():
+            # One websocket message per update: the streams (and the 5 Hz text) combined.
+            doc.hold('combine')
+            try:
+                _update()
+            finally:
+                doc.unhold()
+
+        def _update():
             if data.resets != state['resets']:        # a new plant run: start the traces again
                 state['resets'] = data.resets
-                pos_src.data = {k: [] for k in POSITION_COLUMNS}
+                pos_src.data = {k: [] for k in pos_cols}
                 el_src.data = {k: [] for k in ELECTRIC_COLUMNS}
             for kind, src in (('positions', pos_src), ('electric', el_src)):
                 cols, state['cursor'][kind] = data.points_since(kind, state['cursor'][kind])
                 if cols['t']:
+                    if kind == 'positions':     # when the server sent it (the page's lag split)
+                        cols['sent'] = [time.time()] * len(cols['t'])
                     src.stream(cols, rollover=rollover())
             state['ticks'] += 1
             if state['ticks'] % INFO_EVERY == 1:
                 refresh()
 
+        def put(div, text):
+            if div.text != text:
+                div.text = text
+
         def refresh():
             info = data.step_info()
             rows = ''.join(f'<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>'
                            for k, v in format_step_info(info))
-            stepinfo.text = f'<b>latest step (passive cart)</b><table>{rows}</table>'
-            found = data.notes()
-            notes.text = '<br>'.join(html.escape(n) for n in found)
+            put(stepinfo, f'<b>latest step (passive cart)</b><table>{rows}</table>')
+            put(notes, '<br>'.join(html.escape(n) for n in data.notes()))
             ctl, seen, plant = node.snapshot()
             age = time.monotonic() - seen if seen is not None else None
             lag = time.time() - data.latest_wall if math.isfinite(data.latest_wall) else math.nan
-            status.text = (f'controller {node.controller_name}: '
+            state['refreshes'] = state.get('refreshes', 0) + 1
+            text = (f'controller {node.controller_name}: '
                            + ('not found' if age is None else ('up' if age < 3.0 else f'silent for {age:.0f} s'))
                            + f' · plant: {plant.get("mode", "?")}, {_fmt(plant.get("rate"))} Hz'
                            + f' · run time {max(data.latest_t, 0.0):.2f} s'
                            + (f' · newest sample {1000 * lag:.0f} ms old' if 0 <= lag < 10 else '')
                            + f' · page updates {1000 // UPDATE_PERIOD_MS}/s')
+            if state['refreshes'] % STATUS_EVERY == 1:
+                put(status, text)
             for actual, key in ((kp_actual, 'kp'), (kd_actual, 'kd'), (sp_actual, 'setpoint')):
-                actual.text = f'controller has: {key} = <b>{_fmt(ctl.get(key))}</b>'
+                put(actual, f'controller has: {key} = <b>{_fmt(ctl.get(key))}</b>')
             fixed = ('tau', 'pd_form', 'derivative_on', 'prefilter_tau', 'rate_limit', 'rate', 'voltage_limit', 'mode')
-            params_div.text = ('<b>fixed at the controller\'s start-up</b> (read back)<br>'
+            put(params_div, '<b>fixed at the controller\'s start-up</b> (read back)<br>'
                                + '<br>'.join(f'{k} = {_fmt(ctl.get(k))}' for k in fixed))
 
-        controls = column(kp_box, kd_box, sp_box, win, stepinfo, notes, params_div, width=360)
-        doc.add_root(column(header, status, row(column(f_pos, f_v, f_i, sizing_mode='stretch_width'), controls,
-                                                sizing_mode='stretch_width'), sizing_mode='stretch_width'))
+        # Three roots, placed by the page template: a Div that changes makes BokehJS lay its
+        # root out again, and the plots must not be part of that.
+        doc.add_root(column(header, status, name='top', sizing_mode='stretch_width'))
+        doc.add_root(column(f_pos, f_v, f_i, name='plots', sizing_mode='stretch_width'))
+        doc.add_root(column(kp_box, kd_box, sp_box, win, stepinfo, notes, params_div, name='controls', width=360))
+        doc.template = _page_template()
         doc.title = title
         update()
         refresh()
@@ -224,6 +268,9 @@ def run_scope(*, domain_id: int, namespace: str = '', port: int = DEFAULT_PORT, 
               window: float = DEFAULT_WINDOW, on_ready=None) -> int:
     """Attach to the graph on `domain_id`/`namespace` and serve the page until interrupted."""
     from .scope_node import RosThread
+    # The ROS thread takes 2,000 samples a second in Python: hand the GIL over sooner than the
+    # default 5 ms so the page's updates are not held up behind it.
+    sys.setswitchinterval(0.001)
     data = ScopeData(period=POINT_PERIOD, window=window)
     ros = RosThread(data, domain_id=domain_id, namespace=namespace)
     ns = namespace if namespace.startswith('/') else '/' + namespace
@@ -264,3 +311,62 @@ def main(argv=None) -> int:
 
 if __name__ == '__main__':
     sys.exit(main())
+
+
+class LiveScope:
+    """The scope as a child process beside a graph (`flexcart run --live`).
+
+    start() returns once the page listens and the scope node is subscribed (`scope: ready URL`);
+    stop() ends it with SIGINT (then SIGTERM, SIGKILL). Its output goes to `log_path`.
+    """
+
+    READY_TIMEOUT = 30.0
+
+    def __init__(self, *, domain_id: int, namespace: str = '', port: int = DEFAULT_PORT,
+                 address: str = '127.0.0.1', window: float = DEFAULT_WINDOW, log_path=None):
+        self.argv = [sys.executable, '-m', 'flexcart_tools.scope_server', '--domain-id', str(domain_id),
+                     '--namespace', namespace, '--port', str(port), '--address', address,
+                     '--window', str(window)]
+        self.log_path = log_path
+        self.popen = None
+        self.url = None
+
+    def start(self) -> str:
+        import subprocess
+        import threading
+        from . import rosenv
+        from .errors import FlexcartError
+        log = open(self.log_path, 'w') if self.log_path else subprocess.DEVNULL
+        self.popen = subprocess.Popen(self.argv, env=rosenv.child_environment(PYTHONUNBUFFERED='1'),
+                                      stdout=subprocess.PIPE, stderr=log, text=True, start_new_session=True)
+        got = threading.Event()
+
+        def pump():
+            for line in self.popen.stdout:
+                if line.startswith('scope: ready '):
+                    self.url = line.split(maxsplit=2)[2].strip()
+                    got.set()
+                if log is not subprocess.DEVNULL:
+                    log.write(line)
+                    log.flush()
+        threading.Thread(target=pump, daemon=True).start()
+        t0 = time.monotonic()
+        while not got.wait(0.1):
+            if self.popen.poll() is not None or time.monotonic() - t0 > self.READY_TIMEOUT:
+                self.stop()
+                raise FlexcartError(f'the live scope did not start (see {self.log_path})')
+        return self.url
+
+    def stop(self) -> int | None:
+        import subprocess
+        if self.popen is None:
+            return None
+        for sig, timeout in ((signal.SIGINT, 5.0), (signal.SIGTERM, 3.0), (signal.SIGKILL, 5.0)):
+            if self.popen.poll() is not None:
+                break
+            self.popen.send_signal(sig)
+            try:
+                self.popen.wait(timeout)
+            except subprocess.TimeoutExpired:
+                continue
+        return self.popen.wait()
