@@ -69,7 +69,9 @@ class BrowserWatch(threading.Thread):
     def run(self):
         try:
             from flexcart_tools.scope_browser import Page
-            with Page(self.url) as page:
+            # The browser yields to the graph as the scope does (niceness 10): on this 2-core
+            # machine it is the one process the rig would not share in a lab.
+            with Page(self.url, nice=10) as page:
                 while not page.ready() and not self.stop_flag.is_set():
                     time.sleep(0.2)
                 while not self.stop_flag.wait(1.0):

@@ -42,7 +42,7 @@ def available() -> str | None:
 class Page:
     """One headless Chromium window on `url`. Use as a context manager (quits the browser)."""
 
-    def __init__(self, url: str, *, width: int = 1400, height: int = 900):
+    def __init__(self, url: str, *, width: int = 1400, height: int = 900, nice: int = 0):
         os.environ.setdefault('SE_OFFLINE', 'true')   # selenium manager: never go online
         from selenium import webdriver
         from selenium.webdriver.chrome.service import Service
@@ -53,8 +53,20 @@ class Page:
                     '--disable-background-networking', '--disable-sync', '--disable-component-update'):
             opts.add_argument(arg)
         self.driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+        if nice:
+            self.renice(nice)
         self.driver.set_page_load_timeout(30)
         self.driver.get(url)
+
+    def renice(self, nice: int) -> None:
+        """Lower the priority of chromedriver and every Chromium process it started."""
+        import psutil
+        try:
+            root = psutil.Process(self.driver.service.process.pid)
+            for p in [root] + root.children(recursive=True):
+                p.nice(max(p.nice(), nice))
+        except psutil.Error:
+            pass
 
     def __enter__(self):
         return self

@@ -21,10 +21,10 @@ import time
 
 import rclpy
 from rcl_interfaces.msg import ParameterEvent
+from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
-from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from flexcart_msgs.msg import EncoderCounts, PlantState
@@ -39,7 +39,7 @@ CONTROLLER_PARAMETERS = ('kp', 'kd', 'setpoint', 'tau', 'pd_form', 'derivative_o
 SETTABLE = ('kp', 'kd', 'setpoint')
 PLANT_PARAMETERS = ('rate', 'mode', 'voltage_limit', 'max_current', 'encoder_resolution', 'n_carts')
 SAMPLE_QOS = QoSProfile(depth=500, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
-TAKE_PERIOD = 0.01      # s between batch takes of the samples
+TAKE_PERIOD = 0.02      # s between batch takes of the samples (the caller's loop)
 READBACK_PERIOD = 1.0   # s between read-backs of the controller's parameters (events make most)
 SERVICE_TIMEOUT = 3.0   # s a parameter call may take before the page says so
 
@@ -62,11 +62,12 @@ class ScopeNode(Node):
                                 start_parameter_services=False)
         self.sub_encoder = self.sample_node.create_subscription(EncoderCounts, 'encoder', _never, SAMPLE_QOS)
         self.sub_state = self.sample_node.create_subscription(PlantState, 'plant_state', _never, SAMPLE_QOS)
-        self.controller_client = AsyncParameterClient(self, CONTROLLER_NODE)
-        self.plant_client = AsyncParameterClient(self, PLANT_NODE)
+        self.get_client = self.create_client(GetParameters, f'{CONTROLLER_NODE}/get_parameters')
+        self.set_client = self.create_client(SetParameters, f'{CONTROLLER_NODE}/set_parameters')
+        self.plant_get_client = self.create_client(GetParameters, f'{PLANT_NODE}/get_parameters')
         self.sub_events = self.create_subscription(ParameterEvent, '/parameter_events', self._on_event, 100)
         self.controller_name = self.full_node_name(CONTROLLER_NODE)
-        self.take_timer = self.create_timer(TAKE_PERIOD, self._take)
+        self._take_lock = threading.Lock()
         self.readback_timer = self.create_timer(READBACK_PERIOD, self._readback)
         self._pending_read = None
         self._pending_plant = None
@@ -76,7 +77,16 @@ class ScopeNode(Node):
         return f'{ns}/{name}'
 
     # ------------------------------------------------------------------ samples
-    def _take(self) -> None:
+    def take(self) -> None:
+        """Take every queued sample into `data` (call every TAKE_PERIOD from any one thread)."""
+        if not self.context.ok() or not self._take_lock.acquire(blocking=False):
+            return
+        try:
+            self._take_all()
+        finally:
+            self._take_lock.release()
+
+    def _take_all(self) -> None:
         data = self.data
         for sub, key in ((self.sub_encoder, 'encoder'), (self.sub_state, 'plant_state')):
             with sub.handle:
@@ -115,14 +125,15 @@ class ScopeNode(Node):
         return d.latest_t + (stamp - d.latest_wall)
 
     def _readback(self) -> None:
-        if self._pending_plant is None and not self.plant and self.plant_client.services_are_ready():
-            self._pending_plant = self.plant_client.get_parameters(list(PLANT_PARAMETERS), self._on_plant)
-        if self._pending_read is None and self.controller_client.services_are_ready():
+        if self._pending_plant is None and not self.plant and self.plant_get_client.service_is_ready():
+            self._pending_plant = self.plant_get_client.call_async(GetParameters.Request(names=list(PLANT_PARAMETERS)))
+            self._pending_plant.add_done_callback(self._on_plant)
+        if self._pending_read is None and self.get_client.service_is_ready():
             self._pending_read = self.read_controller()
 
     def read_controller(self):
         """Ask the controller for its parameters; the future's result also updates `controller`."""
-        fut = self.controller_client.get_parameters(list(CONTROLLER_PARAMETERS))
+        fut = self.get_client.call_async(GetParameters.Request(names=list(CONTROLLER_PARAMETERS)))
         fut.add_done_callback(self._on_readback)
         return fut
 
@@ -167,10 +178,11 @@ class ScopeNode(Node):
         if name not in SETTABLE:
             done(False, f'{name} cannot be set from the scope (only {", ".join(SETTABLE)})')
             return
-        if not self.controller_client.services_are_ready():
+        if not self.set_client.service_is_ready():
             done(False, f'no controller {self.controller_name} on this domain')
             return
-        fut = self.controller_client.set_parameters([Parameter(name, Parameter.Type.DOUBLE, float(value))])
+        request = SetParameters.Request(parameters=[Parameter(name, Parameter.Type.DOUBLE, float(value)).to_parameter_msg()])
+        fut = self.set_client.call_async(request)
 
         def answered(f):
             try:

@@ -30,6 +30,7 @@ INFO_EVERY = 5              # stepinfo, notes, parameters: every 5th update (5 a
 STATUS_EVERY = 5            # the status line (run time, sample age): every 5th of those (1 a second)
 POINT_PERIOD = float(os.environ.get('FLEXCART_SCOPE_POINT_PERIOD', 0.01))  # s of run time per point (100/s a trace)
 DEFAULT_PORT = 5006
+SCOPE_NICE = 10             # the scope process runs at this niceness (the graph at 0)
 DEFAULT_WINDOW = 10.0
 WINDOW_RANGE = (1.0, 60.0)
 
@@ -248,6 +249,11 @@ def serve(node, data: ScopeData, *, port: int = DEFAULT_PORT, address: str = '12
                     allow_websocket_origin=origins, check_unused_sessions_milliseconds=2000,
                     unused_session_lifetime_milliseconds=4000)
     server.start()
+    # The samples are taken in this loop (ScopeNode.take): no second thread per sample.
+    from tornado.ioloop import PeriodicCallback
+    from .scope_node import TAKE_PERIOD
+    taker = PeriodicCallback(node.take, TAKE_PERIOD * 1000.0)
+    taker.start()
     shown = '127.0.0.1' if address in ('0.0.0.0', '') else address
     url = f'http://{shown}:{port}/'
 
@@ -259,6 +265,7 @@ def serve(node, data: ScopeData, *, port: int = DEFAULT_PORT, address: str = '12
             on_ready(url)
         io_loop.start()
     finally:
+        taker.stop()
         for s, h in old.items():
             signal.signal(s, h)
         server.stop()
@@ -268,9 +275,11 @@ def run_scope(*, domain_id: int, namespace: str = '', port: int = DEFAULT_PORT, 
               window: float = DEFAULT_WINDOW, on_ready=None) -> int:
     """Attach to the graph on `domain_id`/`namespace` and serve the page until interrupted."""
     from .scope_node import RosThread
-    # The ROS thread takes 2,000 samples a second in Python: hand the GIL over sooner than the
-    # default 5 ms so the page's updates are not held up behind it.
-    sys.setswitchinterval(0.001)
+    # The scope must not slow the graph: on a busy machine the plant and the controller go first.
+    try:
+        os.nice(SCOPE_NICE)
+    except OSError:
+        pass
     data = ScopeData(period=POINT_PERIOD, window=window)
     ros = RosThread(data, domain_id=domain_id, namespace=namespace)
     ns = namespace if namespace.startswith('/') else '/' + namespace

@@ -1,0 +1,154 @@
+"""The scope's pure part (flexcart_tools.scope_data): decimation, live stepinfo, notes.
+
+Expectations are derived by hand: a first-order step y = r (1 - e^(-t/T)) has RiseTime
+T ln 9 and SettlingTime (2 % band) T ln 50, no overshoot; a second-order step with damping
+zeta overshoots by 100 exp(-pi zeta / sqrt(1 - zeta^2)) %.
+"""
+import math
+import sys
+
+import numpy as np
+import pytest
+
+from flexcart_tools.scope_data import Decimator, LiveStep, Limits, ScopeData
+
+RES = 2.275e-5
+
+
+def test_scope_data_imports_no_rclpy():
+    import subprocess
+    code = 'import sys, flexcart_tools.scope_data; sys.exit(1 if "rclpy" in sys.modules else 0)'
+    assert subprocess.run([sys.executable, '-c', code]).returncode == 0
+
+
+def test_decimator_forwards_the_first_sample_of_each_period_at_once():
+    d = Decimator(0.01)
+    out = [d.add(k / 1000, (k,)) for k in range(100)]
+    kept = [p for p in out if p is not None]
+    assert [p[1][0] for p in kept] == list(range(0, 100, 10))
+    assert d.add(0.0005, (1,)) is None          # out of order: dropped
+    with pytest.raises(ValueError):
+        Decimator(0.0)
+
+
+def first_order(T, r, n=4000, dt=1e-3):
+    t = np.arange(n) * dt
+    return t, r * (1 - np.exp(-t / T))
+
+
+def test_live_step_of_a_first_order_response_matches_the_analytic_figures():
+    T, r = 0.2, 0.01
+    t, y = first_order(T, r)
+    step = LiveStep()
+    step.start(0.0, 0.0, r)
+    for ti, yi in zip(t, y):
+        step.add(ti, yi)
+    info = step.info()
+    si = info['stepinfo']
+    # The final value is the mean of the last 1 % (e^-20 away from r): negligible here.
+    assert si['RiseTime'] == pytest.approx(T * math.log(9), abs=2e-3)
+    assert si['SettlingTime'] == pytest.approx(T * math.log(50), abs=2e-3)
+    assert si['Overshoot'] == pytest.approx(0.0, abs=1e-6)
+    assert abs(info['sse']) < 1e-6
+    assert info['settled'] and info['spec_met']
+
+
+def test_live_step_is_provisional_until_it_has_settled_and_updates_as_it_settles():
+    T, r = 0.2, 0.01
+    t, y = first_order(T, r)
+    step = LiveStep()
+    step.start(0.0, 0.0, r)
+    for ti, yi in zip(t[:400], y[:400]):      # 0.4 s: still rising, far from settled
+        step.add(ti, yi)
+    early = step.info()
+    assert not early['settled']
+    for ti, yi in zip(t[400:], y[400:]):
+        step.add(ti, yi)
+    late = step.info()
+    assert late['settled'] and late['stepinfo']['SettlingTime'] != early['stepinfo']['SettlingTime']
+
+
+def test_live_step_overshoot_of_an_underdamped_response_fails_the_spec():
+    zeta, wn, r = 0.5, 20.0, 0.02
+    t = np.arange(5000) * 1e-3
+    wd = wn * math.sqrt(1 - zeta ** 2)
+    phi = math.acos(zeta)
+    y = r * (1 - np.exp(-zeta * wn * t) * np.sin(wd * t + phi) / math.sqrt(1 - zeta ** 2))
+    step = LiveStep()
+    step.start(0.0, 0.0, r)
+    for ti, yi in zip(t, y):
+        step.add(ti, yi)
+    info = step.info()
+    expected = 100 * math.exp(-math.pi * zeta / math.sqrt(1 - zeta ** 2))   # 16.3 %
+    assert info['stepinfo']['Overshoot'] == pytest.approx(expected, abs=0.05)
+    assert info['meets_spec'] == {'settling': True, 'overshoot': False, 'sse': True}
+    assert not info['spec_met']
+
+
+def feed(data, k0, k1, counts_of, state=None):
+    for k in range(k0, k1):
+        data.on_encoder(k, 100.0 + k / 1000, [counts_of(k), counts_of(k)])
+        c, v, i, stop = state(k) if state else (0.0, 0.0, 0.0, False)
+        data.on_state(k, 100.0 + k / 1000, c, v, i, stop)
+
+
+def test_the_run_step_starts_at_sample_zero_from_the_start_up_position():
+    data = ScopeData(limits=Limits(encoder_resolution=RES))
+    data.set_setpoint(0.01)                      # read back before the plant runs
+    feed(data, 0, 3000, lambda k: int(min(k, 440)))
+    info = data.step_info()
+    assert info['t0'] == 0.0 and info['from'] == 0.0 and info['to'] == 0.01
+
+
+def test_a_setpoint_change_learnt_late_starts_the_step_at_its_time_from_the_position_then():
+    data = ScopeData(limits=Limits(encoder_resolution=RES))
+    data.set_setpoint(0.01)
+    feed(data, 0, 2000, lambda k: 100)          # at 100 counts until t = 2 s
+    # The change happened at t = 1.5 s but is learnt at t = 2 s (an event arriving late):
+    data.set_setpoint(0.02, t_change=1.5)
+    info = data.step_info()
+    assert info['t0'] == 1.5 and info['from'] == pytest.approx(100 * RES) and info['to'] == 0.02
+    assert info['samples'] == 500                # samples 1500..1999 taken back from the buffer
+    # The trace's setpoint column follows the change at its time, not when it was learnt.
+    cols, _ = data.points_since('positions', 0)
+    sp = dict(zip(np.round(cols['t'], 3), cols['setpoint']))
+    assert sp[1.49] == 0.01 and sp[1.99] == 0.01  # emitted before the change was known
+    feed(data, 2000, 2100, lambda k: 100)
+    cols, _ = data.points_since('positions', 0)
+    assert dict(zip(np.round(cols['t'], 3), cols['setpoint']))[2.0] == 0.02
+
+
+def test_every_reader_gets_every_point_with_its_own_cursor():
+    data = ScopeData()
+    feed(data, 0, 1000, lambda k: k)
+    a, ca = data.points_since('positions', 0)
+    b, cb = data.points_since('positions', 0)
+    assert a == b and len(a['t']) == 100 and ca == cb == 100
+    feed(data, 1000, 1100, lambda k: k)
+    a2, _ = data.points_since('positions', ca)
+    assert a2['t'] == pytest.approx([1.0 + 0.01 * i for i in range(10)])
+    assert a2['passive'] == pytest.approx([(1000 + 10 * i) * data.limits.encoder_resolution for i in range(10)])
+
+
+def test_notes_report_saturation_over_current_and_end_stops_seen_in_any_sample():
+    data = ScopeData(window=10.0)
+
+    def state(k):   # one 1 ms saturation at k = 1005 (between two decimated points), a stop at 1500
+        return ((5.0 if k == 1005 else 1.0), (5.0 if k == 1005 else 1.0), (1.3 if k == 1005 else 0.2),
+                k == 1500)
+    feed(data, 0, 2000, lambda k: 0, state)
+    notes = data.notes()
+    assert any('saturates' in n and '1.0 s' in n for n in notes)
+    assert any('1 A' in n for n in notes)
+    assert any('end stop' in n and '1.5 s' in n for n in notes)
+    feed(data, 2000, 13000, lambda k: 0)         # 11 s later: out of the 10 s window
+    assert data.notes() == []
+
+
+def test_a_new_plant_run_resets_the_scope():
+    data = ScopeData()
+    data.set_setpoint(0.01)
+    feed(data, 0, 1000, lambda k: 10)
+    assert data.resets == 0
+    feed(data, 0, 10, lambda k: 0)
+    assert data.resets == 1 and data.step_info()['t0'] == 0.0 and data.step_info()['samples'] == 10
