@@ -15,6 +15,7 @@ scope -> websocket -> BokehJS), p50/p90/p99; and the scope's CPU.
     python bench/bench_scope.py [--seconds 20] [--repeats 3] [--no-browser]
 """
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -131,6 +132,7 @@ def one_run(seconds: float, bag: Path, with_scope: bool, browser: bool, port: in
             live.stop()
     out = figures(bag)
     out.update(extra)
+    out['load average (1 min)'] = os.getloadavg()[0]
     return out
 
 
@@ -153,15 +155,17 @@ def main() -> int:
             print(f'run {i + 1} {cond}: ' + ', '.join(f'{k} {v:.3g}' for k, v in res.items()), flush=True)
     what = 'scope + headless Chromium page' if not args.no_browser else 'scope, no page'
     print(f'\nrealtime graph, {args.seconds:g} s x {args.repeats} (median); A = without the scope, B = {what}')
-    keys = list(runs['A'][0])
+    keys = [k for k in runs['A'][0] if k != 'load average (1 min)']
     print(f'  {"figure":36s} {"A":>10s} {"B":>10s} {"B/A":>7s}')
     for k in keys:
         a = statistics.median(r[k] for r in runs['A'])
         b = statistics.median(r[k] for r in runs['B'])
         ratio = f'{b / a:.3f}' if a else '-'
         print(f'  {k:36s} {a:10.3f} {b:10.3f} {ratio:>7s}')
+    loads = [r['load average (1 min)'] for c in runs.values() for r in c]
+    print(f'  machine load average (1 min) at the runs: {", ".join(f"{x:.1f}" for x in loads)} (2 cores)')
     for k in runs['B'][0]:
-        if k not in keys:
+        if k not in keys and k != 'load average (1 min)':
             vals = [r[k] for r in runs['B'] if k in r]
             print(f'  {k:36s} {"":10s} {statistics.median(vals):10.1f}   (runs: {", ".join(f"{v:.0f}" for v in vals)})')
     return 0

@@ -92,13 +92,21 @@ def make_app(node, data: ScopeData, *, window: float = DEFAULT_WINDOW, title: st
             f.toolbar.logo = None
             return f
 
+        def legend(f):
+            # Beside the plot, not over the newest data (which is always at the right edge).
+            leg = f.legend[0]
+            leg.location = 'top_left'
+            leg.label_width = 20
+            leg.padding = 4
+            f.add_layout(leg, 'right')
+
         f_pos = fig('position (m, from start-up)', 260, title='cart positions (encoder)',
                     y_range=DataRange1d(min_interval=0.004, range_padding=0.15))
         f_pos.line('t', 'setpoint', source=pos_src, color='#888888', line_dash='dashed', line_width=2,
                    legend_label='setpoint')
         f_pos.line('t', 'active', source=pos_src, color='#1f77b4', line_width=2, legend_label='active cart')
         f_pos.line('t', 'passive', source=pos_src, color='#d62728', line_width=2, legend_label='passive cart')
-        f_pos.legend.location = 'top_left'
+        legend(f_pos)
         vlim = data.limits.voltage_limit
         f_v = fig('voltage (V)', 210, title=f'commanded and motor voltage (±{vlim:g} V limits)',
                   y_range=Range1d(-1.15 * vlim, 1.15 * vlim))
@@ -106,14 +114,14 @@ def make_app(node, data: ScopeData, *, window: float = DEFAULT_WINDOW, title: st
         f_v.line('t', 'voltage', source=el_src, color='#9467bd', line_width=1.5, legend_label='motor')
         for loc in (vlim, -vlim):
             f_v.add_layout(Span(location=loc, dimension='width', line_color='#d62728', line_dash='dashed'))
-        f_v.legend.location = 'top_left'
+        legend(f_v)
         ilim = data.limits.max_current
         f_i = fig('current (A)', 190, title=f'motor current ({ilim:g} A recommended maximum)',
                   y_range=DataRange1d(min_interval=2.4 * ilim, range_padding=0.1))
         f_i.line('t', 'current', source=el_src, color='#ff7f0e', line_width=2, legend_label='current')
         for loc in (ilim, -ilim):
             f_i.add_layout(Span(location=loc, dimension='width', line_color='#d62728', line_dash='dashed'))
-        f_i.legend.location = 'top_left'
+        legend(f_i)
 
         header = Div(text=f'<b>{html.escape(title)}</b>', name='header')
         # Every text has a fixed size and is assigned only when it changed: a Div that changes
