@@ -97,12 +97,23 @@ def live_run(tmp_path):
                             env=dict(os.environ, PYTHONUNBUFFERED='1'))
     yield {'proc': proc, 'port': port, 'domain': domain, 'bag': bag, 'log': tmp_path / 'run.log'}
     if proc.poll() is None:
+        import psutil
+        # The nodes and the scope run in sessions of their own: remember them before stopping.
+        try:
+            children = psutil.Process(proc.pid).children(recursive=True)
+        except psutil.Error:
+            children = []
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(30)
         except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
+            proc.kill()
             proc.wait()
+        for child in children:
+            try:
+                child.kill()
+            except psutil.Error:
+                pass
     log.close()
 
 
