@@ -9,11 +9,9 @@ below 1e-8 V after 0.1 s). The test checks through its own ROS node (GetParamete
 scope) that the page's changes reached the controller, and from the bag that the commands
 follow the new gain. The run is stopped with Ctrl-C once the checks are done.
 """
-import math
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 

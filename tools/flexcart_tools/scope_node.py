@@ -41,7 +41,6 @@ PLANT_PARAMETERS = ('rate', 'mode', 'voltage_limit', 'max_current', 'encoder_res
 SAMPLE_QOS = QoSProfile(depth=500, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
 TAKE_PERIOD = 0.02      # s between batch takes of the samples (the caller's loop)
 READBACK_PERIOD = 1.0   # s between read-backs of the controller's parameters (events make most)
-SERVICE_TIMEOUT = 3.0   # s a parameter call may take before the page says so
 
 
 class ScopeNode(Node):

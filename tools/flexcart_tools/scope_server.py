@@ -12,6 +12,8 @@ node afterwards are what the page shows, never the typed text.
 
 Also `python -m flexcart_tools.scope_server --domain-id N ...`: what `flexcart run --live`
 starts beside the graph (prints `scope: ready URL` once it listens and is subscribed).
+Tuning on a slow machine (environment): FLEXCART_SCOPE_UPDATE_MS (page update period, 40) and
+FLEXCART_SCOPE_POINT_PERIOD (s of run time per plotted point, 0.01).
 """
 from __future__ import annotations
 
