@@ -35,6 +35,7 @@ DEFAULT_PORT = 5006
 SCOPE_NICE = 10             # the scope process runs at this niceness (the graph at 0)
 DEFAULT_WINDOW = 10.0
 WINDOW_RANGE = (1.0, 60.0)
+ANSWER_TIMEOUT_S = 5.0      # s before the page says a parameter call got no answer
 
 # Counts the page's stream updates and the age of the newest point (realtime stamps are the
 # system clock): window.flexcartScope, read by the browser test and the benchmark.
@@ -156,6 +157,13 @@ def make_app(node, data: ScopeData, *, window: float = DEFAULT_WINDOW, title: st
                            f'<span style="color:#b00000">refused by the controller: {html.escape(reason)}</span>')
                     doc.add_next_tick_callback(lambda: put(answer, msg))
                 node.set_parameter(name, value, done)
+                asking = answer.text
+
+                def no_answer():
+                    if answer.text == asking:
+                        put(answer, '<span style="color:#b00000">no answer from the controller within '
+                                    f'{ANSWER_TIMEOUT_S:g} s</span>')
+                doc.add_timeout_callback(no_answer, int(ANSWER_TIMEOUT_S * 1000))
             button.on_click(apply)
             return column(row(box, button), actual, answer), actual
 
