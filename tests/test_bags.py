@@ -44,7 +44,9 @@ def write_bag(path, n=50, n_carts=3, frame_id='rig7', topics=(ENC, CMD, ST), cus
                       velocity=np.array([-k / 7.0 - i for i in range(n_carts)]), current=k / 3.0, voltage=-k / 9.0,
                       power=k * 0.25, commanded_voltage=k * 1.5,
                       at_end_stop=np.array([(k + i) % 3 == 0 for i in range(n_carts)], dtype=bool),
-                      command_timed_out=(k % 4 == 1), rejected_commands=k // 5)
+                      command_timed_out=(k % 4 == 1), rejected_commands=k // 5,
+                          foreign_commands=k // 7, implausible_commands=k // 11, command_sample=k - 1,
+                          command_age=k * 1e-4)
                 w.write(conns[ST], t_ns, ts.serialize_cdr(m, ST))
             if CMD in conns and k % 2 == 0:
                 m = C(header=h, voltage=k / 11.0, sample=k)
@@ -68,6 +70,8 @@ def test_round_trip_decodes_every_field_of_every_message(tmp_path):
     assert np.array_equal(st['power'], k * 0.25) and np.array_equal(st['commanded_voltage'], k * 1.5)
     assert np.array_equal(st['at_end_stop'], (k[:, None] + np.arange(3)[None, :]) % 3 == 0)
     assert np.array_equal(st['timed_out'], k % 4 == 1) and np.array_equal(st['rejected'], k // 5)
+    assert np.array_equal(st['foreign'], k // 7) and np.array_equal(st['implausible'], k // 11)
+    assert np.array_equal(st['command_sample'], k - 1) and np.array_equal(st['command_age'], k * 1e-4)
     assert np.array_equal(d.command['sample'], k[::2]) and np.array_equal(d.command['voltage'], k[::2] / 11.0)
 
 

@@ -87,6 +87,7 @@ def h():
 
 def encoder_msg(sample, counts):
     m = EncoderCounts()
+    m.header.stamp.sec, m.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)   # judged by age
     m.sample = sample
     m.counts = list(counts)
     return m
@@ -94,6 +95,9 @@ def encoder_msg(sample, counts):
 
 def command_msg(voltage, sample=0):
     m = MotorCommand()
+    # Stamped now: the plant judges a command's age by its stamp (and refuses unstamped ones
+    # in realtime as from before the run).
+    m.header.stamp.sec, m.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
     m.voltage = float(voltage)
     m.sample = sample
     return m
@@ -221,8 +225,8 @@ def test_plant_applies_dac_quantization_and_saturates_at_5_volts(h):
     feed(pub, 3.0, 0.2)
     # 3.0 V / 4.8828125 mV = 614.4 -> code 614 -> 2.998046875 V
     assert states[-1].voltage == 614 * LSB == 2.998046875
-    feed(pub, 12.0, 0.2)
-    assert states[-1].voltage == 5.0 and states[-1].commanded_voltage == 12.0
+    feed(pub, 9.0, 0.2)     # within the D/A range (+-10 V; beyond it a command is refused)
+    assert states[-1].voltage == 5.0 and states[-1].commanded_voltage == 9.0
     feed(pub, -7.0, 0.2)
     assert states[-1].voltage == -5.0
 

@@ -37,7 +37,8 @@ class RunData:
     """A recorded run. Times in s from the first sample (header stamps), SI units.
 
     encoder: t, sample (T,), counts (T, N) int64; state: t, sample, position/velocity (T, N),
-    current, voltage, power, commanded_voltage, timed_out, rejected (T,), at_end_stop (T, N);
+    current, voltage, power, commanded_voltage, timed_out, rejected, foreign, implausible,
+    command_sample, command_age (T,), at_end_stop (T, N);
     command: t, sample, voltage (C,). Sorted by sample, duplicates (re-published samples) dropped.
     """
     path: Path
@@ -109,7 +110,12 @@ def state_layout(raw: bytes) -> dict:
     o += 1
     o = _align(o, 4)
     lay['rejected_commands'] = o
-    lay['size'] = 4 + o + 4
+    o += 4
+    # Safety fields (issue 13): foreign/implausible counts, applied command sample and age.
+    lay['foreign_commands'], lay['implausible_commands'] = o, o + 4
+    o = _align(o + 8, 8)
+    lay['command_sample'], lay['command_age'] = o, o + 8
+    lay['size'] = 4 + o + 16
     return lay
 
 
@@ -173,6 +179,10 @@ def decode_state(raws: list[bytes]) -> dict:
     out['at_end_stop'] = _field(m, lay['at_end_stop'], 'u1', lay['nb']).reshape(T, lay['nb']).astype(bool)
     out['timed_out'] = _field(m, lay['command_timed_out'], 'u1').astype(bool)
     out['rejected'] = _field(m, lay['rejected_commands'], '<u4').astype(np.int64)
+    out['foreign'] = _field(m, lay['foreign_commands'], '<u4').astype(np.int64)
+    out['implausible'] = _field(m, lay['implausible_commands'], '<u4').astype(np.int64)
+    out['command_sample'] = _field(m, lay['command_sample'], '<i8')
+    out['command_age'] = _field(m, lay['command_age'], '<f8')
     idx = _dedup(sample)
     out = {k: v[idx] for k, v in out.items()}
     out['odd'] = odd

@@ -103,6 +103,20 @@ class DiscretePD:
         self.last_unsaturated = 0.0
         self.last_output = 0.0
 
+    def restart(self, setpoint: float, measurement: float) -> None:
+        """Restart at rest at the present inputs (after a gap in the samples): as if setpoint and
+        measurement had held these values for ever. The next update() with the same inputs gives
+        Kp * e: no derivative kick from the jump across the gap, no bump."""
+        r, y = float(setpoint), float(measurement)
+        if not (math.isfinite(r) and math.isfinite(y)):
+            raise ValueError(f'setpoint and measurement must be finite, got {setpoint!r}, {measurement!r}')
+        p = r - y
+        self._g = 0.0
+        self._h = p
+        self._p_prev = p
+        self._q_prev = p if self.derivative_on == 'error' else -y
+        self._bump = 0.0
+
     # -- the law -----------------------------------------------------------------------------
 
     def _output(self, p: float, g: float, h: float) -> float:

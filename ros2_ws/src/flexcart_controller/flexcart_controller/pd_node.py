@@ -24,8 +24,10 @@ Alone in its executor the node waits for samples outside the executor for 20 ms 
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
+import uuid
 
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
@@ -37,7 +39,8 @@ from flexcart_msgs.msg import EncoderCounts, MotorCommand
 
 from flexcart_plant.direct_wait import DirectWait, alone_in_executor
 from flexcart_plant.node_main import run_node
-from flexcart_plant.node_params import NodeConfigError, declare_checked
+from flexcart_plant.node_params import NodeConfigError, accept_integers_for_doubles, declare_checked
+from flexcart_plant.ratelog import RateLimitedLog
 
 from .pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper
 
@@ -53,6 +56,10 @@ PHASE_TARGET = 0.5               # realtime: tick phase on the sample grid (plan
 PHASE_WINDOW = 250               # realtime: ticks per phase check (0.5 s at 500 Hz)
 PHASE_TOLERANCE = 0.2            # realtime: phase error (plant periods) that moves the tick grid
 DIRECT_SLICE = 0.02              # s wall of lockstep samples taken outside the executor per callback
+SETPOINT_MARGIN = 0.02           # m kept free before the end stops: |setpoint| <= travel / 2 - this
+JUMP_MARGIN = 50                 # counts allowed beyond max_speed between two samples (noise, quantization)
+DOUBLE_PARAMETERS = ('kp', 'kd', 'tau', 'setpoint', 'rate', 'voltage_limit', 'encoder_timeout',
+                     'encoder_resolution', 'plant_rate', 'rate_limit', 'prefilter_tau', 'max_speed')
 
 
 def _default_resolution() -> tuple[float, int]:
@@ -65,9 +72,19 @@ def _default_resolution() -> tuple[float, int]:
         return 2.275e-5, 2
 
 
+def _default_travel() -> float:
+    """The cart travel between the end stops (m) from the shipped params file, else the rig's."""
+    try:
+        from flexcart_plant.params import load_params
+        return float(load_params().travel)
+    except Exception:  # no flexcart_plant on the path
+        return 0.814
+
+
 class PDControllerNode(Node):
     def __init__(self, **kwargs):
         super().__init__('flexcart_pd_controller', **kwargs)
+        accept_integers_for_doubles(self, DOUBLE_PARAMETERS)
         try:
             self._declare_all()
         except rclpy.exceptions.ParameterException as exc:
@@ -96,8 +113,16 @@ class PDControllerNode(Node):
         self.tick_t0 = None                # realtime: time.monotonic() of tick 0
         self.ticks = 0                     # realtime: index of the next tick
         self.skipped_ticks = 0             # realtime: ticks not run because the node was late
-        self.rejected = 0                  # EncoderCounts with the wrong number of carts
-        self._rejecting = False
+        self.refusals = RateLimitedLog(self.get_logger())
+        self.rejected = 0                  # EncoderCounts refused (wrong number of carts, implausible)
+        self.implausible = 0               # of which implausible (jump, beyond the travel, bad stamp)
+        self.stale_ticks = 0               # realtime ticks skipped: newest sample older than one period
+        self.restarts = 0                  # realtime PD restarts after a gap > encoder_timeout
+        self.start_ns = time.time_ns()     # realtime: samples stamped before this are refused
+        self.last_accepted = None          # (sample, counts) of the last accepted sample (jump check)
+        self.used_stamp_ns = None          # realtime: stamp of the sample the last PD update used
+        # Source token in MotorCommand.header.frame_id: the plant gives the motor to one source.
+        self.source_id = f'{self.get_fully_qualified_name()}#{os.getpid()}-{uuid.uuid4().hex[:8]}'
         self.answered_sample = None        # lockstep: last sample answered, and its command
         self.answered_voltage = 0.0
         self.deferred = []                 # lockstep: commands waiting for subscribers
@@ -123,14 +148,21 @@ class PDControllerNode(Node):
 
     def _declare_all(self) -> None:
         res, n_carts = _default_resolution()
-        self.kp = self._declare('kp', 20.0, 'proportional gain (V/m)', floats=KP_RANGE, read_only=False)
+        self.kp = self._declare('kp', 20.0, 'proportional gain (V/m); > 0 unless allow_unstable',
+                                floats=KP_RANGE, read_only=False)
+        self.allow_unstable = self._declare('allow_unstable', False, 'accept kp <= 0 (no stable loop has '
+                                            'Kp <= 0 on this plant; for experiments only)')
         self.kd = self._declare('kd', 1.0, 'derivative gain (V*s/m)', floats=KD_RANGE, read_only=False)
         self.tau = self._declare('tau', 0.005, 'derivative filter time constant (s)', floats=(1e-5, 10.0))
         self.pd_form = self._declare('pd_form', 'filtered-derivative',
                                      'filtered-derivative: Kp + Kd s/(tau s + 1); '
                                      'filtered-pd: (Kp + Kd s)/(tau s + 1)', choices=PD_FORMS)
         self.setpoint = self._declare('setpoint', 0.0, 'reference position of the last cart, from its '
-                                      'start-up position (m)', floats=SETPOINT_RANGE, read_only=False)
+                                      'start-up position (m); |setpoint| <= travel / 2 - '
+                                      f'{SETPOINT_MARGIN:g} m', floats=SETPOINT_RANGE, read_only=False)
+        self.travel = _default_travel()
+        self.max_speed = self._declare('max_speed', 10.0, 'fastest a cart can move (m/s): an encoder jump '
+                                       'beyond it between two samples is refused', floats=(1e-3, 1e3))
         self.rate = self._declare('rate', 500.0, 'controller rate (Hz)', floats=(1.0, 100000.0))
         self.voltage_limit = self._declare('voltage_limit', 5.0, 'output saturation +-voltage_limit (V)',
                                            floats=(1e-3, 100.0))
@@ -158,12 +190,33 @@ class PDControllerNode(Node):
         self.wait_subscribers = self._declare(
             'wait_subscribers', 1, 'lockstep: hold commands until motor_command has this many '
             'subscribers (plant [+ recorder])', ints=(0, 100))
+        for name, value in (('kp', self.kp), ('setpoint', self.setpoint)):
+            reason = self._implausible_parameter(name, value)
+            if reason:
+                raise NodeConfigError(f'parameter {name}: {reason}')
+        if self.mode == 'realtime' and self.get_parameter('use_sim_time').value:
+            raise NodeConfigError('parameter use_sim_time: must be false in realtime (the ticks and the '
+                                  'command stamps follow the wall clock; no /clock is published)')
+
+    def _implausible_parameter(self, name: str, value: float):
+        """The reason `value` is refused for `name` (kp, setpoint), or None."""
+        if name == 'kp' and not value > 0 and not self.allow_unstable:
+            return (f'kp must be > 0, got {value:g} (no stable loop has Kp <= 0 on this plant; '
+                    'set allow_unstable:=true at start-up to override)')
+        limit = self.travel / 2 - SETPOINT_MARGIN
+        if name == 'setpoint' and abs(value) > limit:
+            return (f'setpoint {value:g} m is beyond the travel: |setpoint| must be <= {limit:g} m '
+                    f'(half the {self.travel:g} m travel minus a {SETPOINT_MARGIN:g} m margin)')
+        return None
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         changes = {}
         for p in params:
             if p.name not in RUNTIME_PARAMETERS:
                 if p.name == 'use_sim_time':
+                    if p.value and self.mode == 'realtime':
+                        return SetParametersResult(successful=False, reason='use_sim_time must be false in '
+                                                   'realtime (no /clock; the command stamps follow the wall clock)')
                     continue
                 return SetParametersResult(successful=False, reason=f'{p.name} is fixed at start-up; '
                                            f'only {", ".join(RUNTIME_PARAMETERS)} change at run time')
@@ -175,6 +228,9 @@ class PDControllerNode(Node):
             if not math.isfinite(v) or not lo <= v <= hi:
                 return SetParametersResult(successful=False,
                                            reason=f'{p.name} must be finite and within [{lo:g}, {hi:g}], got {v!r}')
+            reason = self._implausible_parameter(p.name, v)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
             changes[p.name] = v
         if 'kp' in changes or 'kd' in changes:
             self.pd.set_gains(kp=changes.get('kp'), kd=changes.get('kd'))
@@ -189,13 +245,48 @@ class PDControllerNode(Node):
     def _accept(self, msg: EncoderCounts) -> bool:
         if len(msg.counts) != self.n_carts:
             self.rejected += 1
-            if not self._rejecting:
-                self.get_logger().warning(f'rejected EncoderCounts with {len(msg.counts)} carts (expected '
-                                          f'{self.n_carts}); {self.rejected} rejected so far')
-                self._rejecting = True
+            self.refusals.refuse('EncoderCounts with the wrong number of carts',
+                                 f'{len(msg.counts)} carts, expected {self.n_carts} (sample {msg.sample})')
             return False
-        self._rejecting = False
+        bad = self._implausible(msg)
+        if bad is not None:
+            self.rejected += 1
+            self.implausible += 1
+            self.refusals.refuse(*bad)
+            return False
         return True
+
+    def _implausible(self, msg: EncoderCounts):
+        """(kind, detail) when the sample cannot be the rig's, else None. Accepted samples become
+        the reference of the jump check; sample 0 (a new plant run) starts it afresh."""
+        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        if stamp_ns < 0:
+            return 'EncoderCounts stamped before the run', f'stamp {stamp_ns * 1e-9:.9g} s is negative'
+        if self.mode == 'realtime':
+            slack = int(self.encoder_timeout * 1e9)
+            if stamp_ns < self.start_ns - slack:
+                return ('EncoderCounts stamped before the run',
+                        f'stamp {(stamp_ns - self.start_ns) * 1e-9:.6g} s before the controller started')
+            if stamp_ns > time.time_ns() + slack:
+                return ('EncoderCounts stamped in the future',
+                        f'stamp {(stamp_ns - time.time_ns()) * 1e-9:.6g} s ahead of the controller clock')
+        counts = list(msg.counts)
+        if any(abs(c) * self.encoder_resolution > self.travel for c in counts):
+            return ('EncoderCounts beyond the travel',
+                    f'counts {counts} are more than the {self.travel:g} m travel from the start (sample {msg.sample})')
+        k = int(msg.sample)
+        if self.last_accepted is not None and k != 0:
+            k0, c0 = self.last_accepted
+            if k > k0:
+                limit = self.max_speed * (k - k0) / self.plant_rate / self.encoder_resolution + JUMP_MARGIN
+                jump = max(abs(a - b) for a, b in zip(counts, c0))
+                if jump > limit:
+                    return ('EncoderCounts jumping faster than a cart can move',
+                            f'{jump} counts in {k - k0} sample(s) (at most {limit:.0f} at {self.max_speed:g} m/s; '
+                            f'sample {k})')
+        if self.last_accepted is None or k == 0 or k > self.last_accepted[0]:
+            self.last_accepted = (k, counts)
+        return None
 
     def _on_encoder(self, msg: EncoderCounts) -> None:
         self._handle_encoder(msg)
@@ -209,8 +300,8 @@ class PDControllerNode(Node):
 
     def _drain_encoder(self) -> None:
         # Take what else is already queued without a round through the executor; same order,
-        # same handling.
-        for _ in range(64):
+        # same handling (the newest sample wins in realtime: a backlog is worked off at once).
+        for _ in range(10 * ENCODER_QOS.depth):
             got = self.direct_encoder.take(0.0)
             if got is None:
                 break
@@ -220,10 +311,13 @@ class PDControllerNode(Node):
         if not self._accept(msg):
             return
         if self.mode == 'realtime':
+            stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            if self.latest_wall is not None and stamp_ns < self.latest_stamp_ns and msg.sample != 0:
+                return                     # older than the one held: the newest wins
             self.latest_counts = msg.counts
             self.latest_sample = msg.sample
             self.latest_wall = time.monotonic()
-            self.latest_stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            self.latest_stamp_ns = stamp_ns
             return
         k = msg.sample
         if k % self.decimation != 0:
@@ -247,6 +341,7 @@ class PDControllerNode(Node):
     def _send(self, sample: int, voltage: float, stamp) -> None:
         cmd = MotorCommand()
         cmd.header.stamp = stamp
+        cmd.header.frame_id = self.source_id
         cmd.voltage = float(voltage)
         cmd.sample = int(sample)
         if self.deferred or (self.wait_subscribers > 0
@@ -297,21 +392,41 @@ class PDControllerNode(Node):
         # The freshest sample: one that arrived since the executor last ran the encoder callback
         # would otherwise wait for the next tick.
         self._drain_encoder()
-        stale = self.latest_wall is None or time.monotonic() - self.latest_wall > self.encoder_timeout
+        # Ages by the samples' stamps (the plant's clock, this host's system time).
+        now_ns = time.time_ns()
+        age_ns = None if self.latest_wall is None else now_ns - self.latest_stamp_ns
+        stale = age_ns is None or age_ns > self.encoder_timeout * 1e9
         if stale:
             if not self.encoder_lost:
                 self.get_logger().warning(
                     f'no encoder sample for {self.encoder_timeout:g} s: commanding 0 V')
                 self.encoder_lost = True
             u = 0.0
+        elif age_ns > 1e9 / self.rate:
+            # The newest sample is older than one controller period: never act on it. No command
+            # this tick (the plant holds the last one, and goes to 0 V after its command_timeout).
+            self.stale_ticks += 1
+            return
         else:
             if self.encoder_lost:
                 self.get_logger().info('encoder samples again: control resumes')
                 self.encoder_lost = False
-            u = self.pd.update(self._reference(), self.latest_counts[-1] * self.encoder_resolution)
+            y = self.latest_counts[-1] * self.encoder_resolution
+            r = self._reference()
+            gap_ns = None if self.used_stamp_ns is None else self.latest_stamp_ns - self.used_stamp_ns
+            if gap_ns is not None and gap_ns > self.encoder_timeout * 1e9:
+                # A gap longer than encoder_timeout (this node or the plant was stopped): restart
+                # the PD at rest at the present error, no derivative kick from the state frozen
+                # across the gap. (The first sample of a run starts from rest, as offline.)
+                self.restarts += 1
+                self.get_logger().info(f'PD restarted after a {gap_ns * 1e-9:.3f} s gap in the encoder samples')
+                self.pd.restart(r, y)
+            self.used_stamp_ns = self.latest_stamp_ns
+            u = self.pd.update(r, y)
         now = self.get_clock().now()
         cmd = MotorCommand()
         cmd.header.stamp = now.to_msg()
+        cmd.header.frame_id = self.source_id
         cmd.voltage = float(u)
         cmd.sample = int(self.latest_sample)
         self.pub.publish(cmd)

@@ -17,5 +17,16 @@ float64 commanded_voltage
 bool[] at_end_stop
 # True while the last command is older than command_timeout and the amplifier is held at 0 V.
 bool command_timed_out
-# MotorCommand messages rejected so far (NaN/inf voltage).
+# MotorCommand messages refused so far, for any reason (= foreign + implausible).
 uint32 rejected_commands
+# --- safety (issue 13) ---
+# Refused because another writer owns the motor (the first source heard; see README, safety).
+uint32 foreign_commands
+# Refused as implausible: NaN/inf, beyond the D/A range (+-dac_range), header stamp negative,
+# before the plant started or in the future (realtime).
+uint32 implausible_commands
+# The command applied over the step that led to this sample: its MotorCommand.sample, and its
+# age (s) at this sample by its header stamp (this sample's stamp minus the command's).
+# -1 / NaN when none is applied (no command yet, or timed out: 0 V).
+int64 command_sample
+float64 command_age

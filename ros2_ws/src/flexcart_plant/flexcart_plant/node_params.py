@@ -34,3 +34,24 @@ def declare_checked(node, name, default, description, *, floats=None, ints=None,
     if choices is not None and value not in choices:
         raise NodeConfigError(f'parameter {name}: must be one of {", ".join(choices)}, got {value!r}')
     return value
+
+
+def accept_integers_for_doubles(node, names) -> None:
+    """Integer values for the DOUBLE parameters `names` are taken as doubles (40 -> 40.0).
+
+    `ros2 param set /node kp 40` and `-p kp:=40` send an INTEGER, which rclpy refuses for a
+    DOUBLE parameter ("Wrong parameter type"). Call before declaring: start-up overrides are
+    converted here, run-time sets by a pre-set callback (before rclpy checks the type).
+    """
+    from rclpy.parameter import Parameter
+    names = set(names)
+    overrides = getattr(node, '_parameter_overrides', {})
+    for name in names:
+        p = overrides.get(name)
+        if p is not None and p.type_ == Parameter.Type.INTEGER:
+            overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(p.value))
+
+    def convert(params):
+        return [Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
+                if p.name in names and p.type_ == Parameter.Type.INTEGER else p for p in params]
+    node.add_pre_set_parameters_callback(convert)

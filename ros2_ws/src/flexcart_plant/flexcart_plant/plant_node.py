@@ -58,6 +58,7 @@ from .direct_wait import DirectWait, alone_in_executor
 from .node_main import run_node
 from .node_params import NodeConfigError, declare_checked
 from .params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
+from .ratelog import RateLimitedLog
 from .rig import Rig
 
 # Reliable, deep keep-last: a recorder that falls behind by a few hundred samples loses nothing
@@ -132,16 +133,25 @@ class PlantNode(Node):
 
         # Command state.
         self.command = 0.0                 # last accepted command (V), before D/A
-        self.command_wall = None           # time.monotonic() of its arrival (realtime age)
+        self.command_stamp_ns = None       # its header stamp (ns): its age is judged by it
+        self.command_sample = -1           # its MotorCommand.sample
         self.timed_out = True              # amplifier held at 0 V (no command yet)
-        self.rejected = 0                  # MotorCommands rejected (NaN/inf)
-        self._rejecting = False            # inside a burst of rejected commands (log once)
+        # Safety (see _check_command): refused commands, by reason, logged rate-limited.
+        self.refusals = RateLimitedLog(self.get_logger())
+        self.foreign = 0                   # refused: another source owns the motor
+        self.implausible = 0               # refused: NaN/inf, beyond the D/A range, bad stamp
+        self.owner = None                  # the source (MotorCommand.header.frame_id) owning the motor
+        self.owner_heard = 0.0             # time.monotonic() of the owner's last accepted command
+        self.start_ns = time.time_ns()     # realtime: commands stamped before this are refused
+        self._applied_stamp_ns = None      # command applied over the last step (PlantState)
+        self._applied_sample = -1
         self.dropped = 0                   # encoder samples not published (drop_probability)
         self.overruns = 0                  # realtime samples skipped after a stall (> MAX_CATCH_UP late)
         self.last_published_counts = None  # what the controller saw last (lockstep drop = hold)
         # Counts of the last d + 1 samples (one entry per sample): [0] is sample k - d.
         self.counts_history = collections.deque(maxlen=self.encoder_delay_samples + 1)
 
+        self._step_ns = None               # realtime: system time of the sample being stepped
         self.started = False
         self.finished: Future = Future()
         self._progress_wall = 0.0
@@ -243,6 +253,15 @@ class PlantNode(Node):
             'lockstep_timeout', 5.0, 'lockstep: wall time without an answer before the controller is '
             'taken as lost and the tick runs at 0 V (s)', floats=(1e-3, 3600.0))
         self.progress = self._declare('progress', False, 'print "progress <sim s>" lines on stdout')
+        self.owner_timeout = self._declare(
+            'owner_timeout', 0.5, 'the source owning the motor is released after this long without '
+            'a command from it; the next source heard then owns it (s)', floats=(1e-3, 3600.0))
+        if self.owner_timeout < self.command_timeout:
+            raise NodeConfigError(f'parameter owner_timeout: must be >= command_timeout '
+                                  f'({self.command_timeout:g} s), got {self.owner_timeout:g}')
+        if self.mode == 'realtime' and self.get_parameter('use_sim_time').value:
+            raise NodeConfigError('parameter use_sim_time: must be false in realtime (the samples follow '
+                                  'the wall clock; sim time is what the plant publishes in lockstep)')
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         # Every plant parameter is fixed once the rig runs (declared read_only); refuse with a reason.
@@ -267,25 +286,84 @@ class PlantNode(Node):
                 break
             self._handle_command(nxt)
 
-    def _handle_command(self, msg: MotorCommand) -> None:
+    @property
+    def rejected(self) -> int:
+        """MotorCommands refused so far, for any reason."""
+        return self.foreign + self.implausible
+
+    def _implausible(self, msg: MotorCommand):
+        """(kind, detail) when the command cannot be a plausible one, else None."""
         v = msg.voltage
+        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        dac = self.rig_params.dac_range
         if not math.isfinite(v):
-            self.rejected += 1
-            if not self._rejecting:
-                self.get_logger().warning(f'rejected MotorCommand with voltage {v!r} (sample {msg.sample}); '
-                                          f'{self.rejected} rejected so far')
-                self._rejecting = True
-            return
-        if self._rejecting:
-            self.get_logger().info(f'valid commands again after rejecting; {self.rejected} rejected so far')
-            self._rejecting = False
+            return 'MotorCommand with a non-finite voltage', f'voltage {v!r} (sample {msg.sample})'
+        if abs(v) > dac:
+            return ('MotorCommand beyond the D/A range',
+                    f'{v:g} V is beyond the D/A range +-{dac:g} V (sample {msg.sample})')
+        if stamp_ns < 0:
+            return 'MotorCommand stamped before the run', f'stamp {stamp_ns * 1e-9:.9g} s is negative'
         if self.mode == 'realtime':
-            self.command = v
-            self.command_wall = time.monotonic()
+            slack = int(self.command_timeout * 1e9)
+            if stamp_ns < self.start_ns - slack:
+                return ('MotorCommand stamped before the run',
+                        f'stamp {(stamp_ns - self.start_ns) * 1e-9:.6g} s before the plant started')
+            if stamp_ns > time.time_ns() + slack:
+                return ('MotorCommand stamped in the future',
+                        f'stamp {(stamp_ns - time.time_ns()) * 1e-9:.6g} s ahead of the plant clock')
+        return None
+
+    def _check_command(self, msg: MotorCommand) -> bool:
+        """True when the command may drive the motor: plausible, and from the source owning it.
+
+        Ownership: the first source heard (MotorCommand.header.frame_id, which the PD controller
+        sets to a token unique to its process) owns the motor; commands from any other source
+        are refused and counted (PlantState.foreign_commands). Hand-over: once the owner has sent
+        nothing for `owner_timeout` s (it died, or stopped), the next source heard owns it; by
+        then the amplifier is already at 0 V (command_timeout <= owner_timeout).
+        """
+        bad = self._implausible(msg)
+        if bad is not None:
+            self.implausible += 1
+            self.refusals.refuse(*bad)
+            return False
+        source = msg.header.frame_id
+        now = time.monotonic()
+        if source != self.owner:
+            if self.owner is None or now - self.owner_heard > self.owner_timeout:
+                if self.owner is None:
+                    self.get_logger().info(f'motor owned by command source {source!r}')
+                else:
+                    self.get_logger().warning(
+                        f'motor handed over from command source {self.owner!r} (silent for '
+                        f'{now - self.owner_heard:.3f} s) to {source!r}')
+                self.owner = source
+            else:
+                self.foreign += 1
+                self.refusals.refuse('MotorCommand from a source that does not own the motor',
+                                     f'source {source!r}, {msg.voltage:g} V (owner {self.owner!r})')
+                return False
+        self.owner_heard = now
+        return True
+
+    def _handle_command(self, msg: MotorCommand) -> None:
+        if not self._check_command(msg):
+            return
+        v = msg.voltage
+        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        if self.mode == 'realtime':
+            # The newest command wins, by its stamp: a backlog read late (the plant ran behind)
+            # is skipped, not worked through oldest first.
+            if self.command_stamp_ns is None or stamp_ns >= self.command_stamp_ns:
+                self.command = v
+                self.command_stamp_ns = stamp_ns
+                self.command_sample = int(msg.sample)
             return
         if self.pending is None or msg.sample != self.pending:
             return  # a duplicate answer, or one for a sample already done
         self.command = v
+        self.command_stamp_ns = stamp_ns
+        self.command_sample = int(msg.sample)
         self.timed_out = False
         if msg.sample == 0 and self.progress:
             print('progress 0.000', flush=True)   # the run proper starts: the loop is closed
@@ -313,10 +391,11 @@ class PlantNode(Node):
         s = self.rig.state()
         if self.mode == 'lockstep':
             # Sim time of sample k is exactly k / rate (integer nanoseconds): deterministic stamps.
-            stamp_sec, stamp_nsec = divmod(int(round(self.rig.sample * 1e9 / self.rate)), 1_000_000_000)
+            stamp_ns = int(round(self.rig.sample * 1e9 / self.rate))
         else:
-            stamp = self.get_clock().now().to_msg()
-            stamp_sec, stamp_nsec = stamp.sec, stamp.nanosec
+            # System time (use_sim_time is refused in realtime): what command stamps are judged by.
+            stamp_ns = self._step_ns if self._step_ns is not None else time.time_ns()
+        stamp_sec, stamp_nsec = divmod(stamp_ns, 1_000_000_000)
         st = PlantState()
         st.header.stamp.sec, st.header.stamp.nanosec = stamp_sec, stamp_nsec
         st.sample = int(s.sample)
@@ -329,6 +408,13 @@ class PlantNode(Node):
         st.at_end_stop = s.at_end_stop.tolist()
         st.command_timed_out = bool(self.timed_out)
         st.rejected_commands = int(self.rejected)
+        st.foreign_commands = int(self.foreign)
+        st.implausible_commands = int(self.implausible)
+        if self._applied_stamp_ns is None or s.sample == 0:
+            st.command_sample, st.command_age = -1, math.nan
+        else:
+            st.command_sample = int(self._applied_sample)
+            st.command_age = (stamp_ns - self._applied_stamp_ns) * 1e-9
 
         self.counts_history.append(self.rig.encoder_counts().tolist())
         counts = self.counts_history[0]    # sample k - d (sample 0 while k < d)
@@ -388,7 +474,8 @@ class PlantNode(Node):
             if pub is not None:
                 pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
         self.get_logger().info(f'plant done: {self.rig.sample} samples ({self.rig.time:.3f} s), '
-                               f'{self.rejected} commands rejected, {self.dropped} encoder samples dropped'
+                               f'{self.rejected} commands rejected ({self.foreign} from another source, {self.implausible} '
+                               f'implausible), {self.dropped} encoder samples dropped'
                                + (f', {self.overruns} realtime samples skipped after stalls' if self.overruns else ''))
         if not self.finished.done():
             self.finished.set_result(0)
@@ -445,6 +532,10 @@ class PlantNode(Node):
     def _advance_lockstep(self) -> None:
         """Apply the held command for D steps, then publish the D new samples."""
         u = 0.0 if self.timed_out else self.command
+        if self.timed_out:
+            self._applied_stamp_ns, self._applied_sample = None, -1
+        else:
+            self._applied_stamp_ns, self._applied_sample = self.command_stamp_ns, self.command_sample
         batch = []
         for j in range(self.decimation):
             self.rig.step(u)
@@ -485,6 +576,15 @@ class PlantNode(Node):
             self._step_due(time.monotonic())
         self._report_progress()
 
+    def _drain_commands(self) -> None:
+        """Take every command already queued (the newest by stamp wins, _handle_command), so a
+        plant that ran behind applies the latest command, not the oldest of a backlog."""
+        for _ in range(10 * COMMAND_QOS.depth):
+            msg = self.direct_command.take(0.0)
+            if msg is None:
+                return
+            self._handle_command(msg)
+
     def _step_due(self, now: float) -> None:
         # The rig's time follows the wall clock: a late timer (rclpy skips late periods) is made
         # up by stepping the samples that are due, so the plant runs at `rate` on average. More
@@ -494,15 +594,25 @@ class PlantNode(Node):
             self.overruns += due - 1
             self.wall_start += (due - 1) / self.rate
             due = 1
+        if due > 0:
+            self._drain_commands()
         for _ in range(max(due, 0)):
-            fresh = self.command_wall is not None and now - self.command_wall <= self.command_timeout
+            # Age by the command's stamp at this sample (not by when it was read).
+            self._step_ns = step_ns = time.time_ns()
+            fresh = (self.command_stamp_ns is not None
+                     and step_ns - self.command_stamp_ns <= self.command_timeout * 1e9)
             if not fresh and not self.timed_out:
                 self.get_logger().warning(f'no command for {self.command_timeout:g} s: amplifier to 0 V')
-            elif fresh and self.timed_out and self.command_wall is not None:
+            elif fresh and self.timed_out and self.command_stamp_ns is not None:
                 self.get_logger().info('commands arriving: amplifier follows the controller')
             self.timed_out = not fresh
+            if fresh:
+                self._applied_stamp_ns, self._applied_sample = self.command_stamp_ns, self.command_sample
+            else:
+                self._applied_stamp_ns, self._applied_sample = None, -1
             self.rig.step(self.command if fresh else 0.0)
             self._publish_sample(controller_tick=True)
+            self._step_ns = None
             if self.n_steps_total and self.rig.sample >= self.n_steps_total:
                 self._finish()
                 return
