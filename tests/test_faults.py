@@ -196,7 +196,10 @@ def test_lockstep_run_with_10_percent_encoder_drops_still_meets_the_spec(tmp_pat
 
 
 def test_setpoint_beyond_the_travel_holds_the_cart_at_the_end_stop_within_5_volts(tmp_path):
-    result = run_graph(20.0, 1.0, 0.45, 3.0, bag=tmp_path / 'stop', progress=False)
+    # The controller refuses |setpoint| > 0.387 m (issue 13); from 0.3 m, a 0.3 m step still
+    # asks for 0.6 m, beyond the end stop at 0.407 m.
+    result = run_graph(20.0, 1.0, 0.3, 3.0, bag=tmp_path / 'stop', progress=False,
+                       plant_args=['initial_position:=0.3'])
     assert result.ok, result.message
     data = load_run(result.bag_path)
     pos = data.state['position']

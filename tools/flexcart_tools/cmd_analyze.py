@@ -58,6 +58,114 @@ def analyze_run(data, setpoint: float, params=None) -> dict:
     return out
 
 
+# ------------------------------------------------------------------------------ safety (issue 13)
+# Self-contained: reads only RunData fields (encoder/state/command arrays, meta, path).
+MAX_SPEED = 10.0          # m/s: faster than any cart of the rig can move (0.6 m/s at 5 V)
+JUMP_MARGIN = 50          # counts beyond MAX_SPEED between two samples (noise, quantization)
+REST_SPEED = 1e-3         # m/s: below this on every cart the carts are "at rest"
+
+
+def implausible_reasons(data, travel: float = 0.814) -> list[str]:
+    """Why the bag cannot be a record of the rig ([] when it can): figures from it would be
+    nonsense. Encoder counts beyond the travel or jumping faster than a cart can move, encoder
+    sample numbers beyond the plant's, plant_state stamps out of order."""
+    reasons = []
+    res = data.meta_float('encoder_resolution', 2.275e-5)
+    rate = data.meta_float('plant_rate', 1000.0)
+    enc, st = data.encoder, data.state
+    if enc is not None and enc['sample'].size:
+        counts = enc['counts']
+        far = np.abs(counts).max() * res
+        if far > travel:
+            reasons.append(f'encoder counts up to {int(np.abs(counts).max())} ({far:.3g} m from the start; '
+                           f'the travel is {travel:g} m)')
+        if counts.shape[0] > 1:
+            dk = np.diff(enc['sample']).astype(float)
+            jump = np.abs(np.diff(counts, axis=0)).max(axis=1)
+            limit = MAX_SPEED * dk / rate / res + JUMP_MARGIN
+            bad = np.nonzero(jump > limit)[0]
+            if bad.size:
+                i = int(bad[0])
+                reasons.append(f'encoder jumps {int(jump[i])} counts in {int(dk[i])} sample(s) at sample '
+                               f'{int(enc["sample"][i + 1])} ({bad.size} such jumps; a cart moves at most '
+                               f'{limit[i]:.0f} counts at {MAX_SPEED:g} m/s)')
+        if st is not None and st['sample'].size and enc['sample'][-1] > st['sample'][-1] + 1:
+            reasons.append(f'encoder sample numbers up to {int(enc["sample"][-1])}, the plant reached '
+                           f'{int(st["sample"][-1])}')
+    if st is not None and st['sample'].size > 1 and np.any(np.diff(st['stamp']) < 0):
+        reasons.append('plant_state stamps go backwards')
+    return reasons
+
+
+def safety_report(data) -> dict:
+    """Refused commands (PlantState counters), the applied command's age, commands stamped outside
+    the run, and the fault the launcher recorded (flexcart_fault.yaml beside the metadata): which
+    node, how it ended, when, and when the plant reached 0 V and the carts came to rest."""
+    import yaml
+    st, cmd = data.state, data.command
+    out = {'foreign_commands': int(st['foreign'][-1]) if 'foreign' in st else 0,
+           'implausible_commands': int(st['implausible'][-1]) if 'implausible' in st else 0}
+    age = st.get('command_age')
+    if age is not None and np.isfinite(age).any():
+        a = age[np.isfinite(age)]
+        out['command_age'] = {'p50': float(np.percentile(a, 50)), 'p99': float(np.percentile(a, 99)),
+                              'max': float(a.max())}
+    if cmd is not None and cmd['t'].size and st['t'].size:
+        outside = (cmd['t'] < -1.0) | (cmd['t'] > st['t'][-1] + 1.0)
+        out['commands_stamped_outside_run'] = int(np.count_nonzero(outside))
+    try:
+        fault = yaml.safe_load((Path(data.path) / 'flexcart_fault.yaml').read_text())
+    except (OSError, yaml.YAMLError):
+        fault = None
+    if not isinstance(fault, dict):
+        out['fault'] = None
+        return out
+    t0_ns = int(st['stamp'][0]) - int(round(st['t'][0] * 1e9))
+    f = {'node': fault.get('node'), 'how': fault.get('how'), 'detected_at': None, 'last_command_at': None,
+         'zero_volts_at': None, 'time_to_zero_volts': None, 'at_rest_at': None}
+    if fault.get('mode') == 'realtime' and fault.get('detected_unix_ns'):
+        f['detected_at'] = (int(fault['detected_unix_ns']) - t0_ns) * 1e-9   # bag time (system clock)
+    before = cmd['t'] if cmd is not None else np.array([])
+    if f['detected_at'] is not None:
+        before = before[before <= f['detected_at'] + 0.05]
+    if before.size:
+        f['last_command_at'] = float(before.max())
+        after = (st['t'] > f['last_command_at']) & st['timed_out'] & (st['voltage'] == 0.0)
+        if after.any():
+            i = int(np.argmax(after))
+            f['zero_volts_at'] = float(st['t'][i])
+            f['time_to_zero_volts'] = f['zero_volts_at'] - f['last_command_at']
+            still = np.abs(st['velocity'][i:]).max(axis=1) < REST_SPEED
+            # at rest from the first sample after which every sample is below REST_SPEED
+            moving = np.nonzero(~still)[0]
+            j = 0 if moving.size == 0 else int(moving[-1]) + 1
+            if j < still.size:
+                f['at_rest_at'] = float(st['t'][i + j])
+    out['fault'] = f
+    return out
+
+
+def print_safety(report: dict) -> None:
+    if report['foreign_commands'] or report['implausible_commands']:
+        print(f'refused commands: {report["foreign_commands"]} from a source not owning the motor, '
+              f'{report["implausible_commands"]} implausible (PlantState counters)')
+    if report.get('commands_stamped_outside_run'):
+        print(f'  warning: {report["commands_stamped_outside_run"]} motor_command messages stamped outside the run')
+    if 'command_age' in report:
+        a = report['command_age']
+        print(f'applied command age: p50 {1e3 * a["p50"]:.2f} ms  p99 {1e3 * a["p99"]:.2f} ms  '
+              f'max {1e3 * a["max"]:.2f} ms')
+    f = report.get('fault')
+    if f:
+        def at(x):
+            return 'n/a' if x is None else f'{x:.3f} s'
+        print(f'FAULT: {f["node"]} {f["how"]}; detected at {at(f["detected_at"])}, its last command at '
+              f'{at(f["last_command_at"])}; plant at 0 V at {at(f["zero_volts_at"])}'
+              + (f' ({1e3 * f["time_to_zero_volts"]:.1f} ms after the last command)'
+                 if f['time_to_zero_volts'] is not None else ' (not in the bag)')
+              + f'; carts at rest (< {1e3 * REST_SPEED:g} mm/s) at {at(f["at_rest_at"])}')
+
+
 def linear_prediction(data, setpoint: float, params):
     """The continuous linear loop for the bag's gains (flexcart_tools.simulate), or None."""
     try:
@@ -137,7 +245,11 @@ def run(args) -> int:
         params_file = None
     n_carts = data.state['position'].shape[1]
     params = load_params(params_file, n_carts=n_carts)
+    reasons = implausible_reasons(data, params.travel)
+    if reasons:
+        raise FlexcartError(f'bag {data.path} is implausible, no figures: ' + '; '.join(reasons))
     summary = analyze_run(data, setpoint, params)
+    summary['safety'] = safety_report(data)
     figures = []
     if args.out:
         prediction = linear_prediction(data, setpoint, params)
@@ -161,6 +273,7 @@ def run(args) -> int:
     pk = summary['peaks']
     print(f'peaks: |V| {pk["voltage"]:.3f} V  |I| {pk["current"]:.3f} A  |P| {pk["power"]:.3f} W'
           + (f'  |command| {pk["command"]:.3f} V' if 'command' in pk else ''))
+    print_safety(summary['safety'])
     for f in figures:
         print(f'figure: {f}')
     return 0

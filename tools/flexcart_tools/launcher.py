@@ -35,6 +35,13 @@ CONTROLLER_EXE = rosenv.WS_INSTALL / 'flexcart_controller' / 'lib' / 'flexcart_c
 DOMAIN_RANGE = (20, 101)
 STOP_TIMEOUTS = (5.0, 3.0)     # s after SIGINT, then after SIGTERM, before SIGKILL
 READY_TIMEOUT = 30.0           # s for the recorder to subscribe
+# Safe stop after a node died mid-run: the plant and the recorder run on for the plant's
+# command_timeout (its amplifier goes to 0 V) plus REST_TIME for the carts to come to rest
+# (from 0.6 m/s, the fastest at 5 V, they are below 1 mm/s 0.62 s after 0 V: the Rig at 0 V,
+# back-EMF braking), before the rest is stopped. In lockstep the plant first waits its
+# lockstep_timeout (wall) for the lost controller; sim time stands still meanwhile.
+REST_TIME = 1.0                # s
+FAULT_FILE = 'flexcart_fault.yaml'   # written into the bag directory after a node died
 
 
 @dataclass
@@ -188,12 +195,65 @@ class _Proc:
         return code
 
     def last_line(self) -> str:
+        """The last error line of the log ('' when there is none: never an unrelated INFO line)."""
         try:
             lines = [ln.strip() for ln in self.log_path.read_text().splitlines() if ln.strip()]
         except OSError:
             return ''
-        errors = [ln for ln in lines if 'error' in ln.lower() or 'Traceback' in ln or 'Error' in ln]
-        return (errors[-1] if errors else lines[-1]) if lines else ''
+        errors = [ln for ln in lines if ('error' in ln.lower() or 'Traceback' in ln or ln.startswith('[FATAL]'))
+                  and not ln.startswith(('[INFO]', '[DEBUG]'))]
+        return errors[-1] if errors else ''
+
+    def how_it_ended(self, code: int | None = None) -> str:
+        """'killed by SIGKILL', 'exited with status 2: <its error line>'."""
+        code = self.popen.poll() if code is None else code
+        return describe_exit(code, self.last_line())
+
+
+def describe_exit(code, error_line: str = '') -> str:
+    """How a process ended, from its exit status (negative: the signal that killed it)."""
+    if code is None:
+        return 'still running'
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f'signal {-code}'
+        text = f'killed by {name}'
+    elif code >= 128 and code - 128 in {s.value for s in signal.Signals}:
+        text = f'exited with status {code} (killed by {signal.Signals(code - 128).name} under a wrapper?)'
+    else:
+        text = f'exited with status {code}'
+    return text + (f': {error_line}' if error_line else '')
+
+
+def _param_float(items, name: str, default: float) -> float:
+    """The float value of `name` among 'name:=value' strings, else default."""
+    for item in items:
+        key, _, value = item.partition(':=')
+        if key == name:
+            try:
+                return float(value)
+            except ValueError:
+                return default
+    return default
+
+
+def safe_stop_window(mode: str, plant_items) -> float:
+    """s wall the plant and the recorder run on after a node died (see REST_TIME)."""
+    window = _param_float(plant_items, 'command_timeout', 0.05) + REST_TIME
+    if mode == 'lockstep':
+        window += _param_float(plant_items, 'lockstep_timeout', 5.0)
+    return window
+
+
+def write_fault(bag_path, fault: dict) -> None:
+    """The fault record beside the bag's metadata (read by `flexcart analyze`)."""
+    import yaml
+    try:
+        (Path(bag_path) / FAULT_FILE).write_text(yaml.safe_dump(fault, sort_keys=False))
+    except OSError:
+        pass   # no bag directory (the recorder never started): the error message says it all
 
 
 def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: str = 'lockstep',
@@ -294,6 +354,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
 
     procs: dict[str, _Proc] = {}
     codes: dict[str, int] = {}
+    fault: dict = {}                   # a node that died mid-run (written beside the bag)
     failed, message = None, ''
     sim_time, wall_time = 0.0, 0.0
     tty = sys.stderr.isatty()
@@ -319,7 +380,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
             while not procs['recorder'].ready.wait(0.1):
                 if procs['recorder'].poll() is not None or time.monotonic() - t0 > READY_TIMEOUT:
                     failed = 'recorder'
-                    message = procs['recorder'].last_line() or 'did not get ready'
+                    message = (procs['recorder'].how_it_ended() if procs['recorder'].poll() is not None
+                               else 'did not get ready')
                     raise _Abort()
         procs['controller'] = _Proc('controller', wrap('controller', [str(CONTROLLER_EXE)]
                                                        + ros_args(ctl_params, extra(controller_args))),
@@ -333,11 +395,12 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
             while command_topic not in procs['recorder'].matched:
                 if procs['controller'].poll() is not None:
                     failed = 'controller'
-                    message = procs['controller'].last_line() or 'exited at start-up'
+                    message = procs['controller'].how_it_ended() + ' (at start-up)'
                     raise _Abort()
                 if procs['recorder'].poll() is not None or time.monotonic() - t0 > READY_TIMEOUT:
                     failed = 'recorder'
-                    message = procs['recorder'].last_line() or f'did not match {command_topic} within {READY_TIMEOUT:g} s'
+                    message = (procs['recorder'].how_it_ended() if procs['recorder'].poll() is not None
+                               else f'did not match {command_topic} within {READY_TIMEOUT:g} s')
                     raise _Abort()
                 time.sleep(0.02)
         procs['plant'] = _Proc('plant', wrap('plant', [str(PLANT_EXE)] + ros_args(plant_params, extra(plant_args))),
@@ -352,7 +415,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
             for name in ('controller', 'recorder'):
                 if name in procs and procs[name].poll() is not None:
                     failed = name
-                    message = procs[name].last_line() or f'exited with status {procs[name].poll()}'
+                    message = _safe_stop(procs, name, mode, extra(plant_args), fault)
                     raise _Abort()
             for proc in procs.values():
                 proc.sample_cpu()
@@ -373,7 +436,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
             print(f'\r  sim {sim_time:7.2f} / {duration:g} s   wall {wall_time:6.1f} s', file=sys.stderr)
             printed = False
         if code != 0:
-            failed, message = 'plant', plant.last_line() or f'exited with status {code}'
+            failed, message = 'plant', plant.how_it_ended(code)
+            fault.update(node='plant', how=describe_exit(code), detected_unix_ns=time.time_ns())
     except _Abort:
         pass
     finally:
@@ -388,8 +452,10 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     if failed is None:
         for name in ('controller', 'recorder'):
             if codes.get(name, 0) != 0:
-                failed, message = name, procs[name].last_line() or f'exited with status {codes[name]}'
+                failed, message = name, describe_exit(codes[name], procs[name].last_line())
                 break
+    if fault and bag_path is not None and bag_path.is_dir():
+        write_fault(bag_path, dict(fault, mode=mode))
     result = RunResult(bag_path, codes, domain_id, mode, float(duration), sim_time, wall_time, log_dir,
                        failed, message, {name: p.cpu for name, p in procs.items()},
                        _sim_phase(procs.get('plant')))
@@ -400,6 +466,26 @@ def _sim_phase(plant) -> float:
     if plant is None or plant.first_progress is None or plant.last_progress is None:
         return 0.0
     return plant.last_progress - plant.first_progress
+
+
+def _safe_stop(procs: dict, name: str, mode: str, plant_items, fault: dict) -> str:
+    """`name` died mid-run: keep the plant and the recorder running through the safe-stop window
+    (the plant's command_timeout drives its amplifier to 0 V, the carts come to rest, the recorder
+    records it), fill `fault`, and return the message naming the node and how it ended."""
+    detected_ns = time.time_ns()
+    how = procs[name].how_it_ended()
+    fault.update(node=name, how=describe_exit(procs[name].poll()), detected_unix_ns=detected_ns)
+    plant, recorder = procs.get('plant'), procs.get('recorder')
+    if name == 'recorder' or plant is None or plant.poll() is not None:
+        return how
+    window = safe_stop_window(mode, plant_items)
+    t_end = time.monotonic() + window
+    while time.monotonic() < t_end and plant.poll() is None and (recorder is None or recorder.poll() is None):
+        for proc in procs.values():
+            proc.sample_cpu()
+        time.sleep(0.02)
+    fault['safe_stop_window_s'] = window
+    return f'{how}; plant and recorder kept running {window:g} s (safe stop) before the rest was stopped'
 
 
 class _Abort(Exception):

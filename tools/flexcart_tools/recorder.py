@@ -135,8 +135,20 @@ class BagRecorder:
         return conn
 
     def write(self, conn, raw: bytes) -> None:
-        self.writer.write(conn, stamp_ns(raw), raw)
+        self.writer.write(conn, self._bag_time(stamp_ns(raw)), raw)
         self.written += 1
+
+    _last_time = 0
+    SANE_AHEAD_NS = 60 * 10**9
+
+    def _bag_time(self, t: int) -> int:
+        """The bag timestamp for a header stamp: the stamp, unless it is negative or more than a
+        minute ahead of the last one (a forged or broken stamp, issue 13): then the last bag time,
+        so the bag's start and end stay those of the run. The payload is kept as sent."""
+        if t < 0 or (self._last_time and t > self._last_time + self.SANE_AHEAD_NS):
+            return self._last_time
+        self._last_time = max(self._last_time, t)
+        return t
 
     def flush(self) -> None:
         """Commit what is written and publish a metadata.yaml that matches it."""
