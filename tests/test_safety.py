@@ -333,39 +333,46 @@ def test_row9_analyze_says_a_bag_with_encoder_counts_2_31_is_implausible(tmp_pat
 
 # ----------------------------------------------------------------------------- faults
 
-def _kill_when_running(name_part, after_s, sig=signal.SIGKILL):
-    """A thread that sends `sig` to this process's child whose command line contains name_part,
-    `after_s` seconds after it appeared; returns (thread, record) with record['t_ns']."""
-    import psutil
-    record = {}
-
-    def run():
-        me = psutil.Process()
-        t_end = time.monotonic() + 120
-        while time.monotonic() < t_end:
-            for child in me.children(recursive=True):
-                try:
-                    if any(name_part in part for part in child.cmdline()):
-                        time.sleep(after_s)
-                        record['t_ns'] = time.time_ns()
-                        child.send_signal(sig)
-                        return
-                except psutil.Error:
-                    continue
-            time.sleep(0.05)
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    return t, record
-
-
 def test_row3_controller_sigkilled_under_run_safe_stop_in_bag_message_and_analyze(tmp_path):
-    """`flexcart run` realtime, the controller SIGKILLed 3 s after start: the run fails naming it
+    """`flexcart run` realtime, the controller SIGKILLed 2 s after the plant's first sample: the run fails naming it
     and the signal; the bag holds the plant reaching 0 V (command_timeout 50 ms after the last
     command) and the carts at rest; `flexcart analyze` reports the fault."""
     bag = tmp_path / 'kill'
-    thread, record = _kill_when_running('pd_controller', 3.0)
-    result = run_graph(20.0, 1.0, 0.03, 20.0, mode='realtime', bag=bag, progress=False)
-    thread.join(5)
+    domain = pick_domain_id()
+    # A probe on the run's domain: the kill comes 2 s after the plant's first sample.
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    ex = SingleThreadedExecutor(context=ctx)
+    probe = Node('kill_probe', context=ctx)
+    ex.add_node(probe)
+    running = threading.Event()
+    probe.create_subscription(PlantState, 'plant_state', lambda m: running.set(), QOS)
+    spin = threading.Thread(target=ex.spin, daemon=True)
+    spin.start()
+    record = {}
+
+    def killer():
+        import psutil
+        if not running.wait(120):
+            return
+        time.sleep(2.0)
+        for child in psutil.Process().children(recursive=True):
+            try:
+                if any('pd_controller' in part for part in child.cmdline()):
+                    record['t_ns'] = time.time_ns()
+                    child.send_signal(signal.SIGKILL)
+            except psutil.Error:
+                continue
+    thread = threading.Thread(target=killer, daemon=True)
+    thread.start()
+    try:
+        result = run_graph(20.0, 1.0, 0.03, 20.0, mode='realtime', bag=bag, progress=False, domain_id=domain)
+    finally:
+        thread.join(5)
+        ex.shutdown()
+        spin.join(5)
+        probe.destroy_node()
+        rclpy.shutdown(context=ctx)
     assert 't_ns' in record
     assert result.failed == 'controller'
     assert 'killed by SIGKILL' in result.message and 'safe stop' in result.message

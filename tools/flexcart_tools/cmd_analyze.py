@@ -111,7 +111,9 @@ def safety_report(data) -> dict:
         out['command_age'] = {'p50': float(np.percentile(a, 50)), 'p99': float(np.percentile(a, 99)),
                               'max': float(a.max())}
     if cmd is not None and cmd['t'].size and st['t'].size:
-        outside = (cmd['t'] < -1.0) | (cmd['t'] > st['t'][-1] + 1.0)
+        # A minute off the run: no clock of this host (the recorder writes such messages at the
+        # last sane bag time, the plant refuses them).
+        outside = (cmd['t'] < -60.0) | (cmd['t'] > st['t'][-1] + 60.0)
         out['commands_stamped_outside_run'] = int(np.count_nonzero(outside))
     try:
         fault = yaml.safe_load((Path(data.path) / 'flexcart_fault.yaml').read_text())
