@@ -59,7 +59,8 @@ DIRECT_SLICE = 0.02              # s wall of lockstep samples taken outside the 
 SETPOINT_MARGIN = 0.02           # m kept free before the end stops: |setpoint| <= travel / 2 - this
 JUMP_MARGIN = 50                 # counts allowed beyond max_speed between two samples (noise, quantization)
 DOUBLE_PARAMETERS = ('kp', 'kd', 'tau', 'setpoint', 'rate', 'voltage_limit', 'encoder_timeout',
-                     'encoder_resolution', 'plant_rate', 'rate_limit', 'prefilter_tau', 'max_speed')
+                     'encoder_resolution', 'plant_rate', 'rate_limit', 'prefilter_tau', 'max_speed',
+                     'max_sample_age')
 
 
 def _default_resolution() -> tuple[float, int]:
@@ -161,6 +162,9 @@ class PDControllerNode(Node):
                                       'start-up position (m); |setpoint| <= travel / 2 - '
                                       f'{SETPOINT_MARGIN:g} m', floats=SETPOINT_RANGE, read_only=False)
         self.travel = _default_travel()
+        self.max_sample_age = self._declare(
+            'max_sample_age', 0.0, 'realtime: a tick whose newest encoder sample is older than this (by '
+            'its stamp) is skipped (s); 0 = one controller period', floats=(0.0, 3600.0))
         self.max_speed = self._declare('max_speed', 10.0, 'fastest a cart can move (m/s): an encoder jump '
                                        'beyond it between two samples is refused', floats=(1e-3, 1e3))
         self.rate = self._declare('rate', 500.0, 'controller rate (Hz)', floats=(1.0, 100000.0))
@@ -402,7 +406,7 @@ class PDControllerNode(Node):
                     f'no encoder sample for {self.encoder_timeout:g} s: commanding 0 V')
                 self.encoder_lost = True
             u = 0.0
-        elif age_ns > 1e9 / self.rate:
+        elif age_ns > (self.max_sample_age or 1.0 / self.rate) * 1e9:
             # The newest sample is older than one controller period: never act on it. No command
             # this tick (the plant holds the last one, and goes to 0 V after its command_timeout).
             self.stale_ticks += 1
