@@ -121,6 +121,9 @@ class PDControllerNode(Node):
         self.restarts = 0                  # realtime PD restarts after a gap > encoder_timeout
         self.start_ns = time.time_ns()     # realtime: samples stamped before this are refused
         self.last_accepted = None          # (sample, counts) of the last accepted sample (jump check)
+        self.plant_source = None           # EncoderCounts.header.frame_id of the plant followed
+        self.plant_heard = 0.0             # time.monotonic() of its last accepted sample
+        self.foreign = 0                   # samples refused: from another plant (source)
         self.used_stamp_ns = None          # realtime: stamp of the sample the last PD update used
         # Source token in MotorCommand.header.frame_id: the plant gives the motor to one source.
         self.source_id = f'{self.get_fully_qualified_name()}#{os.getpid()}-{uuid.uuid4().hex[:8]}'
@@ -252,12 +255,31 @@ class PDControllerNode(Node):
             self.refusals.refuse('EncoderCounts with the wrong number of carts',
                                  f'{len(msg.counts)} carts, expected {self.n_carts} (sample {msg.sample})')
             return False
+        # One plant: the first source heard (EncoderCounts.header.frame_id, a token unique to
+        # the plant process); another's samples are refused (a second plant, a graph on the same
+        # domain) until the followed one has been silent for encoder_timeout.
+        source = msg.header.frame_id
+        now = time.monotonic()
+        if source != self.plant_source:
+            if self.plant_source is None or now - self.plant_heard > self.encoder_timeout:
+                if self.plant_source is not None:
+                    self.get_logger().warning(f'following encoder source {source!r} (the previous one, '
+                                              f'{self.plant_source!r}, silent for {now - self.plant_heard:.3f} s)')
+                self.plant_source = source
+                self.last_accepted = None
+            else:
+                self.rejected += 1
+                self.foreign += 1
+                self.refusals.refuse('EncoderCounts from another source than the plant followed',
+                                     f'source {source!r} (following {self.plant_source!r}, sample {msg.sample})')
+                return False
         bad = self._implausible(msg)
         if bad is not None:
             self.rejected += 1
             self.implausible += 1
             self.refusals.refuse(*bad)
             return False
+        self.plant_heard = now
         return True
 
     def _implausible(self, msg: EncoderCounts):

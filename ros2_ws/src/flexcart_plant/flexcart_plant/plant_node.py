@@ -38,8 +38,10 @@ from __future__ import annotations
 
 import collections
 import math
+import os
 import sys
 import time
+import uuid
 
 import numpy as np
 import rclpy
@@ -143,6 +145,8 @@ class PlantNode(Node):
         self.owner = None                  # the source (MotorCommand.header.frame_id) owning the motor
         self.owner_heard = 0.0             # time.monotonic() of the owner's last accepted command
         self.start_ns = time.time_ns()     # realtime: commands stamped before this are refused
+        # Source token in EncoderCounts.header.frame_id: a controller follows one plant.
+        self.source_id = f'{self.get_fully_qualified_name()}#{os.getpid()}-{uuid.uuid4().hex[:8]}'
         self._applied_stamp_ns = None      # command applied over the last step (PlantState)
         self._applied_sample = -1
         self.dropped = 0                   # encoder samples not published (drop_probability)
@@ -427,6 +431,7 @@ class PlantNode(Node):
                 counts = self.last_published_counts
         enc = EncoderCounts()
         enc.header.stamp.sec, enc.header.stamp.nanosec = stamp_sec, stamp_nsec
+        enc.header.frame_id = self.source_id
         enc.sample = int(s.sample)
         enc.counts = counts
         self.last_published_counts = counts
