@@ -599,9 +599,10 @@ class PlantNode(Node):
             self.overruns += due - 1
             self.wall_start += (due - 1) / self.rate
             due = 1
-        if due > 0:
-            self._drain_commands()
         for _ in range(max(due, 0)):
+            # Before every step, not once per batch: commands that arrive while the plant catches
+            # up on late samples are applied at the next sample.
+            self._drain_commands()
             # Age by the command's stamp at this sample (not by when it was read).
             self._step_ns = step_ns = time.time_ns()
             fresh = (self.command_stamp_ns is not None
