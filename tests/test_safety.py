@@ -388,8 +388,12 @@ def test_row3_controller_sigkilled_under_run_safe_stop_in_bag_message_and_analyz
     zero = after & st['timed_out'] & (st['voltage'] == 0.0)
     assert zero.any(), 'the bag does not show the plant at 0 V'
     t_zero = st['t'][np.argmax(zero)]
-    # command_timeout 0.05 s by the command's stamp; one plant period (1 ms) + 10 ms scheduling.
-    assert 0.05 <= t_zero - t_last <= 0.05 + 0.011
+    # command_timeout 0.05 s by the command's stamp: no sample stamped later applies it (one
+    # plant period of slack); the first 0 V sample within 0.1 s more of scheduling on a shared,
+    # loaded 2-core machine (a stalled plant steps, and stamps, late).
+    late = (st['t'] > t_last + 0.05 + 0.001) & ~st['timed_out']
+    assert not late.any()
+    assert 0.05 <= t_zero - t_last <= 0.05 + 0.1
     assert np.all(st['voltage'][st['t'] >= t_zero] == 0.0)
     # The carts come to rest within the safe-stop window (1.05 s): below 1 mm/s at the end.
     assert np.abs(st['velocity'][-20:]).max() < 1e-3

@@ -449,16 +449,17 @@ class PDControllerNode(Node):
                 self.pd.restart(r, y)
             self.used_stamp_ns = self.latest_stamp_ns
             u = self.pd.update(r, y)
-        now = self.get_clock().now()
         cmd = MotorCommand()
-        cmd.header.stamp = now.to_msg()
+        # Stamped with the tick's time, the one the sample's age was judged at (system time:
+        # use_sim_time is refused in realtime), so stamp - sample stamp <= max_sample_age.
+        cmd.header.stamp.sec, cmd.header.stamp.nanosec = divmod(now_ns, 1_000_000_000)
         cmd.header.frame_id = self.source_id
         cmd.voltage = float(u)
         cmd.sample = int(self.latest_sample)
         self.pub.publish(cmd)
         self.commands_sent += 1
         if not stale:
-            self._track_phase(now.nanoseconds)
+            self._track_phase(now_ns)
 
     def _track_phase(self, now_ns: int) -> None:
         """Keep the ticks half a plant period after the plant's samples.
