@@ -125,6 +125,8 @@ class PDControllerNode(Node):
         self.plant_heard = 0.0             # time.monotonic() of its last accepted sample
         self.foreign = 0                   # samples refused: from another plant (source)
         self.used_stamp_ns = None          # realtime: stamp of the sample the last PD update used
+        self.used_y = 0.0                  # its measurement (m)
+        self.max_sample_age_s = self.max_sample_age if self.max_sample_age > 0 else 1.0 / self.rate
         # Source token in MotorCommand.header.frame_id: the plant gives the motor to one source.
         self.source_id = f'{self.get_fully_qualified_name()}#{os.getpid()}-{uuid.uuid4().hex[:8]}'
         self.answered_sample = None        # lockstep: last sample answered, and its command
@@ -428,9 +430,11 @@ class PDControllerNode(Node):
                     f'no encoder sample for {self.encoder_timeout:g} s: commanding 0 V')
                 self.encoder_lost = True
             u = 0.0
-        elif age_ns > (self.max_sample_age or 1.0 / self.rate) * 1e9:
-            # The newest sample is older than one controller period: never act on it. No command
-            # this tick (the plant holds the last one, and goes to 0 V after its command_timeout).
+        elif self.used_stamp_ns == self.latest_stamp_ns or (
+                self.max_sample_age_s > 0 and age_ns > self.max_sample_age_s * 1e9):
+            # No sample since the one used last, or the newest is older than max_sample_age (one
+            # controller period by default): never act on it (again). No command this tick; the
+            # plant holds the last one, and goes to 0 V after its command_timeout.
             self.stale_ticks += 1
             return
         else:
@@ -447,7 +451,15 @@ class PDControllerNode(Node):
                 self.restarts += 1
                 self.get_logger().info(f'PD restarted after a {gap_ns * 1e-9:.3f} s gap in the encoder samples')
                 self.pd.restart(r, y)
+            elif gap_ns is not None:
+                # Ticks went by without a usable sample: advance the PD through them with the
+                # measurement interpolated linearly between the samples (what its ramp-invariant
+                # discretization assumes), so the derivative is not n times too large.
+                n = int(round(gap_ns * 1e-9 * self.rate))
+                for i in range(1, n):
+                    self.pd.update(r, self.used_y + (y - self.used_y) * i / n)
             self.used_stamp_ns = self.latest_stamp_ns
+            self.used_y = y
             u = self.pd.update(r, y)
         cmd = MotorCommand()
         # Stamped with the tick's time, the one the sample's age was judged at (system time:
