@@ -550,3 +550,41 @@ def test_realtime_under_load_applies_fresh_newest_commands_and_follows_the_locks
     os_b = (yb.max() - step) / step * 100
     assert abs(os_a - os_b) <= 20.0, (os_a, os_b)
     assert abs(ya[-1] - yb[-1]) <= 0.001
+
+
+# ----------------------------------------------------------------------------- beyond the table
+
+@pytest.mark.parametrize('form', ['filtered-derivative', 'filtered-pd'])
+def test_pd_restart_gives_the_p_law_at_the_present_error_without_a_kick(form):
+    from flexcart_controller.pd import DiscretePD
+    pd = DiscretePD(20.0, 1.0, tau=0.005, dt=0.002, form=form)
+    for y in (0.0, 0.001, 0.003):
+        pd.update(0.01, y)
+    pd.restart(0.01, 0.0075)
+    # At rest at e = 0.0025 m: the filtered error is e, the filtered derivative 0.
+    assert pd.update(0.01, 0.0075) == pytest.approx(20.0 * 0.0025, rel=1e-12)
+    assert pd.update(0.01, 0.0075) == pytest.approx(20.0 * 0.0025, rel=1e-12)
+
+
+def test_controller_follows_one_plant_and_refuses_a_second_ones_samples(h):
+    node = h.add(PDControllerNode(context=h.ctx, parameter_overrides=[P('mode', 'lockstep'), P('kd', 0.0),
+                                                                      P('setpoint', 0.01)]))
+    commands = h.listen(MotorCommand, 'motor_command')
+    pub = h.publisher(EncoderCounts, 'encoder')
+    h.start()
+    assert h.wait_for(lambda: pub.get_subscription_count() >= 1 and node.pub.get_subscription_count() >= 1)
+
+    def sample(k, counts, source):
+        m = encoder_msg(k, counts)
+        m.header.frame_id = source
+        return m
+    pub.publish(sample(0, [0, 0], 'plant-a'))
+    assert h.wait_for(lambda: len(commands) == 1)
+    pub.publish(sample(2, [0, 200], 'plant-b'))              # another graph's plant
+    assert h.wait_for(lambda: node.foreign == 1)
+    pub.publish(sample(2, [0, 100], 'plant-a'))
+    assert h.wait_for(lambda: len(commands) == 2)
+    time.sleep(0.05)
+    assert [c.sample for c in commands] == [0, 2]
+    assert commands[1].voltage == pytest.approx(20.0 * (0.01 - 100 * RES), rel=1e-12)
+    assert node.plant_source == 'plant-a'
