@@ -478,6 +478,8 @@ def _safe_stop(procs: dict, name: str, mode: str, plant_items, fault: dict) -> s
     plant, recorder = procs.get('plant'), procs.get('recorder')
     if name == 'recorder' or plant is None or plant.poll() is not None:
         return how
+    if plant.first_progress is None:
+        return how + ' (before the run started)'   # nothing moved: no safe stop to wait for
     window = safe_stop_window(mode, plant_items)
     t_end = time.monotonic() + window
     while time.monotonic() < t_end and plant.poll() is None and (recorder is None or recorder.poll() is None):
