@@ -1,4 +1,4 @@
-"""Recorded runs: a recorder bag (rosbag2, read with rosbags) as numpy arrays.
+"""Recorded runs: a recorder bag (rosbag2: MCAP read with mcapio, sqlite3 with rosbags) as numpy arrays.
 
 Speed: a 10-minute 1 kHz bag holds ~2 million messages; deserializing them one by one in
 Python takes tens of seconds. Every message of a topic has the same CDR layout (same frame_id
@@ -113,7 +113,9 @@ def state_layout(raw: bytes) -> dict:
     return lay
 
 
-def _matrix(raws: list[bytes], size: int) -> np.ndarray:
+def _matrix(raws, size: int) -> np.ndarray:
+    if isinstance(raws, np.ndarray):
+        return raws
     return np.frombuffer(b''.join(raws), dtype=np.uint8).reshape(len(raws), size)
 
 
@@ -128,8 +130,16 @@ def _stamps(mat: np.ndarray) -> np.ndarray:
     return _field(mat, 0, '<i4').astype(np.int64) * 1_000_000_000 + _field(mat, 4, '<u4').astype(np.int64)
 
 
-def _by_layout(raws: list[bytes], layout_fn) -> tuple[list[bytes], dict, int]:
-    """The raw messages that share the first message's layout (every one, for a recorder bag)."""
+def _by_layout(raws, layout_fn) -> tuple[list[bytes], dict, int]:
+    """The raw messages that share the first message's layout (every one, for a recorder bag).
+
+    raws: a list of bytes, or an (n, size) uint8 matrix of messages of one size (MCAP reader).
+    """
+    if isinstance(raws, np.ndarray):
+        lay = layout_fn(raws[0].tobytes())
+        if raws.shape[1] == lay['size']:
+            return raws, lay, 0
+        raws = [r.tobytes() for r in raws]
     lay = layout_fn(raws[0])
     same = [r for r in raws if len(r) == lay['size']]
     return same, lay, len(raws) - len(same)
@@ -182,9 +192,7 @@ def decode_state(raws: list[bytes]) -> dict:
 # ------------------------------------------------------------------------------------- loading
 
 def load_run(path, need=tuple(NEEDED)) -> RunData:
-    """Load a recorder bag. Raises BagError (one line) when it cannot be analysed."""
-    from rosbags.rosbag2 import Reader
-    from rosbags.rosbag2.errors import ReaderError
+    """Load a recorder bag (MCAP or sqlite3). Raises BagError (one line) when it cannot be analysed."""
     path = Path(path)
     if not path.exists():
         raise BagError(f'bag {path} does not exist')
@@ -197,6 +205,44 @@ def load_run(path, need=tuple(NEEDED)) -> RunData:
     raws = {}
     samples = {}
     meta = _custom_data(path)
+    problems = []
+    mcaps = sorted(path.glob('*.mcap'))
+    if mcaps:
+        raws, samples, problems = _read_mcap(path, mcaps)
+    else:
+        raws, samples = _read_rosbags(path)
+    if not any(samples.values()):
+        raise BagError(f'bag {path} is empty (no messages)')
+    missing = [NEEDED[t] for t in need if not _has(raws, t)]
+    if missing:
+        raise BagError(f'bag {path} has no {", ".join(missing)} messages (topics in the bag: '
+                       f'{", ".join(f"{k} ({v})" for k, v in samples.items()) or "none"})')
+    try:
+        encoder = decode_encoder(raws[ENCODER]) if _has(raws, ENCODER) else None
+        state = decode_state(raws[STATE]) if _has(raws, STATE) else None
+        command = decode_command(raws[COMMAND]) if _has(raws, COMMAND) else None
+    except (ValueError, IndexError) as exc:
+        raise BagError(f'bag {path}: messages do not decode as flexcart messages ({exc})') from None
+    if command is not None and meta.get('mode') == 'lockstep':
+        # Lockstep answers a re-published sample again (same value): keep one per sample.
+        idx = _dedup(command['sample'])
+        command = {k: (v[idx] if isinstance(v, np.ndarray) else v) for k, v in command.items()}
+    complete = meta.get('recording') == 'complete'
+    data = RunData(path, meta, samples, encoder, state, command, complete, list(problems))
+    _relative_times(data)
+    _find_problems(data)
+    return data
+
+
+def _has(raws: dict, msgtype: str) -> bool:
+    return raws.get(msgtype) is not None and len(raws[msgtype]) > 0
+
+
+def _read_rosbags(path: Path):
+    """sqlite3 bags (this recorder's and those of earlier versions): opened and checked by rosbags."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.rosbag2.errors import ReaderError
+    raws, samples = {}, {}
     try:
         with Reader(path) as reader:
             conns = {c.msgtype: c for c in reader.connections}
@@ -216,27 +262,31 @@ def load_run(path, need=tuple(NEEDED)) -> RunData:
         raise BagError(f'bag {path} cannot be read: {exc}') from None
     except (sqlite3.DatabaseError, OSError, EOFError, ValueError, KeyError) as exc:
         raise BagError(f'bag {path} is truncated or corrupt: {type(exc).__name__}: {exc}') from None
-    if not any(samples.values()):
-        raise BagError(f'bag {path} is empty (no messages)')
-    missing = [NEEDED[t] for t in need if not raws.get(t)]
-    if missing:
-        raise BagError(f'bag {path} has no {", ".join(missing)} messages (topics in the bag: '
-                       f'{", ".join(f"{k} ({v})" for k, v in samples.items()) or "none"})')
+    return raws, samples
+
+
+def _read_mcap(path: Path, files: list[Path]):
+    """MCAP bags, complete or cut short (mcapio reads up to the last complete chunk)."""
+    from .mcapio import McapFormatError, scan
+    if len(files) > 1:
+        raise BagError(f'bag {path} has {len(files)} MCAP files (split bags are not supported)')
     try:
-        encoder = decode_encoder(raws[ENCODER]) if raws.get(ENCODER) else None
-        state = decode_state(raws[STATE]) if raws.get(STATE) else None
-        command = decode_command(raws[COMMAND]) if raws.get(COMMAND) else None
-    except (ValueError, IndexError) as exc:
-        raise BagError(f'bag {path}: messages do not decode as flexcart messages ({exc})') from None
-    if command is not None and meta.get('mode') == 'lockstep':
-        # Lockstep answers a re-published sample again (same value): keep one per sample.
-        idx = _dedup(command['sample'])
-        command = {k: (v[idx] if isinstance(v, np.ndarray) else v) for k, v in command.items()}
-    complete = meta.get('recording') == 'complete'
-    data = RunData(path, meta, samples, encoder, state, command, complete)
-    _relative_times(data)
-    _find_problems(data)
-    return data
+        s = scan(files[0])
+    except (McapFormatError, OSError, ValueError) as exc:
+        raise BagError(f'bag {path} cannot be read: {exc}') from None
+    raws, samples, problems = {}, {}, []
+    for cid, ch in sorted(s.channels.items()):
+        schema = s.schemas.get(ch.schema_id)
+        msgtype = schema.name if schema else ''
+        samples[ch.topic] = s.count(cid)
+        if msgtype in NEEDED and samples[ch.topic]:
+            raws[msgtype] = s.matrix(cid)
+    if not s.complete:
+        lost = s.size - s.data_end
+        problems.append(f'the MCAP file {files[0].name} has no index (the recorder was killed or could not '
+                        f'write): read its {s.chunks} complete chunks' + (f', {lost} bytes of a cut-off chunk '
+                        f'ignored' if lost else '') + f'; `flexcart bag recover {path}` writes the index')
+    return raws, samples, problems
 
 
 def _sqlite_blobs(db: Path, topic: str) -> list[bytes]:
@@ -279,7 +329,9 @@ def _relative_times(data: RunData) -> None:
 
 def _find_problems(data: RunData) -> None:
     p = data.problems
-    if not data.complete:
+    if data.meta.get('write_error'):
+        p.append(f'the recorder could not write the bag ({data.meta["write_error"]}): data up to its last flush only')
+    elif not data.complete:
         p.append('the recorder did not close the bag (killed?): data up to its last flush only')
     rate = data.meta_float('plant_rate', 1000.0)
     duration = data.meta_float('duration')

@@ -37,6 +37,7 @@ def register(sub) -> None:
     p.add_argument('--samples', type=int, default=200, help='Monte Carlo samples of the robust design (default 200)')
     p.add_argument('--kp', type=float, help='skip the design and use these gains (with --kd)')
     p.add_argument('--kd', type=float)
+    p.add_argument('--storage', choices=['mcap', 'sqlite3'], default='mcap', help='rosbag2 storage of the bags (default mcap)')
     p.add_argument('--no-report', action='store_true', help='skip the HTML report')
     p.set_defaults(func=run)
 
@@ -126,7 +127,7 @@ def run(args) -> int:
         print(f'[3/4] {label} step {r:g} m: node graph in lockstep (plant, controller, recorder) -> {bag} ...',
               flush=True)
         result = run_graph(kp, kd, r, args.duration, mode='lockstep', bag=bag, params_file=args.params,
-                           progress=False, log_dir=out / 'logs' / label)
+                           progress=False, log_dir=out / 'logs' / label, storage=getattr(args, 'storage', 'mcap'))
         if not result.ok:
             raise FlexcartError(f'{label}-step run failed: {result.failed}: {result.message}')
         data = load_run(bag)

@@ -18,6 +18,8 @@ def register(subparsers) -> None:
     p.add_argument('--duration', type=float, default=10.0, help='simulated seconds (default 10)')
     p.add_argument('--mode', choices=['lockstep', 'realtime'], default='lockstep')
     p.add_argument('--bag', metavar='DIR', help='record a rosbag2 bag into DIR (must not exist)')
+    p.add_argument('--storage', choices=['mcap', 'sqlite3'], default='mcap',
+                   help='rosbag2 storage of the bag (default mcap: opens in Foxglove/Lichtblick)')
     p.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID (default: a random free-ish one, printed)')
     p.add_argument('--params', metavar='FILE', help='rig parameters YAML (default: the shipped rig.yaml)')
     p.add_argument('--carts', type=int, metavar='N', help='number of carts (default: as in the file)')
@@ -37,7 +39,7 @@ def run(args) -> int:
     result = run_graph(args.kp, args.kd, args.setpoint, args.duration, mode=args.mode, bag=args.bag,
                        domain_id=args.domain_id, params_file=args.params, n_carts=args.carts, tau=args.tau,
                        pd_form=args.pd_form, derivative_on=args.derivative_on, plant_args=args.plant_arg,
-                       controller_args=args.controller_arg, progress=not args.json)
+                       controller_args=args.controller_arg, progress=not args.json, storage=args.storage)
     if args.json:
         print_json({'ok': result.ok, 'failed': result.failed, 'message': result.message,
                     'bag': str(result.bag_path) if result.bag_path else None, 'returncodes': result.returncodes,

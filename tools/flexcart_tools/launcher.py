@@ -204,7 +204,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
               plant_args: dict | list | tuple = (), controller_args: dict | list | tuple = (),
               progress: bool | None = None, timeout: float | None = None,
               log_dir: str | os.PathLike | None = None, namespace: str = '',
-              node_wrappers: dict | None = None, node_env: dict | None = None) -> RunResult:
+              node_wrappers: dict | None = None, node_env: dict | None = None,
+              storage: str = 'mcap') -> RunResult:
     """Run plant + PD controller (+ recorder) as separate processes for `duration` simulated s.
 
     kp (V/m), kd (V*s/m), setpoint (m, last cart, from its start position), duration (s > 0).
@@ -212,6 +213,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     node_wrappers: node name ('plant', 'controller', 'recorder') -> argv prefix, e.g.
     ['ip', 'netns', 'exec', 'hostA'] to start that node on another (namespaced) host; node_env:
     node name -> extra environment variables (e.g. ROS_STATIC_PEERS) for that node only.
+    storage: the bag's rosbag2 storage, 'mcap' (default) or 'sqlite3'.
     Raises FlexcartError on bad arguments or when a node fails (naming it); returns RunResult.
     """
     for name, value in (('kp', kp), ('kd', kd), ('setpoint', setpoint), ('duration', duration),
@@ -220,6 +222,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
             raise FlexcartError(f'{name} must be a finite number, got {value!r}')
     if not duration > 0:
         raise FlexcartError(f'duration must be > 0 s, got {duration}')
+    if storage not in ('mcap', 'sqlite3'):
+        raise FlexcartError(f"storage must be 'mcap' or 'sqlite3', got {storage!r}")
     if mode not in ('lockstep', 'realtime'):
         raise FlexcartError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
     if domain_id is None:
@@ -309,7 +313,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                     'encoder_resolution': params.encoder_resolution,
                     'params_file': str(Path(params_file).resolve()) if params_file else '',
                     'plant_args': ' '.join(extra(plant_args)), 'controller_args': ' '.join(extra(controller_args))}
-            argv = [sys.executable, '-m', 'flexcart_tools.recorder', '--bag', str(bag_path)]
+            argv = [sys.executable, '-m', 'flexcart_tools.recorder', '--bag', str(bag_path), '--storage', storage]
             for k, v in meta.items():
                 argv += ['--meta', f'{k}={v!r}' if isinstance(v, float) else f'{k}={v}']
             if namespace:
