@@ -18,6 +18,7 @@ from .errors import FlexcartError
 COMMAND_MODULES = (
     'cmd_env', 'cmd_model', 'cmd_closed_loop', 'cmd_scan', 'cmd_simulate', 'cmd_report',
     'cmd_run', 'cmd_analyze', 'cmd_demo', 'cmd_design', 'cmd_robust', 'cmd_ladder',
+    'cmd_bag',
 )
 
 

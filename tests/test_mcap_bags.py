@@ -1,0 +1,383 @@
+"""MCAP bags (issue 11) and the recorder's share of issue 13, checked with readers that did not write them.
+
+The recorded bags are read with the `mcap` library and decoded with `mcap-ros2-support` from the
+definitions stored in the file (not with rosbags nor with flexcart's own reader), and compared
+with the plant's truth: the encoder counts are floor(displacement / resolution + 1/2) of the
+PlantState positions of the same sample (rig.position_to_counts, no noise by default).
+"""
+import errno
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from flexcart_tools.bags import load_run
+from flexcart_tools.launcher import run_graph
+
+ROOT = Path(__file__).resolve().parents[1]
+MSG_SRC = ROOT / 'ros2_ws' / 'src' / 'flexcart_msgs' / 'msg'
+KP, KD, STEP, DURATION = 20.0, 1.0, 0.01, 1.5
+RES = 2.275e-5
+TOPICS = {'/encoder': 'flexcart_msgs/msg/EncoderCounts', '/plant_state': 'flexcart_msgs/msg/PlantState',
+          '/motor_command': 'flexcart_msgs/msg/MotorCommand', '/clock': 'rosgraph_msgs/msg/Clock'}
+
+
+def _env():
+    return {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+
+
+def _meta(bag):
+    return yaml.safe_load((Path(bag) / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+
+
+def _decode_all(path):
+    """Every message of an MCAP file, decoded by mcap-ros2-support from the file's own schemas."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    out = {}
+    with open(path, 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            out.setdefault(channel.topic, []).append((message.log_time, decoded))
+    return out
+
+
+@pytest.fixture(scope='module')
+def mcap_run(tmp_path_factory):
+    bag = tmp_path_factory.mktemp('mcap') / 'run'
+    result = run_graph(KP, KD, STEP, DURATION, mode='lockstep', bag=bag, progress=False)
+    assert result.ok, f'{result.failed}: {result.message}'
+    return bag
+
+
+def test_default_bag_is_mcap_and_every_message_decodes_with_the_mcap_libraries(mcap_run):
+    files = sorted(p.name for p in mcap_run.iterdir())
+    assert files == ['metadata.yaml', 'run_0.mcap']
+    msgs = _decode_all(mcap_run / 'run_0.mcap')
+    meta = _meta(mcap_run)
+    counts = {t['topic_metadata']['name']: t['message_count'] for t in meta['topics_with_message_count']}
+    assert {t: len(m) for t, m in msgs.items()} == counts
+    assert meta['message_count'] == sum(counts.values())
+    n = int(DURATION * 1000) + 1
+    states = {m.sample: m for _, m in msgs['/plant_state']}
+    assert sorted(states) == list(range(n)) and len(msgs['/plant_state']) == n
+    x0 = np.array(states[0].position)
+    for _, e in msgs['/encoder']:
+        s = states[e.sample]
+        truth = np.floor((np.array(s.position) - x0) / RES + 0.5).astype(np.int64)
+        assert list(e.counts) == truth.tolist()
+        assert (e.header.stamp.sec, e.header.stamp.nanosec) == (s.header.stamp.sec, s.header.stamp.nanosec)
+    # Lockstep: one command per controller tick (every 2nd sample), each the one the plant applied
+    # next (PlantState.commanded_voltage of the following sample), within the D/A range.
+    cmds = {}
+    for _, c in msgs['/motor_command']:
+        cmds.setdefault(c.sample, c.voltage)
+    assert sorted(cmds) == list(range(0, n, 2))
+    for k, v in cmds.items():
+        if k + 1 < n:
+            assert states[k + 1].commanded_voltage == v
+    assert max(abs(v) for v in cmds.values()) <= 5.0
+    # The bag timestamp is the header stamp; the file is in timestamp order.
+    stamps = [t for topic in msgs.values() for t, _ in topic]
+    from mcap.reader import make_reader
+    with open(mcap_run / 'run_0.mcap', 'rb') as f:
+        order = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert len(order) == len(stamps) and all(b >= a for a, b in zip(order, order[1:]))
+    for _, m in msgs['/plant_state']:
+        assert m.header.stamp.sec * 10**9 + m.header.stamp.nanosec in set(order)
+
+
+def _type_hashes():
+    """Type hashes as the middleware reports them for live publishers (rclpy graph API)."""
+    import rclpy
+    from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
+    from rosgraph_msgs.msg import Clock
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('hash_probe', context=ctx)
+    try:
+        for cls, name in ((EncoderCounts, 'probe_e'), (PlantState, 'probe_s'), (MotorCommand, 'probe_c'),
+                          (Clock, 'probe_k')):
+            node.create_publisher(cls, name, 1)
+        out = {}
+        for name, msgtype in (('probe_e', 'EncoderCounts'), ('probe_s', 'PlantState'), ('probe_c', 'MotorCommand'),
+                              ('probe_k', 'Clock')):
+            info = node.get_publishers_info_by_topic('/' + name)
+            out[msgtype] = str(info[0].topic_type_hash)
+        return out
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
+def test_mcap_bag_carries_rosbag2_jazzy_metadata(mcap_run):
+    from mcap.reader import make_reader
+    hashes = _type_hashes()
+    with open(mcap_run / 'run_0.mcap', 'rb') as f:
+        reader = make_reader(f)
+        header = reader.get_header()
+        summary = reader.get_summary()
+        records = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert header.profile == 'ros2'
+    channels = {c.topic: c for c in summary.channels.values()}
+    assert set(channels) == set(TOPICS)
+    for topic, ch in channels.items():
+        schema = summary.schemas[ch.schema_id]
+        assert schema.name == TOPICS[topic] and schema.encoding == 'ros2msg' and ch.message_encoding == 'cdr'
+        assert ch.metadata['topic_type_hash'] == hashes[TOPICS[topic].rsplit('/', 1)[1]]
+        qos = yaml.safe_load(ch.metadata['offered_qos_profiles'])
+        assert qos and all(q['reliability'] == 'reliable' and q['durability'] == 'volatile' for q in qos)
+        assert set(qos[0]) == {'history', 'depth', 'reliability', 'durability', 'deadline', 'lifespan', 'liveliness',
+                               'liveliness_lease_duration', 'avoid_ros_namespace_conventions'}
+        if topic != '/clock':   # the .msg text verbatim (comments kept), then its dependencies
+            text = schema.data.decode()
+            own = (MSG_SRC / (TOPICS[topic].rsplit('/', 1)[1] + '.msg')).read_text()
+            assert text.startswith(own)
+            assert '\n' + '=' * 80 + '\nMSG: std_msgs/Header\n' in text
+            assert '# Two-integer timestamp' in text or 'builtin_interfaces/Time stamp' in text
+    meta = yaml.safe_load(records['rosbag2']['serialized_metadata'])
+    for m in (meta, _meta(mcap_run)):
+        assert m['ros_distro'] == 'jazzy' and m['version'] == 9 and m['storage_identifier'] == 'mcap'
+        cd = m['custom_data']
+        assert cd['recording'] == 'complete' and float(cd['kp']) == KP and float(cd['kd']) == KD
+        assert float(cd['setpoint']) == STEP and cd['mode'] == 'lockstep' and float(cd['encoder_resolution']) == RES
+        for t in m['topics_with_message_count']:
+            assert t['topic_metadata']['offered_qos_profiles']
+            assert t['topic_metadata']['type_description_hash'].startswith('RIHS01_')
+    assert summary.statistics.message_count == meta['message_count']
+
+
+def test_flexcart_reader_agrees_with_the_mcap_libraries(mcap_run):
+    d = load_run(mcap_run)
+    assert d.complete and d.problems == []
+    msgs = _decode_all(mcap_run / 'run_0.mcap')
+    assert d.samples == {t: len(m) for t, m in msgs.items()}
+    states = sorted((m.sample, m.position[-1], m.current) for _, m in msgs['/plant_state'])
+    assert np.array_equal(d.state['position'][:, -1], [s[1] for s in states])
+    assert np.array_equal(d.state['current'], [s[2] for s in states])
+
+
+def test_sqlite3_storage_on_request_is_rosbag2_true_too(tmp_path):
+    bag = tmp_path / 'db'
+    result = run_graph(KP, KD, STEP, 1.0, mode='lockstep', bag=bag, progress=False, storage='sqlite3')
+    assert result.ok, f'{result.failed}: {result.message}'
+    assert (bag / 'db_0.db3').is_file() and not list(bag.glob('*.mcap'))
+    con = sqlite3.connect(bag / 'db_0.db3')
+    try:
+        assert con.execute('SELECT ros_distro FROM schema').fetchall() == [('jazzy',)]
+        (stored,), = con.execute('SELECT metadata FROM metadata').fetchall()
+        assert yaml.safe_load(stored)['ros_distro'] == 'jazzy'
+        for name, qos, digest in con.execute('SELECT name, offered_qos_profiles, type_description_hash FROM topics'):
+            assert yaml.safe_load(qos) and digest.startswith('RIHS01_'), name
+        defs = dict(con.execute('SELECT topic_type, encoded_message_definition FROM message_definitions'))
+        assert defs['flexcart_msgs/msg/PlantState'].startswith((MSG_SRC / 'PlantState.msg').read_text())
+        stamps = [t for (t,) in con.execute('SELECT timestamp FROM messages ORDER BY id')]
+    finally:
+        con.close()
+    assert all(b >= a for a, b in zip(stamps, stamps[1:]))
+    meta = _meta(bag)
+    assert meta['ros_distro'] == 'jazzy' and meta['custom_data']['recording'] == 'complete'
+    d = load_run(bag)
+    assert d.complete and d.samples['/plant_state'] == 1001
+
+
+# ------------------------------------------------------------------------------ the recorder alone
+
+def _recorder(bag, *extra, topics=('encoder', 'plant_state', 'motor_command')):
+    proc = subprocess.Popen([sys.executable, '-m', 'flexcart_tools.recorder', '--bag', str(bag), '--topics', *topics,
+                             '--meta', 'setpoint=0.01', '--meta', 'duration=100.0', *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    assert proc.stdout.readline().strip() == 'recorder: ready'
+    return proc
+
+
+class _Publisher:
+    """By-hand rclpy publishers in this process (as a user would write them)."""
+
+    def __init__(self, specs):
+        import rclpy
+        from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
+        self.rclpy = rclpy
+        self.ctx = rclpy.context.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node('by_hand', context=self.ctx)
+        types = {'encoder': EncoderCounts, 'plant_state': PlantState, 'motor_command': MotorCommand}
+        self.types = types
+        self.pubs = [(name, self.node.create_publisher(types[name], name, qos)) for name, qos in specs]
+
+    def wait_matched(self, timeout=15.0):
+        t0 = time.monotonic()
+        while any(p.get_subscription_count() < 1 for _, p in self.pubs) and time.monotonic() - t0 < timeout:
+            time.sleep(0.01)
+
+    def message(self, name, k, t_ns):
+        m = self.types[name]()
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(t_ns, 10**9)
+        m.sample = k
+        if name == 'encoder':
+            m.counts = [k, -k]
+        elif name == 'plant_state':
+            m.position, m.velocity, m.at_end_stop = [0.0, k * 1e-6], [0.0, 0.0], [False, False]
+        else:
+            m.voltage = 0.001 * k
+        return m
+
+    def close(self):
+        self.node.destroy_node()
+        self.rclpy.shutdown(context=self.ctx)
+
+
+def test_recorder_records_by_hand_writers_of_any_qos_on_motor_command(tmp_path):
+    """Issue 13: a best-effort and a reliable depth-1 publisher next to each other, every message kept."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    bag = tmp_path / 'rec'
+    proc = _recorder(bag, topics=('motor_command',))
+    best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+    depth1 = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+    pub = _Publisher([('motor_command', best_effort), ('motor_command', depth1)])
+    try:
+        # A by-hand publisher's messages reach a subscriber only once discovery matched them
+        # (the plant's too): these wait for the match, as a careful script does.
+        pub.wait_matched()
+        n = 400
+        for k in range(n):
+            for j, (_, p) in enumerate(pub.pubs):
+                p.publish(pub.message('motor_command', 2 * k + j, 10**9 + (2 * k + j) * 500_000))
+            time.sleep(0.001)
+        time.sleep(0.5)
+    finally:
+        pub.close()
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=20) == 0
+    msgs = _decode_all(bag / 'rec_0.mcap')
+    samples = sorted(m.sample for _, m in msgs['/motor_command'])
+    assert samples == list(range(2 * n))        # both writers, every message, none twice
+    meta = _meta(bag)
+    (topic,) = meta['topics_with_message_count']
+    assert sorted(q['reliability'] for q in topic['topic_metadata']['offered_qos_profiles']) == \
+        ['best_effort', 'reliable']
+
+
+def test_sigkilled_recorder_loses_at_most_half_a_second_and_bag_recover_writes_the_index(tmp_path):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    bag = tmp_path / 'rec'
+    proc = _recorder(bag)
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    pub = _Publisher([(n, qos) for n in ('encoder', 'plant_state', 'motor_command')])
+    sent = []                       # (wall time, sample)
+    try:
+        pub.wait_matched()
+        k = 0
+        t_end = time.monotonic() + 2.5
+        while time.monotonic() < t_end:
+            for name, p in pub.pubs:
+                p.publish(pub.message(name, k, 10**9 + k * 2_000_000))
+            sent.append((time.monotonic(), k))
+            k += 1
+            time.sleep(0.002)
+        t_kill = time.monotonic()
+        proc.kill()                 # while the publishers still publish
+        proc.wait(timeout=10)
+    finally:
+        pub.close()
+    must_have = [s for t, s in sent if t < t_kill - 0.5]
+    assert len(must_have) > 500
+    d = load_run(bag)
+    assert not d.complete
+    assert any('no index' in p for p in d.problems) and any('did not close' in p for p in d.problems)
+    got = set(d.encoder['sample'].tolist())
+    assert set(must_have) <= got
+    assert set(must_have) <= set(d.state['sample'].tolist()) and set(must_have) <= set(d.command['sample'].tolist())
+    # metadata.yaml of the last flush matches what is in the file
+    meta = _meta(bag)
+    counts = {t['topic_metadata']['name']: t['message_count'] for t in meta['topics_with_message_count']}
+    assert counts == d.samples and meta['custom_data']['recording'] == 'incomplete'
+    out = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'analyze', str(bag)], capture_output=True, text=True,
+                         timeout=120, env=_env())
+    assert 'Traceback' not in out.stderr and 'no index' in out.stdout and 'bag recover' in out.stdout
+    out = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'bag', 'recover', str(bag)], capture_output=True,
+                         text=True, timeout=120, env=_env())
+    assert out.returncode == 0, out.stderr
+    from mcap.reader import make_reader
+    with open(bag / 'rec_0.mcap', 'rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count == sum(d.samples.values())
+    msgs = _decode_all(bag / 'rec_0.mcap')
+    assert {t: len(m) for t, m in msgs.items()} == d.samples
+    d2 = load_run(bag)
+    assert not any('no index' in p for p in d2.problems) and d2.samples == d.samples
+    assert _meta(bag)['custom_data']['recording'] == 'incomplete'
+
+
+def _mount_tmpfs(path, size):
+    path.mkdir()
+    try:
+        r = subprocess.run(['mount', '-t', 'tmpfs', '-o', f'size={size}', 'tmpfs', str(path)], capture_output=True,
+                           timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return r.returncode == 0
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_recorder_on_a_full_disk_writes_metadata_true_to_what_is_on_disk(tmp_path, storage):
+    """Issue 13: a 1 MB tmpfs fills mid-run; metadata must say incomplete and count what is there."""
+    disk = tmp_path / 'disk'
+    if not _mount_tmpfs(disk, '1m'):
+        pytest.skip('cannot mount a tmpfs here (needs root)')
+    try:
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        bag = disk / 'rec'
+        proc = _recorder(bag, '--storage', storage)
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        pub = _Publisher([(n, qos) for n in ('encoder', 'plant_state', 'motor_command')])
+        try:
+            pub.wait_matched()
+            k = 0
+            t_end = time.monotonic() + 30
+            while proc.poll() is None and time.monotonic() < t_end:
+                for name, p in pub.pubs:
+                    p.publish(pub.message(name, k, 10**9 + k * 1_000_000))
+                k += 1
+                time.sleep(0.0005)
+        finally:
+            pub.close()
+        assert proc.wait(timeout=20) == 2
+        err = proc.stderr.read()
+        assert 'error' in err and 'Traceback' not in err
+        meta = _meta(bag)
+        assert meta['custom_data']['recording'] == 'incomplete' and 'write_error' in meta['custom_data']
+        counts = {t['topic_metadata']['name']: t['message_count'] for t in meta['topics_with_message_count']}
+        # what is on disk, counted by readers that did not write it
+        if storage == 'mcap':
+            from mcap.exceptions import McapError
+            from mcap.records import Channel, Message
+            from mcap.stream_reader import StreamReader
+            on_disk, names = {}, {}
+            with open(bag / 'rec_0.mcap', 'rb') as f:
+                try:
+                    for rec in StreamReader(f).records:
+                        if isinstance(rec, Channel):
+                            names[rec.id] = rec.topic
+                        elif isinstance(rec, Message):
+                            on_disk[names[rec.channel_id]] = on_disk.get(names[rec.channel_id], 0) + 1
+                except (McapError, EOFError):
+                    pass
+        else:
+            con = sqlite3.connect(bag / 'rec_0.db3')
+            on_disk = dict(con.execute('SELECT t.name, COUNT(*) FROM messages m JOIN topics t ON m.topic_id = t.id '
+                                       'GROUP BY t.name'))
+            con.close()
+        assert sum(on_disk.values()) > 100
+        assert counts == on_disk and meta['message_count'] == sum(on_disk.values())
+        d = load_run(bag)
+        assert not d.complete and any('could not write' in p for p in d.problems)
+    finally:
+        subprocess.run(['umount', '-l', str(disk)], capture_output=True, timeout=10)
