@@ -10,12 +10,12 @@ custom data; MCAP: profile `ros2`, schema encoding `ros2msg`, channel metadata
 `offered_qos_profiles` and `topic_type_hash`, a `rosbag2` metadata record on close.
 
 Crash safety (SIGKILL, power loss of the recorder): the MCAP file is chunked. Every
-`--flush-interval` (0.25 s) the chunk in progress is written with its message indexes and the
+`--flush-interval` (0.2 s) the chunk in progress is written with its message indexes and the
 file flushed, then metadata.yaml is rewritten (atomically) with the counts now on disk and
 `recording: incomplete`. A SIGKILL leaves a file without its summary whose complete chunks
 `flexcart analyze` reads (and says so); `flexcart bag recover BAG` writes the index. sqlite3 is
 transactional: a commit at every flush. What a SIGKILL can lose: the messages still in the
-ordering window (`HOLD`, 0.1 s) plus the last flush interval.
+ordering window (`HOLD`, 0.2 s) plus the last flush interval: under 0.5 s.
 
 Order: bag timestamps are the messages' header stamps (/clock: its time), not arrival times, so
 two identical lockstep runs record identical bags. The recorder takes in batches, topic by topic,
@@ -25,8 +25,8 @@ their stamp (at most `HOLD` s) and writes them sorted: the bag is in timestamp o
 Every writer is recorded whatever its QoS: each topic has a reliable subscription (lossless for
 reliable writers: the rig's nodes) and a best-effort one (the only kind that matches a
 best-effort writer; a reliable subscription never does, which is why by-hand best-effort
-publishers were missing from the bags). A message of a reliable writer arrives on both: the
-best-effort copy is dropped (same source timestamp and publication sequence number and bytes).
+publishers were missing from the bags). A message of a reliable writer arrives on both and is
+written once (same source timestamp, publication sequence number and bytes: the second is dropped).
 
 Write failure (disk full): the recorder stops, truncates the MCAP file to its last complete flush
 (sqlite3 rolls the open transaction back), writes metadata.yaml with the counts on disk and
@@ -61,7 +61,7 @@ STORAGES = ('mcap', 'sqlite3')
 DEFAULT_STORAGE = 'mcap'
 ROS_DISTRO = 'jazzy'
 METADATA_VERSION = 9
-HOLD = 0.1              # s a message may wait for the other topics before it is written anyway
+HOLD = 0.2              # s a message may wait for the other topics before it is written anyway
 DEDUP_WINDOW = 2.0      # s the keys of reliably received messages are remembered
 _STAMP = struct.Struct('<iI')
 CATCH_UP_BATCH = 200   # messages in one take that mean the recorder is behind: take again at once
@@ -438,51 +438,57 @@ def _message_class(msgtype: str):
 
 
 class _Orderer:
-    """Holds taken messages back until every active subscription has passed their stamp (at most
-    HOLD s), drops best-effort copies of reliably received messages, writes the rest sorted."""
+    """Holds taken messages back until every active topic has passed their stamp (at most HOLD s),
+    writes each message once (a reliable writer's arrive on both subscriptions), sorted by stamp.
+
+    A topic is active while one of its subscriptions received something in the last HOLD s; its
+    progress is the latest stamp either subscription delivered (when the reliable one stalls on
+    a retransmission, the best-effort copies carry on and the late reliable ones are dropped as
+    duplicates).
+    """
 
     def __init__(self, writer: BagWriter, publishers):
         self.writer = writer
         self.publishers = publishers        # topic name -> {gid: qos dict} of the publishers now
-        self.pending = []                   # (stamp, n, sub index, topic name, raw, key, arrival)
+        self.pending = []                   # (stamp, n, topic name, raw, key, arrival)
         self.n = 0
-        self.latest = {}                    # sub index -> (latest stamp, arrival time)
-        self.reliable_keys: dict[tuple, float] = {}
+        self.latest = {}                    # topic -> (latest stamp, arrival time)
+        self.seen: dict[tuple, float] = {}  # keys of messages written -> when
         self.last_written = None
         self.late = 0                       # written with a stamp before one already written
         self.duplicates = 0
         self.msgtypes = {}
 
-    def add(self, sub_index: int, topic: str, reliable: bool, raw: bytes, info: dict, now: float) -> None:
+    def add(self, topic: str, raw: bytes, info: dict, now: float) -> None:
         stamp = stamp_ns(raw)
         key = (topic, info.get('source_timestamp'), info.get('publication_sequence_number'), raw)
-        if reliable:
-            self.reliable_keys[key] = now
-        self.pending.append((stamp, self.n, sub_index, topic, raw, None if reliable else key, now))
+        self.pending.append((stamp, self.n, topic, raw, key, now))
         self.n += 1
-        prev = self.latest.get(sub_index)
-        self.latest[sub_index] = (max(stamp, prev[0]) if prev else stamp, now)
+        prev = self.latest.get(topic)
+        self.latest[topic] = (max(stamp, prev[0]) if prev else stamp, now)
 
     def release(self, now: float, final: bool = False) -> int:
         if not self.pending:
             return 0
-        self.pending.sort()
+        self.pending.sort(key=lambda p: (p[0], p[1]))
         if final:
             cut = len(self.pending)
         else:
             active = [s for s, t in self.latest.values() if now - t < HOLD]
             watermark = min(active) if active else math.inf
-            old = [p[0] for p in self.pending if now - p[6] >= HOLD]
+            old = [p[0] for p in self.pending if now - p[5] >= HOLD]
             limit = max([watermark] + old) if old else watermark
             cut = 0
             while cut < len(self.pending) and self.pending[cut][0] <= limit:
                 cut += 1
         out, self.pending = self.pending[:cut], self.pending[cut:]
         w = self.writer
-        for stamp, _, _, topic, raw, key, _ in out:
-            if key is not None and key in self.reliable_keys:
+        written = 0
+        for stamp, _, topic, raw, key, _ in out:
+            if key in self.seen:
                 self.duplicates += 1
                 continue
+            self.seen[key] = now
             t = w.topics.get(topic)
             if t is None:
                 t = w.topic(topic, self.msgtypes[topic], self.publishers(topic))
@@ -490,11 +496,12 @@ class _Orderer:
                 self.late += 1
             self.last_written = stamp if self.last_written is None else max(stamp, self.last_written)
             w.write(t, stamp, raw)
-        if self.reliable_keys and not final:
+            written += 1
+        if self.seen and not final:
             horizon = now - DEDUP_WINDOW
-            if next(iter(self.reliable_keys.values())) < horizon:
-                self.reliable_keys = {k: v for k, v in self.reliable_keys.items() if v >= horizon}
-        return len(out)
+            if next(iter(self.seen.values())) < horizon:
+                self.seen = {k: v for k, v in self.seen.items() if v >= horizon}
+        return written
 
 
 def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], namespace: str = '',
@@ -553,7 +560,7 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
                     got = sub.handle.take_message(cls, True)
                     if got is None:
                         break
-                    orderer.add(index, name, reliable, got[0], got[1] if len(got) > 1 else {}, now)
+                    orderer.add(name, got[0], got[1] if len(got) > 1 else {}, now)
                     taken += 1
         return taken
 
@@ -632,9 +639,9 @@ def main(argv=None) -> int:
                         help=f'rosbag2 storage (default {DEFAULT_STORAGE})')
     parser.add_argument('--topics', nargs='+', default=list(DEFAULT_TOPICS),
                         help=f'topics to record (default: {" ".join(DEFAULT_TOPICS)})')
-    parser.add_argument('--flush-interval', type=float, default=0.25,
+    parser.add_argument('--flush-interval', type=float, default=0.2,
                         help='seconds between flushes; a SIGKILL loses at most this much plus the '
-                             f'{HOLD:g} s ordering window (default 0.25)')
+                             f'{HOLD:g} s ordering window (default 0.2)')
     parser.add_argument('--meta', action='append', metavar='KEY=VALUE',
                         help='run description stored in the bag metadata custom_data')
     parser.add_argument('--poll-period', type=float, default=0.02,
