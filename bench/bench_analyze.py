@@ -1,11 +1,14 @@
-"""Benchmark: `flexcart analyze` of a 10-minute 1 kHz recorder bag (target: under 5 s).
+"""Benchmark: recording cost per message and `flexcart analyze` of a 10-minute 1 kHz bag, MCAP beside sqlite3.
 
-Writes a synthetic bag with rosbags (sqlite3, like the recorder): 1 kHz encoder, plant_state and
-/clock, 500 Hz motor_command, a first-order 1 cm step on the passive cart. Messages are built
-from one serialized template per type with the fields patched in numpy (writing 2 million
-messages through serialize_cdr would take minutes). Then times load_run + analyze_run.
+Builds the messages of a synthetic run: 1 kHz encoder, plant_state and /clock, 500 Hz
+motor_command, a first-order 1 cm step on the passive cart, from one serialized template per
+type with the fields patched in numpy (2 million serialize_cdr calls would take minutes). Each
+storage's bag is written through the recorder's own BagWriter in timestamp order with a flush
+every 0.2 s of bag time (as the recorder does): the write time per message is the recording
+cost. Then load_run + analyze_run, median of --repeat runs, MCAP against sqlite3 (the baseline,
+measured in the same run). Target: analyze of the MCAP bag under 3 s.
 
-    python bench/bench_analyze.py [--minutes 10] [--keep DIR]
+    python bench/bench_analyze.py [--minutes 10] [--repeat 3] [--keep DIR]
 """
 import argparse
 import shutil
@@ -18,11 +21,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'tools'))
 
-from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: E402
-
 from flexcart_tools import bags  # noqa: E402
 from flexcart_tools.cmd_analyze import analyze_run  # noqa: E402
-from flexcart_tools.recorder import typestore  # noqa: E402
+from flexcart_tools.recorder import BagWriter, typestore  # noqa: E402
 
 
 def _put(mat, off, values, dtype):
@@ -36,7 +37,7 @@ def _stamps(mat, t_ns):
     _put(mat, 4, t_ns % 10**9, '<u4')
 
 
-def write_bag(path: Path, minutes: float) -> int:
+def build_messages(minutes: float):
     ts = typestore()
     n = int(minutes * 60 * 1000) + 1
     k = np.arange(n, dtype=np.int64)
@@ -83,41 +84,64 @@ def write_bag(path: Path, minutes: float) -> int:
     clk = np.tile(np.frombuffer(clk_t, np.uint8), (n, 1))
     _stamps(clk, t_ns)
 
-    with Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
-        for key, value in {'setpoint': '0.01', 'plant_rate': '1000.0', 'duration': str(minutes * 60),
-                           'encoder_resolution': '2.275e-05', 'recording': 'complete'}.items():
-            w.set_custom_data(key, value)
-        conns = [(w.add_connection(topic, mt, typestore=ts), mat, stamps) for topic, mt, mat, stamps in (
-            ('/clock', bags.CLOCK, clk, t_ns), ('/plant_state', bags.STATE, st, t_ns),
-            ('/encoder', bags.ENCODER, enc, t_ns), ('/motor_command', bags.COMMAND, cmd, kc * 10**6))]
-        for conn, mat, stamps in conns:
-            for i in range(len(mat)):
-                w.write(conn, int(stamps[i]), mat[i].tobytes())
-    return 3 * n + kc.size
+    topics = [('/clock', bags.CLOCK, clk, t_ns), ('/plant_state', bags.STATE, st, t_ns),
+              ('/encoder', bags.ENCODER, enc, t_ns), ('/motor_command', bags.COMMAND, cmd, kc * 10**6)]
+    return topics
+
+
+def write_bag(path: Path, topics, storage: str) -> tuple[int, float]:
+    """The messages through the recorder's BagWriter in stamp order; (count, s of writing)."""
+    custom = {'setpoint': '0.01', 'plant_rate': '1000.0', 'duration': str(float(topics[0][3][-1]) * 1e-9),
+              'encoder_resolution': '2.275e-05'}
+    stamps = np.concatenate([s for _, _, _, s in topics])
+    which = np.concatenate([np.full(len(s), i) for i, (_, _, _, s) in enumerate(topics)])
+    rows = np.concatenate([np.arange(len(s)) for _, _, _, s in topics])
+    order = np.lexsort((which, stamps))
+    raws = [[m.tobytes() for m in mat] for _, _, mat, _ in topics]
+    flush_every = 200_000_000      # ns of bag time: 0.2 s, as the recorder
+    t0 = time.perf_counter()
+    w = BagWriter(path, custom, storage)
+    handles = [w.topic(name, mt, {}) for name, mt, _, _ in topics]
+    next_flush = flush_every
+    st, wh, rw = stamps[order].tolist(), which[order].tolist(), rows[order].tolist()
+    for s_ns, i, r in zip(st, wh, rw):
+        if s_ns >= next_flush:
+            w.flush()
+            next_flush += flush_every
+        w.write(handles[i], s_ns, raws[i][r])
+    w.close()
+    return len(st), time.perf_counter() - t0
 
 
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument('--minutes', type=float, default=10.0)
-    ap.add_argument('--keep', metavar='DIR', help='write the bag here and keep it')
+    ap.add_argument('--repeat', type=int, default=3, help='analyze runs per storage (median; default 3)')
+    ap.add_argument('--keep', metavar='DIR', help='write the bags here and keep them')
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix='flexcart-bench-analyze-'))
-    bag = Path(args.keep) if args.keep else tmp / 'bag'
-    t0 = time.perf_counter()
-    count = write_bag(bag, args.minutes)
-    t_write = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    data = bags.load_run(bag)
-    t_load = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    summary = analyze_run(data, 0.01)
-    t_analyze = time.perf_counter() - t0
-    total = t_load + t_analyze
-    print(f'bag: {args.minutes:g} min, {count} messages, {sum(f.stat().st_size for f in bag.iterdir()) / 1e6:.0f} MB '
-          f'(written in {t_write:.1f} s)')
-    print(f'load_run {t_load:.2f} s + analyze_run {t_analyze:.2f} s = {total:.2f} s  '
-          f'(target < 5 s: {"met" if total < 5 else "MISSED"})')
-    print(f'check: encoder samples {data.encoder["sample"].size}, Ts {summary["stepinfo"]["SettlingTime"]:.3f} s')
+    root = Path(args.keep) if args.keep else tmp
+    root.mkdir(parents=True, exist_ok=True)
+    topics = build_messages(args.minutes)
+    results = {}
+    for storage in ('sqlite3', 'mcap'):
+        bag = root / f'bag_{storage}'
+        count, t_write = write_bag(bag, topics, storage)
+        size = sum(f.stat().st_size for f in bag.iterdir())
+        times = []
+        for _ in range(max(1, args.repeat)):
+            t0 = time.perf_counter()
+            data = bags.load_run(bag)
+            summary = analyze_run(data, 0.01)
+            times.append(time.perf_counter() - t0)
+        results[storage] = (count, t_write, size, float(np.median(times)), times, data, summary)
+        print(f'{storage:8s} {args.minutes:g} min, {count} messages, {size / 1e6:.0f} MB: recording '
+              f'{t_write / count * 1e6:.2f} us/message ({t_write:.1f} s); load_run + analyze_run median '
+              f'{np.median(times):.2f} s of {", ".join(f"{t:.2f}" for t in times)}; encoder samples '
+              f'{data.encoder["sample"].size}, Ts {summary["stepinfo"]["SettlingTime"]:.3f} s')
+    base, new = results['sqlite3'], results['mcap']
+    print(f'mcap / sqlite3: recording cost {new[1] / base[1]:.2f}x, analyze {new[3] / base[3]:.2f}x; '
+          f'analyze of the MCAP bag {new[3]:.2f} s (target < 3 s: {"met" if new[3] < 3 else "MISSED"})')
     shutil.rmtree(tmp, ignore_errors=True)
     return 0
 
