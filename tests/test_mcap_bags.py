@@ -381,3 +381,93 @@ def test_recorder_on_a_full_disk_writes_metadata_true_to_what_is_on_disk(tmp_pat
         assert not d.complete and any('could not write' in p for p in d.problems)
     finally:
         subprocess.run(['umount', '-l', str(disk)], capture_output=True, timeout=10)
+
+
+# ------------------------------------------------------------------------------ bag info / export
+
+def _flexcart(*args):
+    return subprocess.run([str(ROOT / 'tools' / 'flexcart'), *map(str, args)], capture_output=True, text=True,
+                          timeout=180, env=_env())
+
+
+def test_bag_info_counts_from_the_file_with_types_qos_and_custom_data(mcap_run):
+    import json
+    msgs = _decode_all(mcap_run / 'run_0.mcap')
+    out = _flexcart('bag', 'info', mcap_run, '--json')
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    assert info['storage'] == 'mcap' and info['ros_distro'] == 'jazzy' and info['complete']
+    assert {t['name']: t['count'] for t in info['topics']} == {t: len(m) for t, m in msgs.items()}
+    assert {t['name']: t['type'] for t in info['topics']} == TOPICS
+    assert all(t['offered_qos_profiles'] and t['type_hash'].startswith('RIHS01_') for t in info['topics'])
+    assert info['start_ns'] == 0 and info['end_ns'] == int(DURATION * 1e9)     # lockstep: sim time
+    assert info['size_bytes'] == (mcap_run / 'run_0.mcap').stat().st_size
+    assert float(info['custom_data']['kp']) == KP and info['custom_data']['mode'] == 'lockstep'
+    text = _flexcart('bag', 'info', mcap_run).stdout
+    for needle in ('Storage id:        mcap', 'ROS Distro:        jazzy', 'Duration:          1.500000000s',
+                   'Topic: /plant_state | Type: flexcart_msgs/msg/PlantState | Count: 1501', 'reliable/volatile',
+                   'recording: complete'):
+        assert needle in text, needle
+
+
+def test_bag_export_mat_csv_parquet_hold_the_decoded_values(mcap_run, tmp_path):
+    import csv
+
+    import pyarrow.parquet as pq
+    import scipy.io
+    msgs = _decode_all(mcap_run / 'run_0.mcap')
+    states = sorted(((m.sample, m) for _, m in msgs['/plant_state']), key=lambda x: x[0])
+    pos1 = np.array([m.position[1] for _, m in states])
+    current = np.array([m.current for _, m in states])
+    volts = {}
+    for _, c in msgs['/motor_command']:
+        volts.setdefault(c.sample, c.voltage)
+    for fmt in ('mat', 'csv', 'parquet'):
+        out = _flexcart('bag', 'export', mcap_run, '--format', fmt, '--out', tmp_path / fmt)
+        assert out.returncode == 0, out.stderr
+    mat = scipy.io.loadmat(tmp_path / 'mat' / 'run.mat', squeeze_me=True, struct_as_record=False)
+    st = mat['plant_state']
+    assert np.array_equal(st.position_cart1_m, pos1) and np.array_equal(st.current_A, current)
+    assert np.allclose(st.t_s, np.arange(len(states)) * 1e-3, atol=1e-12)
+    assert float(mat['custom_data'].kp) == KP
+    with open(tmp_path / 'csv' / 'plant_state.csv') as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == len(states)
+    assert {'t_s', 'position_cart1_m', 'velocity_cart1_m_per_s', 'current_A', 'voltage_V', 'power_W'} <= set(rows[0])
+    assert np.array_equal([float(r['position_cart1_m']) for r in rows], pos1)
+    cmd = pq.read_table(tmp_path / 'parquet' / 'motor_command.parquet').to_pydict()
+    got = dict(zip(cmd['sample'], cmd['voltage_V']))
+    assert got == volts
+    enc = pq.read_table(tmp_path / 'parquet' / 'encoder.parquet').to_pydict()
+    assert np.allclose(enc['position_cart1_m'], np.array(enc['counts_cart1']) * RES)
+
+
+def test_old_sqlite3_bags_stay_readable_by_analyze_info_and_export(tmp_path):
+    """A bag as earlier versions wrote it (rosbags' sqlite3 writer, ros_distro rosbags, no QoS)."""
+    import json
+    from test_bags import write_bag
+    bag = write_bag(tmp_path / 'old', n=60, custom={'setpoint': '0.05', 'recording': 'complete'})
+    out = _flexcart('bag', 'info', bag, '--json')
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    assert info['storage'] == 'sqlite3' and info['ros_distro'] == 'rosbags'
+    assert {t['name']: t['count'] for t in info['topics']} == {'/encoder': 60, '/motor_command': 30,
+                                                                '/plant_state': 60}
+    assert info['start_ns'] == 5 * 10**9 and info['end_ns'] == 5 * 10**9 + 59 * 10**6
+    out = _flexcart('bag', 'export', bag, '--format', 'csv', '--out', tmp_path / 'csv')
+    assert out.returncode == 0, out.stderr
+    enc = np.genfromtxt(tmp_path / 'csv' / 'encoder.csv', delimiter=',', names=True)
+    k = np.arange(60)
+    assert np.array_equal(enc['counts_cart2'], 10 * k - 2) and np.allclose(enc['t_s'], k * 1e-3)
+    st = np.genfromtxt(tmp_path / 'csv' / 'plant_state.csv', delimiter=',', names=True)
+    assert np.array_equal(st['position_cart1_m'], k / 1000 + 1) and np.array_equal(st['power_W'], k * 0.25)
+    out = _flexcart('analyze', bag, '--json')
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)['samples'] == {'/encoder': 60, '/motor_command': 30, '/plant_state': 60}
+
+
+def test_bag_commands_give_one_line_errors(tmp_path):
+    for args in (('info', tmp_path / 'nope'), ('export', tmp_path / 'nope', '--format', 'csv'),
+                 ('recover', tmp_path)):
+        out = _flexcart('bag', *args)
+        assert out.returncode == 2 and out.stderr.count('\n') == 1 and out.stderr.startswith('flexcart: error:'), out
