@@ -45,7 +45,7 @@ if [ "$(cat "$VENV/.stamp-requirements" 2>/dev/null)" != "$REQ_HASH" ]; then
     fail "pip install failed (is the package index reachable?)"
   fi
   "$PY" -m pip check >/dev/null || fail "pip check reports broken requirements"
-  "$PY" -c 'import numpy, scipy, control, rosbags, yaml, matplotlib, sympy, catkin_pkg' 2>/dev/null \
+  "$PY" -c 'import numpy, scipy, control, rosbags, yaml, matplotlib, sympy, catkin_pkg, mcap, mcap_ros2, pyarrow' 2>/dev/null \
     || fail "pinned packages are not importable after pip install"
   rm -f "$VENV/.stamp-cmake-fix" "$VENV/.stamp-tools"
   echo "$REQ_HASH" > "$VENV/.stamp-requirements"
