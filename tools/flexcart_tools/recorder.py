@@ -606,6 +606,9 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
                 else:
                     time.sleep(0.01)
             orderer.release(time.monotonic(), final=True)
+            if orderer.late:
+                # published more than HOLD after their stamp (a stalled node): said, not hidden
+                writer.custom['out_of_stamp_order'] = str(orderer.late)
             writer.close()
         except (OSError, sqlite3.Error) as exc:
             writer.fail(exc)
