@@ -182,10 +182,16 @@ def qos_dict(profile) -> dict:
             'avoid_ros_namespace_conventions': bool(profile.avoid_ros_namespace_conventions)}
 
 
+def yaml_dump(data) -> str:
+    """Block-style YAML, keys in order; libyaml's dumper when PyYAML has it (~10x faster)."""
+    import yaml
+    return yaml.dump(data, Dumper=getattr(yaml, 'CSafeDumper', yaml.SafeDumper), sort_keys=False,
+                     default_flow_style=False)
+
+
 def qos_yaml(profiles: list[dict]) -> str:
     """The serialized form (channel metadata, sqlite3 topics table): a YAML sequence."""
-    import yaml
-    return yaml.safe_dump(list(profiles), sort_keys=False, default_flow_style=False) if profiles else ''
+    return yaml_dump(list(profiles)) if profiles else ''
 
 
 # ------------------------------------------------------------------------------------------ writers
@@ -325,15 +331,13 @@ class BagWriter:
         self.flush()
         self.custom['recording'] = 'complete'
         meta = self.metadata()
-        import yaml
         if self.storage == 'mcap':
-            self._mcap.add_metadata('rosbag2', {'serialized_metadata': yaml.safe_dump(
-                meta, sort_keys=False, default_flow_style=False)})
+            self._mcap.add_metadata('rosbag2', {'serialized_metadata': yaml_dump(meta)})
             self._mcap.finish()
             self._file.close()
         else:
             self._db.execute('INSERT INTO metadata (metadata_version, metadata) VALUES (?, ?)',
-                             (METADATA_VERSION, yaml.safe_dump(meta, sort_keys=False, default_flow_style=False)))
+                             (METADATA_VERSION, yaml_dump(meta)))
             self._db.commit()
             self._db.close()
         self._write_metadata_yaml()
@@ -395,9 +399,7 @@ class BagWriter:
             'custom_data': dict(self.custom), 'ros_distro': ROS_DISTRO}
 
     def _write_metadata_yaml(self, in_place_fallback: bool = False) -> None:
-        import yaml
-        text = yaml.safe_dump({'rosbag2_bagfile_information': self.metadata()}, sort_keys=False,
-                              default_flow_style=False)
+        text = yaml_dump({'rosbag2_bagfile_information': self.metadata()})
         meta = self.bag / 'metadata.yaml'
         tmp = self.bag / '.metadata.yaml.tmp'
         try:
@@ -458,6 +460,7 @@ class _Orderer:
         self.late = 0                       # written with a stamp before one already written
         self.duplicates = 0
         self.msgtypes = {}
+        self.caught_up = 0.0                # start of the last take that emptied every queue
 
     def add(self, topic: str, raw: bytes, info: dict, now: float) -> None:
         stamp = stamp_ns(raw)
@@ -476,7 +479,10 @@ class _Orderer:
         else:
             active = [s for s, t in self.latest.values() if now - t < HOLD]
             watermark = min(active) if active else math.inf
-            old = [p[0] for p in self.pending if now - p[5] >= HOLD]
+            # Waited HOLD since it was taken, and the queues have been emptied since: the other
+            # topics have nothing older on the way (a recorder behind its queues waits).
+            horizon = min(now, self.caught_up) - HOLD
+            old = [p[0] for p in self.pending if p[5] <= horizon]
             limit = max([watermark] + old) if old else watermark
             cut = 0
             while cut < len(self.pending) and self.pending[cut][0] <= limit:
@@ -553,8 +559,8 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
 
     def take_all() -> int:
         taken = 0
-        now = time.monotonic()
-        for index, (sub, cls, name, reliable) in enumerate(subs):
+        for sub, cls, name, reliable in subs:
+            now = time.monotonic()
             with sub.handle:
                 while True:
                     got = sub.handle.take_message(cls, True)
@@ -575,10 +581,15 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
                 print(f'recorder: matched {name}', flush=True)
                 unmatched.discard(name)
 
+    graph_checked = [0.0]
+
     def flush() -> None:
-        orderer.release(time.monotonic())
-        for name in list(writer.topics):
-            writer.update_qos(name, publishers(name))
+        now = time.monotonic()
+        orderer.release(now)
+        if now - graph_checked[0] >= 1.0:     # publishers that came later (metadata lists them all)
+            graph_checked[0] = now
+            for name in list(writer.topics):
+                writer.update_qos(name, publishers(name))
         writer.flush()
 
     status = 0
@@ -592,7 +603,9 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
             while not stop['flag']:
                 if unmatched:
                     report_matches()
+                t_take = time.monotonic()
                 if take_all() < CATCH_UP_BATCH:
+                    orderer.caught_up = t_take
                     time.sleep(poll_period)
                 orderer.release(time.monotonic())
                 if time.monotonic() - last_flush >= flush_interval:
@@ -606,6 +619,8 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
                 else:
                     time.sleep(0.01)
             orderer.release(time.monotonic(), final=True)
+            for name in list(writer.topics):
+                writer.update_qos(name, publishers(name))
             if orderer.late:
                 # published more than HOLD after their stamp (a stalled node): said, not hidden
                 writer.custom['out_of_stamp_order'] = str(orderer.late)
