@@ -84,12 +84,17 @@ def test_default_bag_is_mcap_and_every_message_decodes_with_the_mcap_libraries(m
         if k + 1 < n:
             assert states[k + 1].commanded_voltage == v
     assert max(abs(v) for v in cmds.values()) <= 5.0
-    # The bag timestamp is the header stamp; the file is in timestamp order.
+    # The bag timestamp is the header stamp; the file is in timestamp order, but for messages the
+    # recorder took too late to put in order (a machine overloaded for > 0.2 s), which it counts.
     stamps = [t for topic in msgs.values() for t, _ in topic]
     from mcap.reader import make_reader
     with open(mcap_run / 'run_0.mcap', 'rb') as f:
         order = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
-    assert len(order) == len(stamps) and all(b >= a for a, b in zip(order, order[1:]))
+    assert len(order) == len(stamps)
+    running = np.maximum.accumulate(np.array(order))
+    late = int(np.count_nonzero(np.array(order[1:]) < running[:-1]))
+    assert late == int(_meta(mcap_run)['custom_data'].get('out_of_stamp_order', 0))
+    assert late <= 0.01 * len(order)
     for _, m in msgs['/plant_state']:
         assert m.header.stamp.sec * 10**9 + m.header.stamp.nanosec in set(order)
 

@@ -254,9 +254,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     from flexcart_plant.params import load_params
     params = load_params(params_file, n_carts=n_carts)
     recording = bag_path is not None
-    # The recorder subscribes every topic twice (reliable + best-effort, to record writers of any
-    # QoS): the plant and the controller wait for the other node plus both of its subscriptions.
-    waiters = 3 if recording else 1
+    waiters = 2 if recording else 1
     common = {'mode': mode}
     plant_params = dict(common, rate=float(plant_rate), controller_rate=float(controller_rate),
                         duration=float(duration), wait_subscribers=waiters, progress=True,

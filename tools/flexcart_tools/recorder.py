@@ -23,10 +23,12 @@ so arrivals are not in stamp order; it holds messages back until every active to
 their stamp (at most `HOLD` s) and writes them sorted: the bag is in timestamp order.
 
 Every writer is recorded whatever its QoS: each topic has a reliable subscription (lossless for
-reliable writers: the rig's nodes) and a best-effort one (the only kind that matches a
-best-effort writer; a reliable subscription never does, which is why by-hand best-effort
-publishers were missing from the bags). A message of a reliable writer arrives on both and is
-written once (same source timestamp, publication sequence number and bytes: the second is dropped).
+reliable writers: the rig's nodes). A reliable subscription never matches a best-effort writer,
+which is why by-hand best-effort publishers were missing from the bags: the recorder looks at the
+graph every 0.5 s and gives a topic with a best-effort writer a best-effort subscription too
+(from then on that writer is matched; a careful script waits for the match before it publishes).
+A message of a reliable writer then arrives on both and is written once (same source timestamp,
+publication sequence number and bytes: the second is dropped).
 
 Write failure (disk full): the recorder stops, truncates the MCAP file to its last complete flush
 (sqlite3 rolls the open transaction back), writes metadata.yaml with the counts on disk and
@@ -62,7 +64,9 @@ DEFAULT_STORAGE = 'mcap'
 ROS_DISTRO = 'jazzy'
 METADATA_VERSION = 9
 HOLD = 0.2              # s a message may wait for the other topics before it is written anyway
-DEDUP_WINDOW = 2.0      # s the keys of reliably received messages are remembered
+HARD_HOLD = 1.0         # s a message waits at most when the recorder is behind its queues
+DEDUP_WINDOW = 2.0      # s the keys of written messages are remembered (duplicate copies)
+GRAPH_PERIOD = 0.5      # s between looks for best-effort writers
 _STAMP = struct.Struct('<iI')
 CATCH_UP_BATCH = 200   # messages in one take that mean the recorder is behind: take again at once
 
@@ -327,8 +331,20 @@ class BagWriter:
         self.flushed_span = (self.min_ts, self.max_ts)
         self._write_metadata_yaml()
 
-    def close(self) -> None:
+    def close(self, resort: bool = False) -> None:
+        """End the bag. resort (sqlite3): rewrite the rows in timestamp order (some came late)."""
         self.flush()
+        if resort and self.storage == 'sqlite3':
+            self._db.executescript("""
+                CREATE TABLE sorted(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, timestamp INTEGER NOT NULL,
+                  data BLOB NOT NULL);
+                INSERT INTO sorted(topic_id, timestamp, data)
+                  SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id;
+                DROP TABLE messages;
+                ALTER TABLE sorted RENAME TO messages;
+                CREATE INDEX timestamp_idx ON messages (timestamp ASC);
+            """)
+            self._db.commit()
         self.custom['recording'] = 'complete'
         meta = self.metadata()
         if self.storage == 'mcap':
@@ -443,10 +459,11 @@ class _Orderer:
     """Holds taken messages back until every active topic has passed their stamp (at most HOLD s),
     writes each message once (a reliable writer's arrive on both subscriptions), sorted by stamp.
 
-    A topic is active while one of its subscriptions received something in the last HOLD s; its
-    progress is the latest stamp either subscription delivered (when the reliable one stalls on
-    a retransmission, the best-effort copies carry on and the late reliable ones are dropped as
-    duplicates).
+    A subscription is active while it received something in the last HOLD s; the watermark is
+    the least of the active subscriptions' latest stamps. A message taken at least HOLD before
+    the start of the last complete pass over the queues is written anyway (a stalled topic holds
+    nothing up for longer; HARD_HOLD bounds the wait in any case). A message of a reliable writer taken on both subscriptions
+    of a topic is written once (the second copy is dropped).
     """
 
     def __init__(self, writer: BagWriter, publishers):
@@ -454,21 +471,21 @@ class _Orderer:
         self.publishers = publishers        # topic name -> {gid: qos dict} of the publishers now
         self.pending = []                   # (stamp, n, topic name, raw, key, arrival)
         self.n = 0
-        self.latest = {}                    # topic -> (latest stamp, arrival time)
+        self.latest = {}                    # subscription -> (latest stamp, arrival time)
         self.seen: dict[tuple, float] = {}  # keys of messages written -> when
         self.last_written = None
         self.late = 0                       # written with a stamp before one already written
         self.duplicates = 0
         self.msgtypes = {}
-        self.caught_up = 0.0                # start of the last take that emptied every queue
+        self.caught_up = 0.0                # start of the last completed take of every queue
 
-    def add(self, topic: str, raw: bytes, info: dict, now: float) -> None:
+    def add(self, sub: int, topic: str, raw: bytes, info: dict, now: float) -> None:
         stamp = stamp_ns(raw)
         key = (topic, info.get('source_timestamp'), info.get('publication_sequence_number'), raw)
         self.pending.append((stamp, self.n, topic, raw, key, now))
         self.n += 1
-        prev = self.latest.get(topic)
-        self.latest[topic] = (max(stamp, prev[0]) if prev else stamp, now)
+        prev = self.latest.get(sub)
+        self.latest[sub] = (max(stamp, prev[0]) if prev else stamp, now)
 
     def release(self, now: float, final: bool = False) -> int:
         if not self.pending:
@@ -481,7 +498,7 @@ class _Orderer:
             watermark = min(active) if active else math.inf
             # Waited HOLD since it was taken, and the queues have been emptied since: the other
             # topics have nothing older on the way (a recorder behind its queues waits).
-            horizon = min(now, self.caught_up) - HOLD
+            horizon = max(min(now, self.caught_up) - HOLD, now - HARD_HOLD)
             old = [p[0] for p in self.pending if p[5] <= horizon]
             limit = max([watermark] + old) if old else watermark
             cut = 0
@@ -542,31 +559,50 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
         return {bytes(i.endpoint_gid).hex(): qos_dict(i.qos_profile) for i in infos}
 
     orderer = _Orderer(writer, publishers)
-    # Two subscriptions a topic, both KEEP_ALL (the middleware holds what the recorder has not
-    # taken yet instead of overwriting it): reliable (lossless from reliable writers) and
-    # best-effort (the only request a best-effort writer matches).
     subs = []
-    for topic in topics:
-        msgtype = MSG_TYPES[topic]
+
+    def subscribe(topic: str, reliability) -> tuple:
+        msgtype = MSG_TYPES.get(topic) or orderer.msgtypes[topic]
         cls = _message_class(msgtype)
-        for reliability in (ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT):
-            qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=reliability,
-                             durability=DurabilityPolicy.VOLATILE)
-            # The callback is never run: the loop below takes the messages itself.
-            sub = node.create_subscription(cls, topic, lambda raw: None, qos, raw=True)
-            subs.append((sub, cls, sub.topic_name, reliability == ReliabilityPolicy.RELIABLE))
-            orderer.msgtypes[sub.topic_name] = msgtype
+        # KEEP_ALL: the middleware holds what the recorder has not taken yet instead of
+        # overwriting it. The callback is never run: the loop below takes the messages itself.
+        qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=reliability,
+                         durability=DurabilityPolicy.VOLATILE)
+        sub = node.create_subscription(cls, topic, lambda raw: None, qos, raw=True)
+        entry = (sub, cls, sub.topic_name, reliability == ReliabilityPolicy.RELIABLE)
+        orderer.msgtypes[sub.topic_name] = msgtype
+        subs.append(entry)
+        return entry
+
+    for topic in topics:
+        subscribe(topic, ReliabilityPolicy.RELIABLE)
+    best_effort = set()
+
+    def look_for_best_effort_writers() -> None:
+        """A best-effort writer never matches a reliable subscription: give its topic a best-effort one."""
+        for sub, _, name, reliable in list(subs):
+            if not reliable or name in best_effort:
+                continue
+            try:
+                infos = node.get_publishers_info_by_topic(name)
+            except Exception:  # the graph query failed: look again next time
+                continue
+            if any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos):
+                best_effort.add(name)
+                subscribe(name, ReliabilityPolicy.BEST_EFFORT)
+                print(f'recorder: best-effort writer on {name}: recording it with a best-effort subscription too',
+                      flush=True)
 
     def take_all() -> int:
         taken = 0
-        for sub, cls, name, reliable in subs:
+        for index, (sub, cls, name, reliable) in enumerate(subs):
             now = time.monotonic()
             with sub.handle:
                 while True:
                     got = sub.handle.take_message(cls, True)
                     if got is None:
                         break
-                    orderer.add(name, got[0], got[1] if len(got) > 1 else {}, now)
+                    orderer.add(index, name, got[0], got[1] if len(got) > 1 else {}, now)
                     taken += 1
         return taken
 
@@ -576,7 +612,7 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
     unmatched = {name for _, _, name, _ in subs}
 
     def report_matches() -> None:
-        for sub, _, name, _ in subs:
+        for sub, _, name, _ in list(subs):
             if name in unmatched and sub.get_publisher_count() > 0:
                 print(f'recorder: matched {name}', flush=True)
                 unmatched.discard(name)
@@ -593,7 +629,8 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
         writer.flush()
 
     status = 0
-    last_flush = time.monotonic()
+    last_flush = last_graph = time.monotonic()
+    look_for_best_effort_writers()
     try:
         try:
             # Poll instead of waking per message: the middleware queues what arrives (keep-all)
@@ -603,9 +640,14 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
             while not stop['flag']:
                 if unmatched:
                     report_matches()
+                if time.monotonic() - last_graph >= GRAPH_PERIOD:
+                    look_for_best_effort_writers()
+                    last_graph = time.monotonic()
                 t_take = time.monotonic()
-                if take_all() < CATCH_UP_BATCH:
-                    orderer.caught_up = t_take
+                n_taken = take_all()
+                # Everything published before t_take has now been taken, on every topic.
+                orderer.caught_up = t_take
+                if n_taken < CATCH_UP_BATCH:
                     time.sleep(poll_period)
                 orderer.release(time.monotonic())
                 if time.monotonic() - last_flush >= flush_interval:
@@ -621,10 +663,11 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
             orderer.release(time.monotonic(), final=True)
             for name in list(writer.topics):
                 writer.update_qos(name, publishers(name))
-            if orderer.late:
-                # published more than HOLD after their stamp (a stalled node): said, not hidden
+            if orderer.late and storage == 'mcap':
+                # taken more than HOLD after messages with later stamps (a starved recorder or a
+                # stalled node): said, not hidden; MCAP readers order by the index's log times
                 writer.custom['out_of_stamp_order'] = str(orderer.late)
-            writer.close()
+            writer.close(resort=orderer.late > 0)
         except (OSError, sqlite3.Error) as exc:
             writer.fail(exc)
             print(f'recorder: error: writing {bag} failed ({type(exc).__name__}: {exc}); the bag keeps the '
