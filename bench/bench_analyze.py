@@ -4,7 +4,7 @@ Builds the messages of a synthetic run: 1 kHz encoder, plant_state and /clock, 5
 motor_command, a first-order 1 cm step on the passive cart, from one serialized template per
 type with the fields patched in numpy (2 million serialize_cdr calls would take minutes). Each
 storage's bag is written through the recorder's own BagWriter in timestamp order with a flush
-every 0.2 s of bag time (as the recorder does): the write time per message is the recording
+every 0.2 s of bag time, in batches of 20 ms (as the recorder does): the write time per message is the recording
 cost. Then load_run + analyze_run, median of --repeat runs, MCAP against sqlite3 (the baseline,
 measured in the same run). Target: analyze of the MCAP bag under 3 s.
 
@@ -104,11 +104,19 @@ def write_bag(path: Path, topics, storage: str) -> tuple[int, float]:
     handles = [w.topic(name, mt, {}) for name, mt, _, _ in topics]
     next_flush = flush_every
     st, wh, rw = stamps[order].tolist(), which[order].tolist(), rows[order].tolist()
+    batch_ns = 20_000_000          # the recorder writes what one 20 ms poll released, as one batch
+    batch, batch_end = [], batch_ns
     for s_ns, i, r in zip(st, wh, rw):
+        if s_ns >= batch_end:
+            w.write_many(batch)
+            batch, batch_end = [], batch_end + batch_ns
         if s_ns >= next_flush:
+            w.write_many(batch)
+            batch = []
             w.flush()
             next_flush += flush_every
-        w.write(handles[i], s_ns, raws[i][r])
+        batch.append((handles[i], s_ns, raws[i][r]))
+    w.write_many(batch)
     w.close()
     return len(st), time.perf_counter() - t0
 

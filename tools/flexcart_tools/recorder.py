@@ -68,6 +68,7 @@ HARD_HOLD = 1.0         # s a message waits at most when the recorder is behind 
 DEDUP_WINDOW = 2.0      # s the keys of written messages are remembered (duplicate copies)
 GRAPH_PERIOD = 0.5      # s between looks for best-effort writers
 _STAMP = struct.Struct('<iI')
+_MESSAGE_HEADER = struct.Struct('<BQHIQQ')   # MCAP Message record: opcode, length, channel, sequence, times
 CATCH_UP_BATCH = 200   # messages in one take that mean the recorder is behind: take again at once
 
 
@@ -308,6 +309,48 @@ class BagWriter:
         self.topics[name] = t
         return t
 
+    def write_many(self, items) -> None:
+        """Write [(topic, stamp, raw), ...] in this order (the recorder's hot path).
+
+        MCAP: straight into the mcap Writer's chunk (its ChunkBuilder, message indexes and
+        statistics, the same records its add_message makes, ~6x cheaper in Python; mcap is pinned).
+        """
+        if self.storage != 'mcap' or not items:
+            for topic, stamp, raw in items:
+                self.write(topic, stamp, raw)
+            return
+        from mcap.records import MessageIndex
+        w = self._mcap
+        cb = w._Writer__chunk_builder
+        stats = w._Writer__statistics
+        buf = cb.record_writer._buffer
+        indices = cb.message_indices
+        counts = stats.channel_message_counts
+        pack = _MESSAGE_HEADER.pack
+        lo = hi = items[0][1]
+        for topic, stamp, raw in items:
+            cid = topic.handle
+            index = indices.get(cid)
+            if index is None:
+                index = indices[cid] = MessageIndex(channel_id=cid, records=[])
+            index.records.append((stamp, buf.tell()))
+            buf.write(pack(0x05, 22 + len(raw), cid, 0, stamp, stamp))
+            buf.write(raw)
+            counts[cid] += 1
+            topic.count += 1
+            lo = stamp if stamp < lo else lo
+            hi = stamp if stamp > hi else hi
+        n = len(items)
+        cb.message_start_time = lo if cb.num_messages == 0 else min(cb.message_start_time, lo)
+        cb.message_end_time = max(cb.message_end_time, hi)
+        cb.num_messages += n
+        stats.message_start_time = lo if stats.message_count == 0 else min(stats.message_start_time, lo)
+        stats.message_end_time = max(stats.message_end_time, hi)
+        stats.message_count += n
+        self.written += n
+        self.min_ts = lo if self.min_ts is None else min(self.min_ts, lo)
+        self.max_ts = hi if self.max_ts is None else max(self.max_ts, hi)
+
     def write(self, topic: _Topic, stamp: int, raw: bytes) -> None:
         if self.storage == 'mcap':
             self._mcap.add_message(topic.handle, log_time=stamp, data=raw, publish_time=stamp)
@@ -478,10 +521,12 @@ class _Orderer:
         self.duplicates = 0
         self.msgtypes = {}
         self.caught_up = 0.0                # start of the last completed take of every queue
+        self.dedup_topics: set[str] = set()  # topics subscribed twice (a best-effort writer)
 
     def add(self, sub: int, topic: str, raw: bytes, info: dict, now: float) -> None:
         stamp = stamp_ns(raw)
-        key = (topic, info.get('source_timestamp'), info.get('publication_sequence_number'), raw)
+        key = ((topic, info.get('source_timestamp'), info.get('publication_sequence_number'), raw)
+               if topic in self.dedup_topics else None)
         self.pending.append((stamp, self.n, topic, raw, key, now))
         self.n += 1
         prev = self.latest.get(sub)
@@ -506,20 +551,26 @@ class _Orderer:
                 cut += 1
         out, self.pending = self.pending[:cut], self.pending[cut:]
         w = self.writer
-        written = 0
+        batch = []
+        topics = w.topics
+        last = self.last_written
         for stamp, _, topic, raw, key, _ in out:
-            if key in self.seen:
-                self.duplicates += 1
-                continue
-            self.seen[key] = now
-            t = w.topics.get(topic)
+            if key is not None:
+                if key in self.seen:
+                    self.duplicates += 1
+                    continue
+                self.seen[key] = now
+            t = topics.get(topic)
             if t is None:
                 t = w.topic(topic, self.msgtypes[topic], self.publishers(topic))
-            if self.last_written is not None and stamp < self.last_written:
+            if last is not None and stamp < last:
                 self.late += 1
-            self.last_written = stamp if self.last_written is None else max(stamp, self.last_written)
-            w.write(t, stamp, raw)
-            written += 1
+            else:
+                last = stamp
+            batch.append((t, stamp, raw))
+        self.last_written = last
+        w.write_many(batch)
+        written = len(batch)
         if self.seen and not final:
             horizon = now - DEDUP_WINDOW
             if next(iter(self.seen.values())) < horizon:
@@ -589,6 +640,7 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
                 continue
             if any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos):
                 best_effort.add(name)
+                orderer.dedup_topics.add(name)
                 subscribe(name, ReliabilityPolicy.BEST_EFFORT)
                 print(f'recorder: best-effort writer on {name}: recording it with a best-effort subscription too',
                       flush=True)
