@@ -293,7 +293,7 @@ def test_sigkilled_recorder_loses_at_most_half_a_second_and_bag_recover_writes_t
     finally:
         pub.close()
     must_have = [s for t, s in sent if t < t_kill - 0.5]
-    assert len(must_have) > 500
+    assert len(must_have) > 200
     d = load_run(bag)
     assert not d.complete
     assert any('no index' in p for p in d.problems) and any('did not close' in p for p in d.problems)

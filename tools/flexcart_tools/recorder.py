@@ -432,8 +432,12 @@ class BagWriter:
         """Publishers seen since the topic was created (metadata.yaml lists every one)."""
         t = self.topics.get(name)
         if t is not None:
+            was_empty = not t.qos
             for gid, profile in qos.items():
                 t.qos.setdefault(gid, profile)
+            if was_empty and t.qos and self.storage == 'sqlite3':
+                self._db.execute('UPDATE topics SET offered_qos_profiles = ? WHERE id = ?',
+                                 (qos_yaml(list(t.qos.values())), t.id))
 
     # -- metadata
     def metadata(self) -> dict:
@@ -562,7 +566,7 @@ class _Orderer:
                 self.seen[key] = now
             t = topics.get(topic)
             if t is None:
-                t = w.topic(topic, self.msgtypes[topic], self.publishers(topic))
+                t = w.topic(topic, self.msgtypes[topic], self.publishers(topic, 0.5))
             if last is not None and stamp < last:
                 self.late += 1
             else:
@@ -602,12 +606,18 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
     node = Node('flexcart_recorder', namespace=namespace or None)
     writer = BagWriter(bag, custom_data, storage)
 
-    def publishers(topic: str) -> dict:
-        try:
-            infos = node.get_publishers_info_by_topic(topic)
-        except Exception:  # the graph query failed: the topic is recorded without its QoS
-            return {}
-        return {bytes(i.endpoint_gid).hex(): qos_dict(i.qos_profile) for i in infos}
+    def publishers(topic: str, wait: float = 0.0) -> dict:
+        """Offered QoS of the topic's publishers by gid. wait: the graph cache can lag the first
+        message (it learns endpoints from another topic): look again for up to this long."""
+        t_end = time.monotonic() + wait
+        while True:
+            try:
+                infos = node.get_publishers_info_by_topic(topic)
+            except Exception:  # the graph query failed: the topic is recorded without its QoS
+                infos = []
+            if infos or time.monotonic() >= t_end:
+                return {bytes(i.endpoint_gid).hex(): qos_dict(i.qos_profile) for i in infos}
+            time.sleep(0.01)
 
     orderer = _Orderer(writer, publishers)
     subs = []
