@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     'cmd_env', 'cmd_model', 'cmd_closed_loop', 'cmd_scan', 'cmd_simulate', 'cmd_report',
     'cmd_run', 'cmd_analyze', 'cmd_demo', 'cmd_design', 'cmd_robust', 'cmd_ladder',
     'cmd_scope',
+    'cmd_bag',
 )
 
 

@@ -258,7 +258,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
               progress: bool | None = None, timeout: float | None = None,
               log_dir: str | os.PathLike | None = None, namespace: str = '',
               node_wrappers: dict | None = None, node_env: dict | None = None,
-              shared_memory: bool = False, extra_readers: int = 0) -> RunResult:
+              shared_memory: bool = False, extra_readers: int = 0, storage: str = 'mcap') -> RunResult:
     """Run plant + PD controller (+ recorder) as separate processes for `duration` simulated s.
 
     kp (V/m), kd (V*s/m), setpoint (m, last cart, from its start position), duration (s > 0).
@@ -270,6 +270,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     off by default, because a SIGKILLed node can then silence its peers for seconds).
     extra_readers: readers of `encoder` and `plant_state` besides the recorder and the controller
     (the live scope of `flexcart run --live`) that the plant waits for before its first sample.
+    storage: the bag's rosbag2 storage, 'mcap' (default) or 'sqlite3'.
     Raises FlexcartError on bad arguments or when a node fails (naming it); returns RunResult.
     """
     for name, value in (('kp', kp), ('kd', kd), ('setpoint', setpoint), ('duration', duration),
@@ -278,6 +279,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
             raise FlexcartError(f'{name} must be a finite number, got {value!r}')
     if not duration > 0:
         raise FlexcartError(f'duration must be > 0 s, got {duration}')
+    if storage not in ('mcap', 'sqlite3'):
+        raise FlexcartError(f"storage must be 'mcap' or 'sqlite3', got {storage!r}")
     if mode not in ('lockstep', 'realtime'):
         raise FlexcartError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
     if domain_id is None:
@@ -369,7 +372,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                     'params_file': str(Path(params_file).resolve()) if params_file else '',
                     'plant_args': ' '.join(extra(plant_args)), 'controller_args': ' '.join(extra(controller_args))}
             # -X faulthandler: a crash of the recorder leaves its Python stack in recorder.log.
-            argv = [sys.executable, '-X', 'faulthandler', '-m', 'flexcart_tools.recorder', '--bag', str(bag_path)]
+            argv = [sys.executable, '-X', 'faulthandler', '-m', 'flexcart_tools.recorder', '--bag', str(bag_path),
+                    '--storage', storage]
             for k, v in meta.items():
                 argv += ['--meta', f'{k}={v!r}' if isinstance(v, float) else f'{k}={v}']
             if namespace:
