@@ -55,8 +55,11 @@ START_TIMEOUT = 5.0      # s wall for the plant to see its readers and publish s
 DRAIN_TIMEOUT = 2.0      # s wall for the last messages to reach the recorder after the plant ends
 JOIN_TIMEOUT = 2.0       # s wall for the executor thread to stop after a failed run
 POLL = 0.01              # s between the watchdog's looks at the handshake
-# Same rule as launcher.DOMAIN_RANGE: ports below the ephemeral range, away from domain 0.
-DOMAIN_RANGE = (20, 101)
+# Away from domain 0, from the launcher's graphs (`flexcart run`: 20..101) and from the test
+# suite's own processes (100..199); a domain with another participant on it is skipped.
+DOMAIN_RANGE = (200, 232)
+DOMAIN_TRIES = 6         # domains tried before giving up
+DOMAIN_PROBE = 0.2       # s wall of listening for other participants on a new domain
 # Plant parameters the rig sets itself.
 RIG_OWNED = {'mode': 'lockstep', 'duration': None, 'wait_subscribers': 2, 'progress': False}
 # Plant parameters declared as integers (every other number is passed as a float).
@@ -95,6 +98,34 @@ def _ros_value(name, value):
     if isinstance(value, (int, float)):
         return int(value) if name in INT_PARAMS else float(value)
     raise RigError(f'plant parameter {name}: unsupported value {value!r}')
+
+
+def _init_context(domain_id: int):
+    context = rclpy.context.Context()
+    saved = os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # read by rcl at init
+    try:
+        rclpy.init(context=context, domain_id=domain_id)
+    finally:
+        if saved is None:
+            os.environ.pop('ROS_AUTOMATIC_DISCOVERY_RANGE', None)
+        else:
+            os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = saved
+    return context
+
+
+def _foreign_nodes(context) -> list[str]:
+    """Names of nodes of other participants seen on the context's domain within DOMAIN_PROBE s."""
+    probe = Node('flexcart_rig_probe', context=context, start_parameter_services=False)
+    try:
+        end = time.monotonic() + DOMAIN_PROBE
+        while True:
+            names = [n for n, _ in probe.get_node_names_and_namespaces() if n != 'flexcart_rig_probe']
+            if names or time.monotonic() >= end:
+                return names
+            time.sleep(0.01)
+    finally:
+        probe.destroy_node()
 
 
 class _Recorder(Node):
@@ -143,19 +174,22 @@ class FlexcartRig:
     """A lockstep plant for the user's nodes. See the module docstring."""
 
     def __init__(self, *, domain_id: int | None = None, executor: str = 'events',
-                 answer_timeout: float = ANSWER_TIMEOUT):
+                 answer_timeout: float = ANSWER_TIMEOUT, start_timeout: float = START_TIMEOUT):
         self.domain_id = pick_domain_id() if domain_id is None else int(domain_id)
         self.answer_timeout = float(answer_timeout)
-        self.context = rclpy.context.Context()
-        saved = os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')
-        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # read by rcl at init
-        try:
-            rclpy.init(context=self.context, domain_id=self.domain_id)
-        finally:
-            if saved is None:
-                os.environ.pop('ROS_AUTOMATIC_DISCOVERY_RANGE', None)
-            else:
-                os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = saved
+        self.start_timeout = float(start_timeout)
+        given = domain_id is not None
+        for attempt in range(1 if given else DOMAIN_TRIES):
+            if attempt:
+                self.domain_id = pick_domain_id()
+            self.context = _init_context(self.domain_id)
+            foreign = [] if given else _foreign_nodes(self.context)
+            if not foreign:
+                break
+            rclpy.shutdown(context=self.context)
+        else:
+            raise RigError(f'no free ROS domain in {DOMAIN_RANGE[0]}..{DOMAIN_RANGE[1]} after {DOMAIN_TRIES} tries '
+                           f'(last: {self.domain_id}, with node {foreign[0]!r} on it)')
         self.executor_kind = executor
         _make_executor(executor, None) if executor not in EXECUTORS else None
         self.executor = None        # the executor of the latest run (one per run)
@@ -311,7 +345,7 @@ class FlexcartRig:
                     wall_last = now
                 if wall_first is None:
                     if watch.first_seen is None:
-                        if now - t0 > START_TIMEOUT:
+                        if now - t0 > self.start_timeout:
                             error = self._start_failure()
                             break
                         continue
@@ -368,7 +402,7 @@ class FlexcartRig:
 
     def _start_failure(self) -> RigError:
         subs = self.recorder.count_subscribers('encoder')
-        return RigError(f'the plant did not start within {START_TIMEOUT:g} s: encoder has {subs} subscriber(s), '
+        return RigError(f'the plant did not start within {self.start_timeout:g} s: encoder has {subs} subscriber(s), '
                         f'it waits for 2 (your controller and the rig\'s recorder): does your node subscribe '
                         'encoder (flexcart_msgs/EncoderCounts)?')
 

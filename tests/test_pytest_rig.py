@@ -1,0 +1,168 @@
+"""The pytest rig for users' controllers: the `flexcart_rig` fixture (plugin of flexcart-tools).
+
+The fixture is used here exactly as a user's test uses it: through the installed `pytest11`
+entry point, nothing imported from the plugin. Expected values are independent of the rig:
+an offline loop written here around the project's Rig class (what the plant node wraps), the
+project's offline `simulate(..., fidelity='rig')` for the PD node, hand-set sample numbers for
+the silent controllers.
+"""
+import time
+
+import numpy as np
+import pytest
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from flexcart_msgs.msg import EncoderCounts, MotorCommand
+
+from flexcart_controller.pd_node import PDControllerNode
+from flexcart_plant.params import load_params
+from flexcart_plant.rig import Rig
+from flexcart_tools.rig_run import RigError
+from flexcart_tools.simulate import simulate
+
+QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+RES = 2.275e-5        # m/count, the rig's encoder
+
+
+class MyPController(Node):
+    """A user-style controller: P on the passive cart, saturated at +-5 V, 500 Hz (every 2nd
+    sample of the 1 kHz plant), answering each controller-tick sample with its number."""
+
+    def __init__(self, context, kp, setpoint, answer_until=None):
+        super().__init__('my_p_controller', context=context)
+        self.kp, self.setpoint, self.answer_until = kp, setpoint, answer_until
+        self.pub = self.create_publisher(MotorCommand, 'motor_command', QOS)
+        self.create_subscription(EncoderCounts, 'encoder', self.on_encoder, QOS)
+
+    def on_encoder(self, msg):
+        if msg.sample % 2:
+            return
+        if self.answer_until is not None and msg.sample > self.answer_until:
+            return                                   # goes silent
+        y = msg.counts[-1] * RES
+        cmd = MotorCommand()
+        cmd.sample = msg.sample
+        cmd.voltage = min(5.0, max(-5.0, self.kp * (self.setpoint - y)))
+        self.pub.publish(cmd)
+
+
+def offline_p_loop(kp, setpoint, seconds, initial_position):
+    """The same P law around the project's Rig, lockstep as the plant node runs it."""
+    rig = Rig(load_params(), dt=0.001, initial_position=initial_position)
+    n = int(round(seconds * 1000))
+    x = [rig.state_vector()[:2].copy()]
+    counts = [rig.encoder_counts().copy()]
+    commands = []
+    u = 0.0
+    for k in range(n):
+        if k % 2 == 0:
+            u = min(5.0, max(-5.0, kp * (setpoint - counts[-1][-1] * RES)))
+            commands.append(u)
+        rig.step(u)
+        x.append(rig.state_vector()[:2].copy())
+        counts.append(rig.encoder_counts().copy())
+    return np.array(x), np.array(counts), np.array(commands)
+
+
+def test_user_p_controller_through_the_rig_equals_an_offline_loop_and_meets_the_spec(flexcart_rig):
+    kp, step, x0 = 20.0, 0.01, 0.05
+    node = MyPController(flexcart_rig.context, kp, step)
+    flexcart_rig.add_node(node)
+    run = flexcart_rig.run(3.0, initial_position=x0)
+
+    x, counts, commands = offline_p_loop(kp, step, 3.0, x0)
+    assert run.t.shape == (3001,) and run.t[-1] == pytest.approx(3.0)
+    assert run.positions.shape == (3001, 2) and run.counts.shape == (3001, 2)
+    assert np.array_equal(run.positions, x)
+    assert np.array_equal(run.counts, counts)
+    assert np.array_equal(run.commands, commands)
+    assert run.commands.shape == (1500,)
+    assert run.positions[0].tolist() == [x0, x0]                 # the plant parameter reached the plant
+    # What the plant put on the motor: the 12-bit D/A of the command (20 V / 4096 per code), with
+    # 0 V before the first step.
+    assert run.voltage[0] == 0.0
+    lsb = 20.0 / 4096
+    assert np.allclose(run.voltage[1::2], np.round(commands / lsb) * lsb, atol=1e-12, rtol=0)
+    assert np.all(np.abs(run.current) < 1.0)
+    # A type-1 loop: the passive cart ends at the step (within a few counts of D/A dead band).
+    assert abs(run.final_value() - step) < 5e-4
+    info = run.stepinfo()
+    assert set(info) == {'RiseTime', 'SettlingTime', 'SettlingMin', 'SettlingMax', 'Overshoot',
+                         'Undershoot', 'Peak', 'PeakTime'}
+    assert 0.0 < info['RiseTime'] < info['SettlingTime'] < 3.0
+    assert run.meets_spec(step) and all(run.spec_checks(step).values())
+    assert not run.meets_spec(2 * step)                         # 50 % steady-state error
+
+
+def test_pd_node_through_the_rig_equals_flexcart_simulate_rig_sample_for_sample(flexcart_rig):
+    kp, kd, step = 20.0, 1.0, 0.01
+    node = PDControllerNode(context=flexcart_rig.context, parameter_overrides=[
+        _param('kp', kp), _param('kd', kd), _param('setpoint', step)])
+    flexcart_rig.add_node(node)
+    run = flexcart_rig.run(2.0)
+    sim = simulate(load_params(), kp, kd, setpoint=step, duration=2.0, fidelity='rig')
+    assert np.array_equal(run.counts, sim.counts)
+    assert np.array_equal(run.positions, sim.position)
+    assert np.array_equal(run.current, sim.current)
+    assert np.array_equal(run.voltage, sim.voltage)
+    assert np.array_equal(run.commands, sim.command[run.tick_samples])
+    assert np.array_equal(run.tick_samples, np.arange(0, 2000, 2))
+
+
+def test_silent_user_controller_fails_fast_naming_the_sample_it_waited_for(flexcart_rig):
+    node = MyPController(flexcart_rig.context, 20.0, 0.01, answer_until=10)   # answers 0..10, then not
+    flexcart_rig.add_node(node)
+    t0 = time.monotonic()
+    with pytest.raises(RigError, match=r'did not answer sample 12 \(t = 0\.0120 s\) within 0\.5 s') as err:
+        flexcart_rig.run(1.0, answer_timeout=0.5)
+    assert 'last answered: 10' in str(err.value)
+    # The rig's watchdog, not the plant's own 60 s start-up / 5 s lockstep timeout, ended it.
+    assert time.monotonic() - t0 < 20.0
+
+
+def test_controller_that_never_answers_fails_on_sample_0(flexcart_rig):
+    node = MyPController(flexcart_rig.context, 20.0, 0.01, answer_until=-1)
+    flexcart_rig.add_node(node)
+    with pytest.raises(RigError, match=r'did not answer sample 0 .*last answered: none'):
+        flexcart_rig.run(1.0, answer_timeout=0.5)
+
+
+def test_rig_refuses_unknown_plant_parameter_and_a_second_commanding_node(flexcart_rig):
+    flexcart_rig.add_node(MyPController(flexcart_rig.context, 20.0, 0.01))
+    with pytest.raises(RigError, match='unknown plant parameter.*no_such_thing'):
+        flexcart_rig.run(0.1, no_such_thing=1.0)
+    with pytest.raises(RigError, match='set by the rig'):
+        flexcart_rig.run(0.1, mode='realtime')
+    with pytest.raises(RigError, match='plant: parameter masses'):
+        flexcart_rig.run(0.1, masses=[0.96, -1.0])
+    second = Node('second_writer', context=flexcart_rig.context)
+    second.create_publisher(MotorCommand, 'motor_command', QOS)
+    flexcart_rig.add_node(second)
+    with pytest.raises(RigError, match='2 publishers of motor_command'):
+        flexcart_rig.run(0.1)
+
+
+def test_rig_refuses_a_node_of_another_context(flexcart_rig):
+    import rclpy
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=flexcart_rig.domain_id)
+    try:
+        node = Node('elsewhere', context=ctx)
+        with pytest.raises(RigError, match='context=flexcart_rig.context'):
+            flexcart_rig.add_node(node)
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
+def test_two_runs_in_one_test_each_start_from_the_initial_state(flexcart_rig):
+    flexcart_rig.add_node(MyPController(flexcart_rig.context, 20.0, 0.01))
+    a = flexcart_rig.run(0.5)
+    b = flexcart_rig.run(0.5)
+    assert np.array_equal(a.positions, b.positions) and np.array_equal(a.commands, b.commands)
+
+
+def _param(name, value):
+    from rclpy.parameter import Parameter
+    return Parameter(name, value=value)
