@@ -166,3 +166,30 @@ def test_two_runs_in_one_test_each_start_from_the_initial_state(flexcart_rig):
 def _param(name, value):
     from rclpy.parameter import Parameter
     return Parameter(name, value=value)
+
+
+class Raising(MyPController):
+    def on_encoder(self, msg):
+        if msg.sample == 6:
+            raise ZeroDivisionError('my bug at sample 6')
+        super().on_encoder(msg)
+
+
+def test_exception_in_the_users_callback_fails_the_run_with_it(flexcart_rig):
+    flexcart_rig.add_node(Raising(flexcart_rig.context, 20.0, 0.01))
+    with pytest.raises(RigError, match='callback raised.*ZeroDivisionError: my bug at sample 6'):
+        flexcart_rig.run(0.5)
+
+
+def test_library_use_without_the_fixture_single_threaded_executor_gives_the_same_run():
+    from flexcart_tools.rig_harness import FlexcartRig
+    runs = []
+    for executor in ('single', 'events'):
+        rig = FlexcartRig(executor=executor)
+        try:
+            rig.add_node(MyPController(rig.context, 20.0, 0.01))
+            runs.append(rig.run(0.3))
+        finally:
+            rig.close()
+    a, b = runs
+    assert np.array_equal(a.positions, b.positions) and np.array_equal(a.commands, b.commands)

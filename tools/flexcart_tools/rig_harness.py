@@ -6,9 +6,11 @@
     run = rig.run(5.0, initial_position=0.0) # plant parameters as keyword arguments
     rig.close()
 
-`run()` composes the project's PlantNode (lockstep, duration = seconds) and a recorder node into
-the executor that already serves the user's nodes; they talk over the real topics (`encoder`,
-`plant_state`, `/clock`, `motor_command`). The plant publishes each controller-tick sample k
+`run()` composes the project's PlantNode (lockstep, duration = seconds, a node name of its own
+per run) and a recorder node with the user's nodes in one executor (an rclpy EventsExecutor by
+default, made at the first run and kept; `executor='single'` for the SingleThreadedExecutor),
+spun in a thread of its own; they talk over the real topics (`encoder`, `plant_state`, `/clock`,
+`motor_command`). The nodes share the executor, so neither node's direct_wait fast path is used. The plant publishes each controller-tick sample k
 and waits for the MotorCommand with sample == k, so the run is deterministic whatever the wall
 clock does. The recorder takes what went over the wire; `rig_run.assemble_run` turns it into
 numpy arrays (`rig_run.RigRun`).
@@ -249,6 +251,10 @@ class FlexcartRig:
 
     def _check_writers(self, when: str) -> None:
         cmd = self.recorder.get_publishers_info_by_topic('motor_command')
+        end = time.monotonic() + 0.5
+        while not cmd and time.monotonic() < end:     # a publisher just created may take a moment
+            time.sleep(0.01)
+            cmd = self.recorder.get_publishers_info_by_topic('motor_command')
         mine = [i for i in cmd if (i.node_name, i.node_namespace) in self._user_names()]
         if not cmd:
             raise RigError('no node publishes motor_command: add your controller with flexcart_rig.add_node(node) '
@@ -307,9 +313,10 @@ class FlexcartRig:
         drained = threading.Event()
 
         def spin():
-            # Every executor call of the run in this one thread, on an executor of the run's own
-            # (rclpy 7.1's EventsExecutor was seen to busy-loop in its timer thread when a second
-            # run was spun from another thread on the executor of the first).
+            # Every executor call of the run in this thread. The executor is the rig's (made at
+            # the first run, kept for the next ones), and it is spun with a finite timeout:
+            # rclpy 7.1.5's EventsExecutor.spin_until_future_complete(future) without one never
+            # runs a timer (here: the plant's start-up watchdog, so the plant never starts).
             executor = self.executor
             if executor is None:
                 executor = self.executor = _make_executor(self.executor_kind, self.context)
@@ -424,6 +431,16 @@ class FlexcartRig:
     def close(self) -> None:
         """Destroy the rig's nodes and the user's, and shut the Context down."""
         if not self._broken:
+            if self.executor is not None:
+                for node in list(self._in_executor):
+                    try:
+                        self.executor.remove_node(node)
+                    except Exception:
+                        pass
+                try:
+                    self.executor.shutdown(timeout_sec=1.0)
+                except Exception:
+                    pass
             for node in [self.recorder, self.clock_reader] + self.nodes:
                 try:
                     node.destroy_node()
