@@ -170,13 +170,15 @@ def test_row8_stamp_sec_minus_2_31_is_refused_and_the_bag_stays_sane(h, tmp_path
     assert all(s.commanded_voltage == 1.0 for s in states if not s.command_timed_out)
     # The recorder writes such a message with the last sane bag time: start/end stay the run's.
     from rclpy.serialization import serialize_message
-    from flexcart_tools.recorder import BagRecorder
-    rec = BagRecorder(tmp_path / 'bag')
-    conn = rec.add_topic('/motor_command', 'flexcart_msgs/msg/MotorCommand')
+    from flexcart_tools.recorder import BagWriter, _Orderer
+    writer = BagWriter(tmp_path / 'bag')
+    rec = _Orderer(writer, lambda topic, timeout: {})      # the recorder's path: ordering, then the writer
+    rec.msgtypes['/motor_command'] = 'flexcart_msgs/msg/MotorCommand'
     t0 = time.time_ns()
     for m in (cmd(0.5, t_ns=t0), bad, cmd(0.5, t_ns=t0 + 10**6), future, cmd(0.5, t_ns=t0 + 2 * 10**6)):
-        rec.write(conn, serialize_message(m))
-    rec.close()
+        rec.add(0, '/motor_command', serialize_message(m), {}, time.monotonic())
+    rec.release(time.monotonic(), final=True)
+    writer.close()
     import yaml
     info = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
     assert info['starting_time']['nanoseconds_since_epoch'] == t0
