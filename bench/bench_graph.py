@@ -14,6 +14,7 @@ lost (sample gaps), CPU per process.
     python bench/bench_graph.py [--lockstep-seconds 10] [--repeats 3] [--realtime-seconds 60]
 """
 import argparse
+import subprocess
 import sys
 import tempfile
 import time
@@ -27,6 +28,149 @@ from flexcart_tools.bags import load_run  # noqa: E402
 from flexcart_tools.launcher import run_graph  # noqa: E402
 
 KP, KD, STEP = 20.0, 1.0, 0.01
+
+
+# ---------------------------------------------------------------- the floor (bare ping-pong)
+# One node publishes EncoderCounts k and waits for the MotorCommand answering k; the other
+# answers each at once. Reliable QoS depth 10, `spin_once` loops, in the Fast DDS profile and
+# environment the graph runs in (each case in a process of its own, started like the nodes).
+FLOOR_ROUND_TRIPS, FLOOR_WARMUP = 3000, 300
+FLOOR_EXECUTORS = ('single', 'events')
+_STOP_SAMPLE = 2**63
+
+
+def _floor_executor(kind: str, context=None):
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    from rclpy.executors import SingleThreadedExecutor
+    return SingleThreadedExecutor(context=context)
+
+
+def _floor_worker(role: str, kind: str, n: int, warmup: int) -> int:
+    """role: 'ping' (prints 'floor <s per round trip>'), 'pong', or 'both' (one process)."""
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from flexcart_msgs.msg import EncoderCounts, MotorCommand
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+    rclpy.init()
+    ex = _floor_executor(kind)
+    nodes, done = [], {'last': -1, 'stop': False}
+    if role in ('pong', 'both'):
+        pong = Node('floor_pong')
+        pub_c = pong.create_publisher(MotorCommand, 'floor_command', qos)
+
+        def answer(msg):
+            if msg.sample == _STOP_SAMPLE:
+                done['stop'] = True
+                return
+            cmd = MotorCommand()
+            cmd.header.stamp = msg.header.stamp
+            cmd.sample = msg.sample
+            pub_c.publish(cmd)
+        pong.create_subscription(EncoderCounts, 'floor_encoder', answer, qos)
+        nodes.append(pong)
+    if role in ('ping', 'both'):
+        ping = Node('floor_ping')
+        pub_e = ping.create_publisher(EncoderCounts, 'floor_encoder', qos)
+
+        def got(msg):
+            done['last'] = msg.sample
+        sub = ping.create_subscription(MotorCommand, 'floor_command', got, qos)
+        nodes.append(ping)
+    for node in nodes:
+        ex.add_node(node)
+    try:
+        if role == 'pong':
+            while not done['stop']:
+                ex.spin_once(timeout_sec=0.1)
+            return 0
+        t_match = time.monotonic() + 30.0
+        while pub_e.get_subscription_count() < 1 or sub.get_publisher_count() < 1:
+            ex.spin_once(timeout_sec=0.01)
+            if time.monotonic() > t_match:
+                print('floor: no match within 30 s', flush=True)
+                return 1
+        enc = EncoderCounts()
+        enc.counts = [0, 0]
+        t0 = None
+        for k in range(warmup + n):
+            if k == warmup:
+                t0 = time.perf_counter()
+            enc.sample = k
+            pub_e.publish(enc)
+            sent = time.monotonic()
+            while done['last'] != k:
+                ex.spin_once(timeout_sec=0.1)
+                if time.monotonic() - sent > 0.5:   # lost to a late match in the warm-up: again
+                    pub_e.publish(enc)
+                    sent = time.monotonic()
+        print(f'floor {(time.perf_counter() - t0) / n!r}', flush=True)
+        enc.sample = _STOP_SAMPLE
+        pub_e.publish(enc)
+        from rclpy.duration import Duration
+        pub_e.wait_for_all_acked(Duration(seconds=1.0))
+        return 0
+    finally:
+        for node in nodes:
+            ex.remove_node(node)
+            node.destroy_node()
+        ex.shutdown()
+        rclpy.try_shutdown()
+
+
+def floor_once(kind: str, processes: int, shared_memory: bool, n: int, warmup: int) -> float:
+    """s per round trip of one ping-pong run (processes 1 or 2), in the graph's environment."""
+    from flexcart_tools import rosenv
+    from flexcart_tools.launcher import pick_domain_id
+    with tempfile.TemporaryDirectory(prefix='flexcart-floor-') as d:
+        profiles = rosenv.fastdds_profiles_file(Path(d), shared_memory)
+        env = rosenv.child_environment(ROS_DOMAIN_ID=str(pick_domain_id()), PYTHONUNBUFFERED='1',
+                                       RMW_FASTRTPS_PUBLICATION_MODE='SYNCHRONOUS',
+                                       FASTRTPS_DEFAULT_PROFILES_FILE=str(profiles),
+                                       FASTDDS_DEFAULT_PROFILES_FILE=str(profiles),
+                                       ROS_LOG_DIR=d)
+        argv = [sys.executable, str(Path(__file__).resolve()), '--floor-worker']
+        common = [kind, str(n), str(warmup)]
+        pong = None
+        if processes == 2:
+            pong = subprocess.Popen(argv + ['pong'] + common, env=env, stdout=subprocess.DEVNULL)
+        try:
+            out = subprocess.run(argv + ['ping' if pong else 'both'] + common, env=env, capture_output=True,
+                                 text=True, timeout=300)
+        finally:
+            if pong is not None:
+                try:
+                    pong.wait(5)
+                except subprocess.TimeoutExpired:
+                    pong.kill()
+                    pong.wait()
+        for line in out.stdout.splitlines():
+            if line.startswith('floor '):
+                return float(line.split()[1])
+        raise RuntimeError(f'floor run failed ({kind}, {processes} proc): {out.stdout[-500:]} {out.stderr[-2000:]}')
+
+
+def floor(repeats: int, n: int, warmup: int) -> dict:
+    """(executor, processes, transport) -> median s per round trip; runs interleaved."""
+    cases = [(k, 2, 'udp') for k in FLOOR_EXECUTORS] + [(k, 2, 'shm') for k in FLOOR_EXECUTORS] \
+        + [(k, 1, 'udp') for k in FLOOR_EXECUTORS]
+    runs = {c: [] for c in cases}
+    for _ in range(repeats):
+        for c in cases:
+            runs[c].append(floor_once(c[0], c[1], c[2] == 'shm', n, warmup))
+    out = {}
+    names = {'single': 'SingleThreadedExecutor', 'events': 'EventsExecutor'}
+    for c in cases:
+        med = float(np.median(runs[c]))
+        out[c] = med
+        where = '2 processes' if c[1] == 2 else '1 process  '
+        tr = {'udp': 'UDP (the graph\'s profile)', 'shm': 'shared memory'}[c[2]] if c[1] == 2 else 'one participant'
+        print(f'  {names[c[0]]:>22}, {where}, {tr:>25}: median {1e3 * med:.3f} ms per round trip '
+              f'= {2e-3 / med:.2f}x as a 500 Hz lockstep (runs: '
+              + ', '.join(f'{1e3 * x:.3f}' for x in runs[c]) + ' ms)')
+    return out
 
 
 def compute_cost(ticks: int = 5000) -> float:
@@ -72,29 +216,43 @@ def plant_side_costs(n: int = 3000) -> dict:
         rclpy.shutdown()
 
 
-def lockstep(seconds: float, bag_dir: Path | None, repeats: int) -> float | None:
+def lockstep(seconds: float, bag_dir: Path | None, repeats: int, executor: str | None = None) -> float | None:
     speeds = []
+    label = ('with' if bag_dir else 'without') + ' recorder' + (f', {executor} executor' if executor else '')
     for i in range(repeats):
-        bag = bag_dir / f'lockstep-{i}' if bag_dir else None
-        r = run_graph(KP, KD, STEP, seconds, mode='lockstep', bag=bag, progress=False)
+        bag = bag_dir / f'lockstep-{executor or "default"}-{i}' if bag_dir else None
+        env = {'FLEXCART_EXECUTOR': executor} if executor else {}
+        r = run_graph(KP, KD, STEP, seconds, mode='lockstep', bag=bag, progress=False,
+                      node_env={'plant': env, 'controller': env} if env else None)
         if not r.ok:
             print(f'  lockstep run failed: {r.failed}: {r.message}')
             return None
         speed = r.sim_time / r.sim_wall_time
         speeds.append(speed)
+        STARTUP.append((r.startup_time, r.shutdown_time))
         ticks = r.sim_time * 500
         cpu = ', '.join(f'{k} {v:.2f} s ({100 * v / r.wall_time:.0f} %)' for k, v in r.cpu_seconds.items())
-        print(f'  {"with" if bag else "without"} recorder: {r.sim_time:g} sim s in {r.sim_wall_time:.2f} wall s '
+        print(f'  {label}: {r.sim_time:g} sim s in {r.sim_wall_time:.2f} wall s '
               f'(first to last sample) = {speed:.2f}x real time; {1e3 * r.sim_wall_time / ticks:.3f} ms wall per '
-              f'controller tick; {r.wall_time:.2f} s with start-up and shutdown')
-        print(f'    CPU (incl. start-up ~0.5 s each): {cpu}')
+              f'controller tick; start-up (run_graph to the first sample) {r.startup_time:.2f} s, shutdown '
+              f'(last sample to every process gone) {r.shutdown_time:.2f} s')
+        print(f'    CPU (incl. start-up): {cpu}')
         if bag:
             d = load_run(bag)
             print(f'    bag: {d.samples}, complete {d.complete}, problems {d.problems or "none"}')
     median = float(np.median(speeds))
-    print(f'  => {"with" if bag_dir else "without"} recorder: median {median:.2f}x real time '
+    print(f'  => {label}: median {median:.2f}x real time '
           f'(min {min(speeds):.2f}x, max {max(speeds):.2f}x, {repeats} runs)')
+    RESULTS[label] = median
     return median
+
+
+STARTUP: list = []     # (start-up s, shutdown s) of every graph run
+RESULTS: dict = {}     # graph figure -> median speed (x real time)
+
+
+def load() -> str:
+    return 'load average ' + ' '.join(Path('/proc/loadavg').read_text().split()[:3])
 
 
 def _period_stats(stamps_s: np.ndarray, nominal: float) -> str:
@@ -105,7 +263,7 @@ def _period_stats(stamps_s: np.ndarray, nominal: float) -> str:
             f'max period {1e3 * dt.max():.1f} ms')
 
 
-def realtime(seconds: float, bag: Path) -> None:
+def realtime(seconds: float, bag: Path, floor_rt: float) -> None:
     r = run_graph(KP, KD, STEP, seconds, mode='realtime', bag=bag, progress=False)
     if not r.ok:
         print(f'  realtime run failed: {r.failed}: {r.message}')
@@ -122,7 +280,9 @@ def realtime(seconds: float, bag: Path) -> None:
     stamp_of = dict(zip(enc['sample'].tolist(), enc['t'].tolist()))
     ages = np.array([tc - stamp_of[k] for tc, k in zip(cmd['t'][c_mask], cmd['sample'][c_mask]) if k in stamp_of])
     print(f'  encoder-to-command age: p50 {1e3 * np.percentile(ages, 50):.3f} ms, '
-          f'p99 {1e3 * np.percentile(ages, 99):.3f} ms, max {1e3 * ages.max():.3f} ms')
+          f'p99 {1e3 * np.percentile(ages, 99):.3f} ms, max {1e3 * ages.max():.3f} ms; p50 = '
+          f'{np.percentile(ages, 50) / floor_rt:.1f} and p99 = {np.percentile(ages, 99) / floor_rt:.1f} '
+          f'two-process EventsExecutor floor round trips')
     for name, s in (('encoder', enc['sample']), ('plant_state', st['sample'])):
         expected = int(s[-1] - s[0] + 1)
         print(f'  lost {name}: {expected - s.size} of {expected} (recorder side)')
@@ -133,32 +293,55 @@ def realtime(seconds: float, bag: Path) -> None:
 
 
 def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == '--floor-worker':
+        role, kind, n, warmup = sys.argv[2:6]
+        return _floor_worker(role, kind, int(n), int(warmup))
     ap = argparse.ArgumentParser()
     ap.add_argument('--lockstep-seconds', type=float, default=10.0)
     ap.add_argument('--repeats', type=int, default=3)
     ap.add_argument('--realtime-seconds', type=float, default=60.0)
+    ap.add_argument('--floor-round-trips', type=int, default=FLOOR_ROUND_TRIPS)
+    ap.add_argument('--executors', nargs='+', default=['events', 'single'],
+                    help='node executors to run the lockstep graph with (FLEXCART_EXECUTOR)')
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix='flexcart-bench-graph-'))
+    print(f'start: {load()} (2 cores)')
+    print(f'floor: bare ping-pong of EncoderCounts/MotorCommand, {args.floor_round_trips} round trips after '
+          f'{FLOOR_WARMUP} warm-up, median of {args.repeats} runs each:')
+    fl = floor(args.repeats, args.floor_round_trips, FLOOR_WARMUP)
     cost = compute_cost()
     print(f'pure compute per controller tick (2 rig steps + PD): {1e6 * cost:.1f} us '
           f'(alone it would run {2e-3 / cost:.0f}x real time)')
     plant = plant_side_costs()
     print('plant, per sample, in this process: ' + ', '.join(f'{k} {1e6 * v:.1f} us' for k, v in plant.items()))
     if args.lockstep_seconds > 0:
-        print('lockstep 1 kHz / 500 Hz:')
-        lockstep(args.lockstep_seconds, None, args.repeats)
-        median = lockstep(args.lockstep_seconds, tmp, args.repeats)
-        if median:
-            tick = 2e-3 / median
-            own = 2 * sum(plant.values()) + cost / 2
-            print(f'  where a controller tick goes (with recorder, median): {1e3 * tick:.3f} ms wall; the '
-                  f'plant\'s own Python for 2 samples + the PD {1e3 * own:.3f} ms; the rest '
-                  f'({1e3 * (tick - own):.3f} ms) is middleware: 10 deliveries a tick (encoder x2 to 2 '
-                  f'readers, plant_state x2, /clock x2 readers, motor_command x2 readers) and the '
-                  f'wake-ups of 3 processes sharing 2 cores')
+        print('lockstep 1 kHz / 500 Hz (separate processes):')
+        for executor in args.executors:
+            lockstep(args.lockstep_seconds, None, args.repeats, executor)
+            median = lockstep(args.lockstep_seconds, tmp, args.repeats, executor)
+            if median:
+                tick = 2e-3 / median
+                own = 2 * sum(plant.values()) + cost / 2
+                print(f'  where a controller tick goes (with recorder, median): {1e3 * tick:.3f} ms wall; the '
+                      f'plant\'s own Python for 2 samples + the PD {1e3 * own:.3f} ms; the rest '
+                      f'({1e3 * (tick - own):.3f} ms) is middleware: 10 deliveries a tick (encoder x2 to 2 '
+                      f'readers, plant_state x2, /clock x2 readers, motor_command x2 readers) and the '
+                      f'wake-ups of 3 processes sharing 2 cores')
+        if STARTUP:
+            ups, downs = zip(*STARTUP)
+            print(f'  start-up, run_graph to the first plant sample: median {np.median(ups):.2f} s '
+                  f'(min {min(ups):.2f}, max {max(ups):.2f}, {len(ups)} runs); shutdown, last sample to every '
+                  f'process gone: median {np.median(downs):.2f} s (max {max(downs):.2f})')
+        print(f'graph speed as a share of the floor (floor speed = 2 ms / round trip), {load()}:')
+        for label, speed in RESULTS.items():
+            parts = []
+            for (kind, procs, tr), rt in fl.items():
+                parts.append(f'{speed / (2e-3 / rt):.2f} of {kind} {procs}p {tr}')
+            print(f'  {label}: {speed:.2f}x = ' + ', '.join(parts))
     if args.realtime_seconds > 0:
         print(f'realtime {args.realtime_seconds:g} s:')
-        realtime(args.realtime_seconds, tmp / 'realtime')
+        realtime(args.realtime_seconds, tmp / 'realtime', fl[('events', 2, 'udp')])
+    print(f'end: {load()}')
     return 0
 
 

@@ -53,6 +53,8 @@ class RunResult:
     message: str = ''
     cpu_seconds: dict = field(default_factory=dict)   # node -> user + system CPU s (sampled)
     sim_wall_time: float = 0.0  # s from the plant's first sample to its last (no start-up/shutdown)
+    startup_time: float = 0.0   # s from run_graph's call to the plant's first sample (loop closed)
+    shutdown_time: float = 0.0  # s from the plant's last sample to every process gone
 
     @property
     def ok(self) -> bool:
@@ -210,6 +212,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     off by default, because a SIGKILLed node can then silence its peers for seconds).
     Raises FlexcartError on bad arguments or when a node fails (naming it); returns RunResult.
     """
+    t_call = time.monotonic()
     for name, value in (('kp', kp), ('kd', kd), ('setpoint', setpoint), ('duration', duration),
                         ('tau', tau)):
         if not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -381,6 +384,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
             if name in procs:
                 procs[name].sample_cpu()
                 codes[name] = procs[name].stop()
+    t_gone = time.monotonic()
     if failed is None:
         for name in ('controller', 'recorder'):
             if codes.get(name, 0) != 0:
@@ -389,6 +393,10 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     result = RunResult(bag_path, codes, domain_id, mode, float(duration), sim_time, wall_time, log_dir,
                        failed, message, {name: p.cpu for name, p in procs.items()},
                        _sim_phase(procs.get('plant')))
+    plant = procs.get('plant')
+    if plant is not None and plant.first_progress is not None:
+        result.startup_time = plant.first_progress - t_call
+        result.shutdown_time = t_gone - plant.last_progress
     return result
 
 

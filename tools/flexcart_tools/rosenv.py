@@ -151,9 +151,31 @@ def ensure_environment() -> None:
     os.execve(sys.executable, sys.orig_argv, environment())
 
 
-def child_environment(**overrides: str) -> dict[str, str]:
-    """The environment for a node or recorder process started by the tools."""
+def bootstrapped_ld_path(existing: str | None) -> str | None:
+    """LD_LIBRARY_PATH as the ROS wheels' bootstrapper (ros_wheels_bootstrapper, run from a .pth
+    file at every start of the venv's Python) would build it for this venv: `existing`, the
+    venv's lib/ and every site-packages/ros_*.libs. None when the venv has no such folders (no
+    ROS wheels: let the bootstrapper do its own thing)."""
+    site = VENV / PY_SITE
+    libs = sorted(str(p.resolve()) for p in site.glob('ros_*.libs') if p.is_dir()) if site.is_dir() else []
+    if not libs:
+        return None
+    return _join(libs + [str(VENV / 'lib')], existing)
+
+
+def child_environment(bootstrapped: bool = True, **overrides: str) -> dict[str, str]:
+    """The environment for a node or recorder process started by the tools.
+
+    bootstrapped: give the child the library path the ROS wheels' bootstrapper would compute and
+    its guard variable, so the child's Python does not re-exec itself once at start-up (one
+    interpreter start fewer per process: measured in bench/bench_startup.py). Only for children
+    that run this venv's Python (the node executables and the recorder)."""
     env = environment()
+    if bootstrapped:
+        ld = bootstrapped_ld_path(env.get('LD_LIBRARY_PATH'))
+        if ld is not None:
+            env['LD_LIBRARY_PATH'] = ld
+            env[BOOTSTRAP_GUARD] = '1'
     env.update({k: str(v) for k, v in overrides.items()})
     return env
 

@@ -10,6 +10,7 @@ destroying the node afterwards crashed in destroy_publisher (SIGSEGV) about once
 """
 from __future__ import annotations
 
+import os
 import sys
 
 import rclpy
@@ -20,20 +21,36 @@ from .node_entry import record_signals
 from .node_params import NodeConfigError
 
 
+EXECUTORS = ('events', 'single')
+DEFAULT_EXECUTOR = 'events'
+
+
+def make_executor(kind: str | None = None):
+    """The executor the node executables spin: FLEXCART_EXECUTOR = 'events' (default,
+    rclpy.experimental.EventsExecutor) or 'single' (rclpy.executors.SingleThreadedExecutor)."""
+    kind = kind or os.environ.get('FLEXCART_EXECUTOR') or DEFAULT_EXECUTOR
+    if kind == 'single':
+        return SingleThreadedExecutor()
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    raise NodeConfigError(f'FLEXCART_EXECUTOR must be one of {", ".join(EXECUTORS)}, got {kind!r}')
+
+
 def run_node(factory, prog: str, args=None) -> int:
     """Create the node with factory() and spin it until a signal or node.finished; exit code."""
     stop = record_signals()     # also when started as `python -m` (not through node_entry)
     if stop:
         return 0
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
+    node = executor = None
     try:
         try:
             node = factory()
+            executor = make_executor()
         except NodeConfigError as exc:
             print(f'{prog}: error: {exc}', file=sys.stderr, flush=True)
             return 2
-        executor = SingleThreadedExecutor()
         executor.add_node(node)
         finished = getattr(node, 'finished', None)   # the plant ends after `duration`
         # spin_once in a loop, not spin_until_future_complete: with a 1 kHz timer the latter grows
@@ -45,6 +62,11 @@ def run_node(factory, prog: str, args=None) -> int:
             return int(finished.result() or 0)
         return 0
     finally:
+        if executor is not None:
+            # Before the node goes: the EventsExecutor holds callbacks on the node's entities.
+            if node is not None:
+                executor.remove_node(node)
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
