@@ -5,9 +5,11 @@ call it). Processes: the recorder (if a bag is asked for), the PD controller and
 each the installed executable with `--ros-args -p name:=value ...`, in the environment of
 `rosenv.child_environment()` on an isolated ROS domain unless one is given.
 
-Order: recorder first (it prints `recorder: ready`), then controller, then plant. The plant
+Order: recorder, controller and plant start at once (imports and discovery overlap). The plant
 waits until its topics have the expected subscribers (`wait_subscribers`), the controller until
-`motor_command` has them, so no sample is published before every reader is matched.
+`motor_command` has them, so no sample is published before every reader is matched; with a
+recorder the plant also waits at its start gate until the recorder has matched the controller's
+motor_command (node_main.wait_start_gate).
 The plant ends the run itself after `duration` (lockstep and realtime); then the controller and
 the recorder are stopped with SIGINT, then SIGTERM, then SIGKILL if they do not go.
 """
@@ -27,6 +29,7 @@ from pathlib import Path
 
 from . import rosenv
 from .rosenv import fastdds_profiles_file
+START_GATE = 'FLEXCART_START_GATE'    # = flexcart_plant.node_main.START_GATE
 from .errors import FlexcartError
 
 PLANT_EXE = rosenv.WS_INSTALL / 'flexcart_plant' / 'lib' / 'flexcart_plant' / 'plant_node'
@@ -54,6 +57,7 @@ class RunResult:
     cpu_seconds: dict = field(default_factory=dict)   # node -> user + system CPU s (sampled)
     sim_wall_time: float = 0.0  # s from the plant's first sample to its last (no start-up/shutdown)
     startup_time: float = 0.0   # s from run_graph's call to the plant's first sample (loop closed)
+    startup_events: dict = field(default_factory=dict)  # 'node: event' -> s after run_graph's call
     shutdown_time: float = 0.0  # s from the plant's last sample to every process gone
 
     @property
@@ -89,6 +93,8 @@ def parse_plant_arg(item: str) -> tuple[str, str]:
     return name, value
 
 
+# Lines whose first appearance the start-up breakdown times (RunResult.startup_events).
+STARTUP_MARKERS = ('plant up', 'PD up', 'recorder: ready', 'recorder: matched')
 NODE_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
@@ -110,8 +116,11 @@ def popen_holding_stop_signals(argv: list[str], **kwargs) -> subprocess.Popen:
 class _Proc:
     """A child process with its output logged to a file and scanned for progress."""
 
-    def __init__(self, name: str, argv: list[str], env: dict, log_dir: Path, node: bool = False):
+    def __init__(self, name: str, argv: list[str], env: dict, log_dir: Path, node: bool = False,
+                 pass_fds: tuple = ()):
         self.name = name
+        self.started = time.monotonic()
+        self.seen: dict[str, float] = {}   # start-up marker -> time.monotonic() it was first seen
         self.log_path = log_dir / f'{name}.log'
         self.log = open(self.log_path, 'w')
         self.progress = 0.0
@@ -121,7 +130,7 @@ class _Proc:
         self.matched: set[str] = set()   # recorder: topics it reported matched
         start = popen_holding_stop_signals if node else subprocess.Popen
         self.popen = start(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                           text=True, bufsize=1, start_new_session=True)
+                           text=True, bufsize=1, start_new_session=True, pass_fds=pass_fds)
         self.thread = threading.Thread(target=self._pump, daemon=True)
         self.thread.start()
         self.cpu = 0.0
@@ -153,6 +162,9 @@ class _Proc:
                     self.first_progress = now
                 self.last_progress = now
                 continue
+            for marker in STARTUP_MARKERS:
+                if marker in line and marker not in self.seen:
+                    self.seen[marker] = time.monotonic()
             if line.startswith('recorder: ready'):
                 self.ready.set()
             elif line.startswith('recorder: matched '):
@@ -314,33 +326,47 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
             if namespace:
                 argv += ['--namespace', namespace]
             procs['recorder'] = _Proc('recorder', wrap('recorder', argv), env_of('recorder'), log_dir)
-            t0 = time.monotonic()
-            while not procs['recorder'].ready.wait(0.1):
-                if procs['recorder'].poll() is not None or time.monotonic() - t0 > READY_TIMEOUT:
-                    failed = 'recorder'
-                    message = procs['recorder'].last_line() or 'did not get ready'
-                    raise _Abort()
         procs['controller'] = _Proc('controller', wrap('controller', [str(CONTROLLER_EXE)]
                                                        + ros_args(ctl_params, extra(controller_args))),
                                     env_of('controller'), log_dir, node=True)
+        # All three start at once (their imports and discovery overlap). The plant waits for its
+        # own readers (wait_subscribers) and the controller holds its lockstep commands until
+        # motor_command has its readers; the controller's motor_command -> recorder match the
+        # plant cannot see, so with a recorder the plant is created but does not spin until the
+        # launcher opens its start gate (node_main.wait_start_gate), once the recorder reported
+        # that match. (Discovery can take seconds on a loaded machine, and a realtime run would
+        # otherwise miss its first commands in the bag.)
+        gate_r = gate_w = None
+        plant_env = env_of('plant')
         if recording:
-            # The plant waits for its own readers (wait_subscribers); the controller's
-            # motor_command -> recorder match it cannot see. Discovery can take seconds on a
-            # loaded machine, and a realtime run would then miss its first commands in the bag.
+            gate_r, gate_w = os.pipe()
+            plant_env[START_GATE] = str(gate_r)
+        try:
+            procs['plant'] = _Proc('plant', wrap('plant', [str(PLANT_EXE)] + ros_args(plant_params, extra(plant_args))),
+                                   plant_env, log_dir, node=True, pass_fds=(gate_r,) if recording else ())
+        finally:
+            if gate_r is not None:
+                os.close(gate_r)
+        if recording:
             command_topic = '/' + '/'.join(x for x in (namespace.strip('/'), 'motor_command') if x)
             t0 = time.monotonic()
-            while command_topic not in procs['recorder'].matched:
-                if procs['controller'].poll() is not None:
-                    failed = 'controller'
-                    message = procs['controller'].last_line() or 'exited at start-up'
-                    raise _Abort()
-                if procs['recorder'].poll() is not None or time.monotonic() - t0 > READY_TIMEOUT:
-                    failed = 'recorder'
-                    message = procs['recorder'].last_line() or f'did not match {command_topic} within {READY_TIMEOUT:g} s'
-                    raise _Abort()
-                time.sleep(0.02)
-        procs['plant'] = _Proc('plant', wrap('plant', [str(PLANT_EXE)] + ros_args(plant_params, extra(plant_args))),
-                               env_of('plant'), log_dir, node=True)
+            try:
+                while command_topic not in procs['recorder'].matched:
+                    for name in ('controller', 'plant'):
+                        if procs[name].poll() is not None:
+                            failed = name
+                            message = procs[name].last_line() or 'exited at start-up'
+                            raise _Abort()
+                    if procs['recorder'].poll() is not None or time.monotonic() - t0 > READY_TIMEOUT:
+                        failed = 'recorder'
+                        message = procs['recorder'].last_line() or (
+                            f'did not match {command_topic} within {READY_TIMEOUT:g} s'
+                            if procs['recorder'].ready.is_set() else 'did not get ready')
+                        raise _Abort()
+                    time.sleep(0.005)
+                os.write(gate_w, b'1')
+            finally:
+                os.close(gate_w)
         plant = procs['plant']
         t_start = time.monotonic()
         last_print = 0.0
@@ -378,12 +404,25 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     finally:
         if printed and tty:
             print(file=sys.stderr)
-        # Plant first (it may still run on an abort), then the controller, the recorder last so
-        # that it drains everything the others sent.
-        for name in ('plant', 'controller', 'recorder'):
-            if name in procs:
-                procs[name].sample_cpu()
-                codes[name] = procs[name].stop()
+        # Plant first (it may still run on an abort; it sends the run's last messages and waits
+        # for their acknowledgement), then the controller and the recorder together: nothing the
+        # recorder must have comes after the plant's last sample (in realtime the controller goes
+        # on commanding 0 V into the void), and the recorder drains what it was sent before it
+        # closes the bag.
+        if 'plant' in procs:
+            procs['plant'].sample_cpu()
+            codes['plant'] = procs['plant'].stop()
+        rest = [name for name in ('controller', 'recorder') if name in procs]
+        for name in rest:
+            procs[name].sample_cpu()
+
+        def stop_one(name):
+            codes[name] = procs[name].stop()
+        stoppers = [threading.Thread(target=stop_one, args=(name,)) for name in rest]
+        for t in stoppers:
+            t.start()
+        for t in stoppers:
+            t.join()
     t_gone = time.monotonic()
     if failed is None:
         for name in ('controller', 'recorder'):
@@ -397,6 +436,12 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     if plant is not None and plant.first_progress is not None:
         result.startup_time = plant.first_progress - t_call
         result.shutdown_time = t_gone - plant.last_progress
+    for name, proc in procs.items():
+        result.startup_events[f'{name}: started'] = proc.started - t_call
+        for marker, t in proc.seen.items():
+            result.startup_events[f'{name}: {marker}'] = t - t_call
+    if plant is not None and plant.first_progress is not None:
+        result.startup_events['plant: first sample'] = plant.first_progress - t_call
     return result
 
 

@@ -58,13 +58,25 @@ _HEARTBEATS = """  <publisher profile_name="flexcart_writer" is_default_profile=
     </times>
   </subscriber>
 """
-_UDP_ONLY = """  <participant profile_name="flexcart_participant" is_default_profile="true">
-    <rtps>
-      <defaultUnicastLocatorList>
+# Discovery: a participant announces itself 5 times 100 ms apart when it is created, then every
+# 3 s. Nodes started together create their participants up to seconds apart on a loaded machine,
+# and a pair that missed each other's first announcements matched only at the next 3 s one
+# (the plant waited 0.02-1.9 s for its readers after "plant up", measured). 30 announcements
+# 50 ms apart cover the first 1.5 s of a participant, and a 1 s period thereafter bounds the
+# rest; a few hundred bytes a second on the loopback.
+_DISCOVERY = """      <builtin>
+        <discovery_config>
+          <leaseAnnouncement><sec>1</sec><nanosec>0</nanosec></leaseAnnouncement>
+          <initialAnnouncements>
+            <count>30</count>
+            <period><sec>0</sec><nanosec>50000000</nanosec></period>
+          </initialAnnouncements>
+        </discovery_config>
+      </builtin>
+"""
+_UDP_ONLY = """      <defaultUnicastLocatorList>
         <locator><udpv4/></locator>
       </defaultUnicastLocatorList>
-    </rtps>
-  </participant>
 """
 
 
@@ -72,7 +84,9 @@ def fastdds_profiles(shared_memory: bool = False) -> str:
     """The Fast DDS XML profile of the nodes (see above)."""
     return ('<?xml version="1.0" encoding="UTF-8" ?>\n'
             '<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">\n'
-            + ('' if shared_memory else _UDP_ONLY) + _HEARTBEATS + '</profiles>\n')
+            '  <participant profile_name="flexcart_participant" is_default_profile="true">\n'
+            '    <rtps>\n' + _DISCOVERY + ('' if shared_memory else _UDP_ONLY) + '    </rtps>\n'
+            '  </participant>\n' + _HEARTBEATS + '</profiles>\n')
 
 
 def fastdds_profiles_file(directory: Path, shared_memory: bool = False) -> Path:

@@ -11,6 +11,7 @@ destroying the node afterwards crashed in destroy_publisher (SIGSEGV) about once
 from __future__ import annotations
 
 import os
+import select
 import sys
 
 import rclpy
@@ -37,6 +38,29 @@ def make_executor(kind: str | None = None):
     raise NodeConfigError(f'FLEXCART_EXECUTOR must be one of {", ".join(EXECUTORS)}, got {kind!r}')
 
 
+START_GATE = 'FLEXCART_START_GATE'
+
+
+def wait_start_gate(stop) -> bool:
+    """With FLEXCART_START_GATE=<fd> (set by the launcher), wait until a byte arrives on that
+    pipe before the node spins: the launcher starts every process at once, and opens the gate of
+    the plant when the recorder has matched what it must record (the node is created meanwhile,
+    so its imports and discovery overlap the others'). False when stopped (a signal) or when the
+    launcher went away (end of file) before opening it."""
+    fd = os.environ.pop(START_GATE, None)
+    if not fd:
+        return True
+    fd = int(fd)
+    try:
+        while not stop:
+            ready, _, _ = select.select([fd], [], [], 0.1)
+            if ready:
+                return os.read(fd, 1) != b''
+        return False
+    finally:
+        os.close(fd)
+
+
 def run_node(factory, prog: str, args=None) -> int:
     """Create the node with factory() and spin it until a signal or node.finished; exit code."""
     stop = record_signals()     # also when started as `python -m` (not through node_entry)
@@ -52,6 +76,8 @@ def run_node(factory, prog: str, args=None) -> int:
             print(f'{prog}: error: {exc}', file=sys.stderr, flush=True)
             return 2
         executor.add_node(node)
+        if not wait_start_gate(stop):
+            return 0
         finished = getattr(node, 'finished', None)   # the plant ends after `duration`
         # spin_once in a loop, not spin_until_future_complete: with a 1 kHz timer the latter grows
         # the process by ~12 MiB/min in rclpy 7.1.6 (measured by bench/bench_soak.py; a bare 1 kHz
