@@ -1,17 +1,25 @@
-"""Benchmark of the node graph (separate processes, Fast DDS on loopback).
+"""Benchmark of the node graph (separate processes, Fast DDS on loopback), beside its floor.
 
-Lockstep (1 kHz plant / 500 Hz controller): simulated seconds per wall second with and
-without the recorder (target >= 3x, aim 10x), each run --repeats times (the figures move by
-+-15 % between runs on this 2-core VM; the median is the figure), CPU per process, and where
-the time of one controller tick goes: the pure compute (Rig.step x2 + DiscretePD.update), the
-plant's message building and publishing measured in this process without subscribers, and
-what is left, which is the middleware: delivery to the other processes and their wake-ups.
-Realtime: achieved rates of encoder and motor_command (target within 1 %), period jitter
-p50/p99, encoder-to-command age p50/p99 (MotorCommand stamp minus the stamp of the encoder
-sample it was computed from: transport latency plus the wait for the 500 Hz timer), messages
-lost (sample gaps), CPU per process.
+The floor, measured first in the same run: a bare ping-pong of the project's own messages (one
+node publishes EncoderCounts k and waits for the MotorCommand answering k, the other answers each
+at once; reliable QoS depth 10; 3000 round trips after 300 warm-up), in the graph's environment
+and Fast DDS profile (user data over UDP), with rclpy's SingleThreadedExecutor, its
+EventsExecutor and the nodes' direct-wait fast path, in two processes and in one (both nodes in
+one executor), and over shared memory beside UDP so that the transport's cost shows. A 500 Hz
+lockstep tick is one round trip, so a floor's speed is 2 ms / round trip, and every graph speed
+is printed as a share of each floor. The machine is shared and its speed drifts within minutes:
+only ratios measured side by side compare (the load average is printed at start and end).
+
+Lockstep (1 kHz plant / 500 Hz controller): simulated seconds per wall second with and without
+the recorder, per node executor (FLEXCART_EXECUTOR; `-nofast` = without the direct-wait fast
+path), each run --repeats times (the median is the figure), start-up (run_graph's call to the
+plant's first sample) and shutdown (last sample to every process gone), CPU per process, and
+where the time of one controller tick goes. Realtime: achieved rates of encoder and
+motor_command, period jitter p50/p99, encoder-to-command age p50/p99 (also in floor round trips),
+messages lost, CPU per process.
 
     python bench/bench_graph.py [--lockstep-seconds 10] [--repeats 3] [--realtime-seconds 60]
+                                [--executors events single] [--floor-round-trips 3000]
 """
 import argparse
 import subprocess
@@ -35,11 +43,13 @@ KP, KD, STEP = 20.0, 1.0, 0.01
 # answers each at once. Reliable QoS depth 10, `spin_once` loops, in the Fast DDS profile and
 # environment the graph runs in (each case in a process of its own, started like the nodes).
 FLOOR_ROUND_TRIPS, FLOOR_WARMUP = 3000, 300
-FLOOR_EXECUTORS = ('single', 'events')
+FLOOR_EXECUTORS = ('single', 'events', 'direct')
 _STOP_SAMPLE = 2**63
 
 
 def _floor_executor(kind: str, context=None):
+    if kind == 'direct':     # the nodes' lockstep fast path: one subscription's wait set
+        kind = 'single'
     if kind == 'events':
         from rclpy.experimental import EventsExecutor
         return EventsExecutor(context=context)
@@ -69,7 +79,7 @@ def _floor_worker(role: str, kind: str, n: int, warmup: int) -> int:
             cmd.header.stamp = msg.header.stamp
             cmd.sample = msg.sample
             pub_c.publish(cmd)
-        pong.create_subscription(EncoderCounts, 'floor_encoder', answer, qos)
+        sub_e = pong.create_subscription(EncoderCounts, 'floor_encoder', answer, qos)
         nodes.append(pong)
     if role in ('ping', 'both'):
         ping = Node('floor_ping')
@@ -81,11 +91,29 @@ def _floor_worker(role: str, kind: str, n: int, warmup: int) -> int:
         nodes.append(ping)
     for node in nodes:
         ex.add_node(node)
+    waiters = []
+
+    def step_with(node, subscription, callback):
+        # kind 'direct': wait outside the executor (flexcart_plant.direct_wait), as the nodes'
+        # lockstep fast path does; otherwise one executor round.
+        if kind != 'direct' or role == 'both':
+            return lambda: ex.spin_once(timeout_sec=0.1)
+        from flexcart_plant.direct_wait import DirectWait
+        waiter = DirectWait(node, subscription)
+        waiters.append(waiter)
+
+        def step():
+            msg = waiter.take(0.1)
+            if msg is not None:
+                callback(msg)
+        return step
     try:
         if role == 'pong':
+            step = step_with(pong, sub_e, answer)
             while not done['stop']:
-                ex.spin_once(timeout_sec=0.1)
+                step()
             return 0
+        step = step_with(ping, sub, got)
         t_match = time.monotonic() + 30.0
         while pub_e.get_subscription_count() < 1 or sub.get_publisher_count() < 1:
             ex.spin_once(timeout_sec=0.01)
@@ -102,7 +130,7 @@ def _floor_worker(role: str, kind: str, n: int, warmup: int) -> int:
             pub_e.publish(enc)
             sent = time.monotonic()
             while done['last'] != k:
-                ex.spin_once(timeout_sec=0.1)
+                step()
                 if time.monotonic() - sent > 0.5:   # lost to a late match in the warm-up: again
                     pub_e.publish(enc)
                     sent = time.monotonic()
@@ -113,6 +141,8 @@ def _floor_worker(role: str, kind: str, n: int, warmup: int) -> int:
         pub_e.wait_for_all_acked(Duration(seconds=1.0))
         return 0
     finally:
+        for waiter in waiters:
+            waiter.destroy()
         for node in nodes:
             ex.remove_node(node)
             node.destroy_node()
@@ -154,14 +184,15 @@ def floor_once(kind: str, processes: int, shared_memory: bool, n: int, warmup: i
 
 def floor(repeats: int, n: int, warmup: int) -> dict:
     """(executor, processes, transport) -> median s per round trip; runs interleaved."""
-    cases = [(k, 2, 'udp') for k in FLOOR_EXECUTORS] + [(k, 2, 'shm') for k in FLOOR_EXECUTORS] \
-        + [(k, 1, 'udp') for k in FLOOR_EXECUTORS]
+    cases = [(k, 2, 'udp') for k in FLOOR_EXECUTORS] + [(k, 2, 'shm') for k in ('single', 'events')] \
+        + [(k, 1, 'udp') for k in FLOOR_EXECUTORS if k != 'direct']
     runs = {c: [] for c in cases}
     for _ in range(repeats):
         for c in cases:
             runs[c].append(floor_once(c[0], c[1], c[2] == 'shm', n, warmup))
     out = {}
-    names = {'single': 'SingleThreadedExecutor', 'events': 'EventsExecutor'}
+    names = {'single': 'SingleThreadedExecutor', 'events': 'EventsExecutor',
+             'direct': 'direct wait (fast path)'}
     for c in cases:
         med = float(np.median(runs[c]))
         out[c] = med
@@ -221,7 +252,9 @@ def lockstep(seconds: float, bag_dir: Path | None, repeats: int, executor: str |
     label = ('with' if bag_dir else 'without') + ' recorder' + (f', {executor} executor' if executor else '')
     for i in range(repeats):
         bag = bag_dir / f'lockstep-{executor or "default"}-{i}' if bag_dir else None
-        env = {'FLEXCART_EXECUTOR': executor} if executor else {}
+        env = {'FLEXCART_EXECUTOR': executor.split('-')[0]} if executor else {}
+        if executor and executor.endswith('-nofast'):
+            env['FLEXCART_DIRECT_WAIT'] = '0'
         r = run_graph(KP, KD, STEP, seconds, mode='lockstep', bag=bag, progress=False,
                       node_env={'plant': env, 'controller': env} if env else None)
         if not r.ok:
@@ -302,7 +335,8 @@ def main() -> int:
     ap.add_argument('--realtime-seconds', type=float, default=60.0)
     ap.add_argument('--floor-round-trips', type=int, default=FLOOR_ROUND_TRIPS)
     ap.add_argument('--executors', nargs='+', default=['events', 'single'],
-                    help='node executors to run the lockstep graph with (FLEXCART_EXECUTOR)')
+                    help='node executors to run the lockstep graph with (FLEXCART_EXECUTOR; a suffix '
+                         '-nofast turns the direct-wait fast path off, e.g. events-nofast)')
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix='flexcart-bench-graph-'))
     print(f'start: {load()} (2 cores)')

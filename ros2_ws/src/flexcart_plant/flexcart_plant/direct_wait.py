@@ -14,16 +14,22 @@ executor (the node tests do that) would otherwise wait for each other until the 
 """
 from __future__ import annotations
 
+import os
 import time
 
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerGuardCondition
 
 
+# FLEXCART_DIRECT_WAIT=0 turns the fast path off (bench/bench_graph.py compares the executors
+# without it); read once, at import.
+ENABLED = os.environ.get('FLEXCART_DIRECT_WAIT', '1') != '0'
+
+
 def alone_in_executor(node) -> bool:
     """True when `node` is the only node its executor serves (the node executables)."""
     executor = node.executor
-    return executor is not None and executor.get_nodes() == [node]
+    return ENABLED and executor is not None and executor.get_nodes() == [node]
 
 
 class DirectWait:

@@ -15,6 +15,7 @@ import select
 import sys
 
 import rclpy
+from rclpy.clock import ClockType
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
@@ -26,16 +27,33 @@ EXECUTORS = ('events', 'single')
 DEFAULT_EXECUTOR = 'events'
 
 
-def make_executor(kind: str | None = None):
+def sim_time_timers(node) -> bool:
+    """True when `node` runs with use_sim_time and has a timer on its ROS clock: rclpy 7.1.6's
+    EventsExecutor mishandles those (a 10 ms sim-time timer fired every executor round, then
+    with gaps of up to 20 s of sim time; upstream, rclcpp's EventsExecutor is documented not to
+    support the simulation clock). The project's nodes time with steady-clock timers only."""
+    try:
+        sim = bool(node.get_parameter('use_sim_time').value)
+    except Exception:  # not declared: no sim time
+        return False
+    return sim and any(t.clock.clock_type == ClockType.ROS_TIME for t in node.timers)
+
+
+def make_executor(kind: str | None = None, node=None):
     """The executor the node executables spin: FLEXCART_EXECUTOR = 'events' (default,
-    rclpy.experimental.EventsExecutor) or 'single' (rclpy.executors.SingleThreadedExecutor)."""
+    rclpy.experimental.EventsExecutor) or 'single' (rclpy.executors.SingleThreadedExecutor).
+    A node with sim-time timers (sim_time_timers) gets the SingleThreadedExecutor."""
     kind = kind or os.environ.get('FLEXCART_EXECUTOR') or DEFAULT_EXECUTOR
+    if kind not in EXECUTORS:
+        raise NodeConfigError(f'FLEXCART_EXECUTOR must be one of {", ".join(EXECUTORS)}, got {kind!r}')
+    if kind == 'events' and node is not None and sim_time_timers(node):
+        node.get_logger().info('sim-time timers: spinning a SingleThreadedExecutor, not the EventsExecutor')
+        kind = 'single'
+    context = None if node is None else node.context
     if kind == 'single':
-        return SingleThreadedExecutor()
-    if kind == 'events':
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor()
-    raise NodeConfigError(f'FLEXCART_EXECUTOR must be one of {", ".join(EXECUTORS)}, got {kind!r}')
+        return SingleThreadedExecutor(context=context)
+    from rclpy.experimental import EventsExecutor
+    return EventsExecutor(context=context)
 
 
 START_GATE = 'FLEXCART_START_GATE'
@@ -71,7 +89,7 @@ def run_node(factory, prog: str, args=None) -> int:
     try:
         try:
             node = factory()
-            executor = make_executor()
+            executor = make_executor(node=node)
         except NodeConfigError as exc:
             print(f'{prog}: error: {exc}', file=sys.stderr, flush=True)
             return 2
