@@ -247,40 +247,54 @@ def plant_side_costs(n: int = 3000) -> dict:
         rclpy.shutdown()
 
 
-def lockstep(seconds: float, bag_dir: Path | None, repeats: int, executor: str | None = None) -> float | None:
-    speeds = []
-    label = ('with' if bag_dir else 'without') + ' recorder' + (f', {executor} executor' if executor else '')
+def lockstep_run(seconds: float, bag: Path | None, executor: str | None) -> float | None:
+    """One lockstep run; its speed (x real time), or None when it failed."""
+    label = ('with' if bag else 'without') + ' recorder' + (f', {executor} executor' if executor else '')
+    env = {'FLEXCART_EXECUTOR': executor.split('-')[0]} if executor else {}
+    if executor and executor.endswith('-nofast'):
+        env['FLEXCART_DIRECT_WAIT'] = '0'
+    r = run_graph(KP, KD, STEP, seconds, mode='lockstep', bag=bag, progress=False,
+                  node_env={'plant': env, 'controller': env} if env else None)
+    if not r.ok:
+        print(f'  {label}: run failed: {r.failed}: {r.message}')
+        return None
+    speed = r.sim_time / r.sim_wall_time
+    STARTUP.append((r.startup_time, r.shutdown_time))
+    EVENTS.append(r.startup_events)
+    DOWN.append(r.shutdown_events)
+    ticks = r.sim_time * 500
+    cpu = ', '.join(f'{k} {v:.2f} s ({100 * v / r.wall_time:.0f} %)' for k, v in r.cpu_seconds.items())
+    print(f'  {label}: {r.sim_time:g} sim s in {r.sim_wall_time:.2f} wall s '
+          f'(first to last sample) = {speed:.2f}x real time; {1e3 * r.sim_wall_time / ticks:.3f} ms wall per '
+          f'controller tick; start-up (run_graph to the first sample) {r.startup_time:.2f} s, shutdown '
+          f'(last sample to every process gone) {r.shutdown_time:.2f} s; {load()}')
+    print(f'    CPU (incl. start-up): {cpu}')
+    if bag:
+        d = load_run(bag)
+        print(f'    bag: {d.samples}, complete {d.complete}, problems {d.problems or "none"}')
+    RUNS.setdefault(label, []).append(speed)
+    return speed
+
+
+def lockstep(seconds: float, bag_dir: Path, repeats: int, executors) -> None:
+    """Every configuration once per round, round after round (interleaved: the machine's speed
+    drifts), then the median of each."""
     for i in range(repeats):
-        bag = bag_dir / f'lockstep-{executor or "default"}-{i}' if bag_dir else None
-        env = {'FLEXCART_EXECUTOR': executor.split('-')[0]} if executor else {}
-        if executor and executor.endswith('-nofast'):
-            env['FLEXCART_DIRECT_WAIT'] = '0'
-        r = run_graph(KP, KD, STEP, seconds, mode='lockstep', bag=bag, progress=False,
-                      node_env={'plant': env, 'controller': env} if env else None)
-        if not r.ok:
-            print(f'  lockstep run failed: {r.failed}: {r.message}')
-            return None
-        speed = r.sim_time / r.sim_wall_time
-        speeds.append(speed)
-        STARTUP.append((r.startup_time, r.shutdown_time))
-        ticks = r.sim_time * 500
-        cpu = ', '.join(f'{k} {v:.2f} s ({100 * v / r.wall_time:.0f} %)' for k, v in r.cpu_seconds.items())
-        print(f'  {label}: {r.sim_time:g} sim s in {r.sim_wall_time:.2f} wall s '
-              f'(first to last sample) = {speed:.2f}x real time; {1e3 * r.sim_wall_time / ticks:.3f} ms wall per '
-              f'controller tick; start-up (run_graph to the first sample) {r.startup_time:.2f} s, shutdown '
-              f'(last sample to every process gone) {r.shutdown_time:.2f} s')
-        print(f'    CPU (incl. start-up): {cpu}')
-        if bag:
-            d = load_run(bag)
-            print(f'    bag: {d.samples}, complete {d.complete}, problems {d.problems or "none"}')
-    median = float(np.median(speeds))
-    print(f'  => {label}: median {median:.2f}x real time '
-          f'(min {min(speeds):.2f}x, max {max(speeds):.2f}x, {repeats} runs)')
-    RESULTS[label] = median
-    return median
+        for executor in executors:
+            for recorder in (False, True):
+                bag = bag_dir / f'lockstep-{executor}-{i}' if recorder else None
+                lockstep_run(seconds, bag, executor)
+    for label, speeds in RUNS.items():
+        median = float(np.median(speeds))
+        RESULTS[label] = median
+        print(f'  => {label}: median {median:.2f}x real time '
+              f'(min {min(speeds):.2f}x, max {max(speeds):.2f}x, {len(speeds)} runs)')
 
 
+RUNS: dict = {}        # graph configuration -> speeds of its runs
 STARTUP: list = []     # (start-up s, shutdown s) of every graph run
+EVENTS: list = []      # RunResult.startup_events of every graph run
+DOWN: list = []        # RunResult.shutdown_events of every graph run
 RESULTS: dict = {}     # graph figure -> median speed (x real time)
 
 
@@ -350,13 +364,12 @@ def main() -> int:
     print('plant, per sample, in this process: ' + ', '.join(f'{k} {1e6 * v:.1f} us' for k, v in plant.items()))
     if args.lockstep_seconds > 0:
         print('lockstep 1 kHz / 500 Hz (separate processes):')
-        for executor in args.executors:
-            lockstep(args.lockstep_seconds, None, args.repeats, executor)
-            median = lockstep(args.lockstep_seconds, tmp, args.repeats, executor)
-            if median:
+        lockstep(args.lockstep_seconds, tmp, args.repeats, args.executors)
+        own = 2 * sum(plant.values()) + cost / 2
+        for label, median in RESULTS.items():
+            if label.startswith('with recorder'):
                 tick = 2e-3 / median
-                own = 2 * sum(plant.values()) + cost / 2
-                print(f'  where a controller tick goes (with recorder, median): {1e3 * tick:.3f} ms wall; the '
+                print(f'  where a controller tick goes ({label}, median): {1e3 * tick:.3f} ms wall; the '
                       f'plant\'s own Python for 2 samples + the PD {1e3 * own:.3f} ms; the rest '
                       f'({1e3 * (tick - own):.3f} ms) is middleware: 10 deliveries a tick (encoder x2 to 2 '
                       f'readers, plant_state x2, /clock x2 readers, motor_command x2 readers) and the '
@@ -366,6 +379,14 @@ def main() -> int:
             print(f'  start-up, run_graph to the first plant sample: median {np.median(ups):.2f} s '
                   f'(min {min(ups):.2f}, max {max(ups):.2f}, {len(ups)} runs); shutdown, last sample to every '
                   f'process gone: median {np.median(downs):.2f} s (max {max(downs):.2f})')
+            print('  where start-up goes (median s after run_graph\'s call, over the runs that have the event):')
+            names = sorted({k for e in EVENTS for k in e}, key=lambda k: np.median([e[k] for e in EVENTS if k in e]))
+            for k in names:
+                vals = [e[k] for e in EVENTS if k in e]
+                print(f'    {np.median(vals):5.2f} s  {k}  ({len(vals)} runs, max {max(vals):.2f})')
+            print('  where shutdown goes (median s after the last sample): ' + ', '.join(
+                f'{k} {np.median([d[k] for d in DOWN if k in d]):.2f} s'
+                for k in ('plant gone', 'controller gone', 'recorder gone') if any(k in d for d in DOWN)))
         print(f'graph speed as a share of the floor (floor speed = 2 ms / round trip), {load()}:')
         for label, speed in RESULTS.items():
             parts = []

@@ -58,6 +58,7 @@ class RunResult:
     sim_wall_time: float = 0.0  # s from the plant's first sample to its last (no start-up/shutdown)
     startup_time: float = 0.0   # s from run_graph's call to the plant's first sample (loop closed)
     startup_events: dict = field(default_factory=dict)  # 'node: event' -> s after run_graph's call
+    shutdown_events: dict = field(default_factory=dict)  # 'node gone' -> s after the last sample
     shutdown_time: float = 0.0  # s from the plant's last sample to every process gone
 
     @property
@@ -409,15 +410,18 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
         # recorder must have comes after the plant's last sample (in realtime the controller goes
         # on commanding 0 V into the void), and the recorder drains what it was sent before it
         # closes the bag.
+        gone = {}
         if 'plant' in procs:
             procs['plant'].sample_cpu()
             codes['plant'] = procs['plant'].stop()
+            gone['plant'] = time.monotonic()
         rest = [name for name in ('controller', 'recorder') if name in procs]
         for name in rest:
             procs[name].sample_cpu()
 
         def stop_one(name):
             codes[name] = procs[name].stop()
+            gone[name] = time.monotonic()
         stoppers = [threading.Thread(target=stop_one, args=(name,)) for name in rest]
         for t in stoppers:
             t.start()
@@ -436,6 +440,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     if plant is not None and plant.first_progress is not None:
         result.startup_time = plant.first_progress - t_call
         result.shutdown_time = t_gone - plant.last_progress
+        result.shutdown_events = {f'{name} gone': t - plant.last_progress for name, t in gone.items()}
     for name, proc in procs.items():
         result.startup_events[f'{name}: started'] = proc.started - t_call
         for marker, t in proc.seen.items():
