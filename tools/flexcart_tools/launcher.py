@@ -19,6 +19,7 @@ import math
 import os
 import random
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -68,9 +69,37 @@ class RunResult:
 
 
 
+PROBED_PARTICIPANTS = 8        # participant indices whose ports pick_domain_id checks
+
+
+def domain_in_use(domain_id: int) -> bool:
+    """True when a DDS participant on this machine holds one of the first unicast ports of the
+    domain (RTPS port mapping: 7400 + 250 d + 10 + 2 i metatraffic, + 11 + 2 i user data, for
+    participant index i; each participant takes the lowest free index)."""
+    base = 7400 + 250 * domain_id
+    for i in range(PROBED_PARTICIPANTS):
+        for port in (base + 10 + 2 * i, base + 11 + 2 * i):
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                try:
+                    sock.bind(('0.0.0.0', port))
+                except OSError:
+                    return True
+    return False
+
+
 def pick_domain_id() -> int:
-    """A free-ish ROS_DOMAIN_ID: random in DOMAIN_RANGE (collisions between runs are unlikely)."""
-    return random.Random(os.getpid() ^ time.time_ns()).randint(*DOMAIN_RANGE)
+    """A free ROS_DOMAIN_ID: random in DOMAIN_RANGE, skipping domains whose ports a participant
+    holds. Several people run graphs on one machine: a bench run that shared its domain with
+    another rig had its controller answer the other plant's samples ("sample 0 again: a new
+    plant run") and its own plant take the controller as lost, a 10 s run taking minutes.
+    (Two launchers picking the same free domain in the same moment can still collide.)"""
+    rng = random.Random(os.getpid() ^ time.time_ns())
+    candidates = list(range(DOMAIN_RANGE[0], DOMAIN_RANGE[1] + 1))
+    rng.shuffle(candidates)
+    for domain_id in candidates:
+        if not domain_in_use(domain_id):
+            return domain_id
+    return candidates[0]
 
 
 def format_param(name: str, value) -> str:
