@@ -182,25 +182,31 @@ def floor_once(kind: str, processes: int, shared_memory: bool, n: int, warmup: i
         raise RuntimeError(f'floor run failed ({kind}, {processes} proc): {out.stdout[-500:]} {out.stderr[-2000:]}')
 
 
-def floor(repeats: int, n: int, warmup: int) -> dict:
-    """(executor, processes, transport) -> median s per round trip; runs interleaved."""
-    cases = [(k, 2, 'udp') for k in FLOOR_EXECUTORS] + [(k, 2, 'shm') for k in ('single', 'events')] \
-        + [(k, 1, 'udp') for k in FLOOR_EXECUTORS if k != 'direct']
-    runs = {c: [] for c in cases}
-    for _ in range(repeats):
-        for c in cases:
-            runs[c].append(floor_once(c[0], c[1], c[2] == 'shm', n, warmup))
+FLOOR_CASES = [(k, 2, 'udp') for k in FLOOR_EXECUTORS] + [(k, 2, 'shm') for k in ('single', 'events')] \
+    + [(k, 1, 'udp') for k in FLOOR_EXECUTORS if k != 'direct']
+FLOOR_RUNS: dict = {c: [] for c in FLOOR_CASES}
+
+
+def floor_round(n: int, warmup: int) -> None:
+    """One run of every floor case (the rounds interleave with the graph runs)."""
+    for c in FLOOR_CASES:
+        FLOOR_RUNS[c].append(floor_once(c[0], c[1], c[2] == 'shm', n, warmup))
+
+
+def floor_summary() -> dict:
+    """(executor, processes, transport) -> median s per round trip, printed."""
     out = {}
     names = {'single': 'SingleThreadedExecutor', 'events': 'EventsExecutor',
              'direct': 'direct wait (fast path)'}
-    for c in cases:
-        med = float(np.median(runs[c]))
+    for c in FLOOR_CASES:
+        runs = FLOOR_RUNS[c]
+        med = float(np.median(runs))
         out[c] = med
         where = '2 processes' if c[1] == 2 else '1 process  '
         tr = {'udp': 'UDP (the graph\'s profile)', 'shm': 'shared memory'}[c[2]] if c[1] == 2 else 'one participant'
-        print(f'  {names[c[0]]:>22}, {where}, {tr:>25}: median {1e3 * med:.3f} ms per round trip '
+        print(f'  {names[c[0]]:>23}, {where}, {tr:>25}: median {1e3 * med:.3f} ms per round trip '
               f'= {2e-3 / med:.2f}x as a 500 Hz lockstep (runs: '
-              + ', '.join(f'{1e3 * x:.3f}' for x in runs[c]) + ' ms)')
+              + ', '.join(f'{1e3 * x:.3f}' for x in runs) + ' ms)')
     return out
 
 
@@ -247,7 +253,7 @@ def plant_side_costs(n: int = 3000) -> dict:
         rclpy.shutdown()
 
 
-def lockstep_run(seconds: float, bag: Path | None, executor: str | None) -> float | None:
+def lockstep_run(seconds: float, bag: Path | None, executor: str | None, i: int = 0) -> float | None:
     """One lockstep run; its speed (x real time), or None when it failed."""
     label = ('with' if bag else 'without') + ' recorder' + (f', {executor} executor' if executor else '')
     env = {'FLEXCART_EXECUTOR': executor.split('-')[0]} if executor else {}
@@ -273,17 +279,18 @@ def lockstep_run(seconds: float, bag: Path | None, executor: str | None) -> floa
         d = load_run(bag)
         print(f'    bag: {d.samples}, complete {d.complete}, problems {d.problems or "none"}')
     RUNS.setdefault(label, []).append(speed)
+    BY_ROUND.setdefault(label, {})[i] = speed
     return speed
 
 
-def lockstep(seconds: float, bag_dir: Path, repeats: int, executors) -> None:
-    """Every configuration once per round, round after round (interleaved: the machine's speed
-    drifts), then the median of each."""
-    for i in range(repeats):
-        for executor in executors:
-            for recorder in (False, True):
-                bag = bag_dir / f'lockstep-{executor}-{i}' if recorder else None
-                lockstep_run(seconds, bag, executor)
+def lockstep_round(seconds: float, bag_dir: Path, i: int, executors) -> None:
+    for executor in executors:
+        for recorder in (False, True):
+            bag = bag_dir / f'lockstep-{executor}-{i}' if recorder else None
+            lockstep_run(seconds, bag, executor, i)
+
+
+def lockstep_summary() -> None:
     for label, speeds in RUNS.items():
         median = float(np.median(speeds))
         RESULTS[label] = median
@@ -292,6 +299,7 @@ def lockstep(seconds: float, bag_dir: Path, repeats: int, executors) -> None:
 
 
 RUNS: dict = {}        # graph configuration -> speeds of its runs
+BY_ROUND: dict = {}    # graph configuration -> round -> speed
 STARTUP: list = []     # (start-up s, shutdown s) of every graph run
 EVENTS: list = []      # RunResult.startup_events of every graph run
 DOWN: list = []        # RunResult.shutdown_events of every graph run
@@ -354,17 +362,23 @@ def main() -> int:
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix='flexcart-bench-graph-'))
     print(f'start: {load()} (2 cores)')
-    print(f'floor: bare ping-pong of EncoderCounts/MotorCommand, {args.floor_round_trips} round trips after '
-          f'{FLOOR_WARMUP} warm-up, median of {args.repeats} runs each:')
-    fl = floor(args.repeats, args.floor_round_trips, FLOOR_WARMUP)
     cost = compute_cost()
     print(f'pure compute per controller tick (2 rig steps + PD): {1e6 * cost:.1f} us '
           f'(alone it would run {2e-3 / cost:.0f}x real time)')
     plant = plant_side_costs()
     print('plant, per sample, in this process: ' + ', '.join(f'{k} {1e6 * v:.1f} us' for k, v in plant.items()))
+    # Rounds: the floor cases, then every graph configuration, once each; medians over the rounds.
+    for i in range(args.repeats):
+        print(f'round {i + 1} of {args.repeats} ({load()}):')
+        floor_round(args.floor_round_trips, FLOOR_WARMUP)
+        if args.lockstep_seconds > 0:
+            lockstep_round(args.lockstep_seconds, tmp, i, args.executors)
+    print(f'floor: bare ping-pong of EncoderCounts/MotorCommand, {args.floor_round_trips} round trips after '
+          f'{FLOOR_WARMUP} warm-up, median of {args.repeats} runs each (one per round):')
+    fl = floor_summary()
     if args.lockstep_seconds > 0:
-        print('lockstep 1 kHz / 500 Hz (separate processes):')
-        lockstep(args.lockstep_seconds, tmp, args.repeats, args.executors)
+        print('lockstep 1 kHz / 500 Hz (separate processes), medians over the rounds:')
+        lockstep_summary()
         own = 2 * sum(plant.values()) + cost / 2
         for label, median in RESULTS.items():
             if label.startswith('with recorder'):
@@ -393,6 +407,14 @@ def main() -> int:
             for (kind, procs, tr), rt in fl.items():
                 parts.append(f'{speed / (2e-3 / rt):.2f} of {kind} {procs}p {tr}')
             print(f'  {label}: {speed:.2f}x = ' + ', '.join(parts))
+        print('same, round by round (each graph run over the floor run of its own round), median:')
+        for label, rounds in BY_ROUND.items():
+            parts = []
+            for case in (('events', 2, 'udp'), ('single', 2, 'udp'), ('events', 2, 'shm')):
+                ratios = [v / (2e-3 / FLOOR_RUNS[case][i]) for i, v in rounds.items()]
+                parts.append(f'{np.median(ratios):.2f} of {case[0]} {case[1]}p {case[2]} '
+                             f'(rounds: {", ".join(f"{x:.2f}" for x in ratios)})')
+            print(f'  {label}: ' + '; '.join(parts))
     if args.realtime_seconds > 0:
         print(f'realtime {args.realtime_seconds:g} s:')
         realtime(args.realtime_seconds, tmp / 'realtime', fl[('events', 2, 'udp')])
