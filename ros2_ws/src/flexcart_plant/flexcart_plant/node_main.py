@@ -7,6 +7,11 @@ rclpy shut down, in that order. rclpy's own handler shuts the context down from 
 whatever the node is doing: a callback publishing or taking at that moment failed (RCLError
 "publisher's context is invalid", RuntimeError "Unable to convert call argument") and
 destroying the node afterwards crashed in destroy_publisher (SIGSEGV) about once in 25 stops.
+
+Executor: rclpy.experimental.EventsExecutor (make_executor; FLEXCART_EXECUTOR=single for the
+SingleThreadedExecutor), except for a node with sim-time timers, which it mishandles
+(sim_time_timers). Start gate: under the launcher the plant may wait before it spins
+(wait_start_gate).
 """
 from __future__ import annotations
 
