@@ -164,6 +164,7 @@ class _Proc:
         self.thread = threading.Thread(target=self._pump, daemon=True)
         self.thread.start()
         self.cpu = 0.0
+        self.interrupted = False
         try:
             import psutil
             self._ps = psutil.Process(self.popen.pid)
@@ -205,6 +206,12 @@ class _Proc:
     def poll(self):
         return self.popen.poll()
 
+    def interrupt(self) -> None:
+        """SIGINT now (stop() then only waits for it before SIGTERM)."""
+        if self.popen.poll() is None and not self.interrupted:
+            self.interrupted = True
+            self.popen.send_signal(signal.SIGINT)
+
     def stop(self) -> int:
         """SIGINT, then SIGTERM, then SIGKILL; the exit status (negative: killed by a signal)."""
         for sig, timeout in ((signal.SIGINT, STOP_TIMEOUTS[0]), (signal.SIGTERM, STOP_TIMEOUTS[1]),
@@ -212,7 +219,8 @@ class _Proc:
             if self.popen.poll() is not None:
                 break
             try:
-                self.popen.send_signal(sig)
+                if not (sig == signal.SIGINT and self.interrupted):   # one SIGINT only
+                    self.popen.send_signal(sig)
             except ProcessLookupError:
                 break
             try:
@@ -400,12 +408,23 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
         plant = procs['plant']
         t_start = time.monotonic()
         last_print = 0.0
+        ending = False
         while True:
             code = plant.poll()
             if code is not None:
                 break
+            if not ending and plant.progress >= duration - 0.5 / plant_rate:
+                # The plant's last sample is out (its final progress line comes after its last
+                # publish; publishing is synchronous): the controller has nothing left to answer,
+                # and the recorder drains until nothing has arrived for a while, so both start
+                # stopping now, beside the plant's own wait for acknowledgements.
+                ending = True
+                for name in ('controller', 'recorder'):
+                    if name in procs:
+                        procs[name].sample_cpu()
+                        procs[name].interrupt()
             for name in ('controller', 'recorder'):
-                if name in procs and procs[name].poll() is not None:
+                if not ending and name in procs and procs[name].poll() is not None:
                     failed = name
                     message = procs[name].last_line() or f'exited with status {procs[name].poll()}'
                     raise _Abort()
