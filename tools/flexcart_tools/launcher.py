@@ -10,8 +10,8 @@ waits until its topics have the expected subscribers (`wait_subscribers`), the c
 `motor_command` has them, so no sample is published before every reader is matched; with a
 recorder the plant also waits at its start gate until the recorder has matched the controller's
 motor_command (node_main.wait_start_gate).
-The plant ends the run itself after `duration` (lockstep and realtime); then the controller and
-the recorder are stopped with SIGINT, then SIGTERM, then SIGKILL if they do not go.
+The plant ends the run itself after `duration` (lockstep and realtime); at its last sample the
+controller and the recorder get SIGINT (then SIGTERM, then SIGKILL if they do not go).
 """
 from __future__ import annotations
 
