@@ -58,13 +58,25 @@ _HEARTBEATS = """  <publisher profile_name="flexcart_writer" is_default_profile=
     </times>
   </subscriber>
 """
-_UDP_ONLY = """  <participant profile_name="flexcart_participant" is_default_profile="true">
-    <rtps>
-      <defaultUnicastLocatorList>
+# Discovery: a participant announces itself 5 times 100 ms apart when it is created, then every
+# 3 s. Nodes started together create their participants up to seconds apart on a loaded machine,
+# and a pair that missed each other's first announcements matched only at the next 3 s one
+# (the plant waited 0.02-1.9 s for its readers after "plant up", measured). 30 announcements
+# 50 ms apart cover the first 1.5 s of a participant, and a 1 s period thereafter bounds the
+# rest; a few hundred bytes a second on the loopback.
+_DISCOVERY = """      <builtin>
+        <discovery_config>
+          <leaseAnnouncement><sec>1</sec><nanosec>0</nanosec></leaseAnnouncement>
+          <initialAnnouncements>
+            <count>30</count>
+            <period><sec>0</sec><nanosec>50000000</nanosec></period>
+          </initialAnnouncements>
+        </discovery_config>
+      </builtin>
+"""
+_UDP_ONLY = """      <defaultUnicastLocatorList>
         <locator><udpv4/></locator>
       </defaultUnicastLocatorList>
-    </rtps>
-  </participant>
 """
 
 
@@ -72,7 +84,9 @@ def fastdds_profiles(shared_memory: bool = False) -> str:
     """The Fast DDS XML profile of the nodes (see above)."""
     return ('<?xml version="1.0" encoding="UTF-8" ?>\n'
             '<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">\n'
-            + ('' if shared_memory else _UDP_ONLY) + _HEARTBEATS + '</profiles>\n')
+            '  <participant profile_name="flexcart_participant" is_default_profile="true">\n'
+            '    <rtps>\n' + _DISCOVERY + ('' if shared_memory else _UDP_ONLY) + '    </rtps>\n'
+            '  </participant>\n' + _HEARTBEATS + '</profiles>\n')
 
 
 def fastdds_profiles_file(directory: Path, shared_memory: bool = False) -> Path:
@@ -151,9 +165,31 @@ def ensure_environment() -> None:
     os.execve(sys.executable, sys.orig_argv, environment())
 
 
-def child_environment(**overrides: str) -> dict[str, str]:
-    """The environment for a node or recorder process started by the tools."""
+def bootstrapped_ld_path(existing: str | None) -> str | None:
+    """LD_LIBRARY_PATH as the ROS wheels' bootstrapper (ros_wheels_bootstrapper, run from a .pth
+    file at every start of the venv's Python) would build it for this venv: `existing`, the
+    venv's lib/ and every site-packages/ros_*.libs. None when the venv has no such folders (no
+    ROS wheels: let the bootstrapper do its own thing)."""
+    site = VENV / PY_SITE
+    libs = sorted(str(p.resolve()) for p in site.glob('ros_*.libs') if p.is_dir()) if site.is_dir() else []
+    if not libs:
+        return None
+    return _join(libs + [str(VENV / 'lib')], existing)
+
+
+def child_environment(bootstrapped: bool = True, **overrides: str) -> dict[str, str]:
+    """The environment for a node or recorder process started by the tools.
+
+    bootstrapped: give the child the library path the ROS wheels' bootstrapper would compute and
+    its guard variable, so the child's Python does not re-exec itself once at start-up (one
+    interpreter start fewer per process: measured in bench/bench_startup.py). Only for children
+    that run this venv's Python (the node executables and the recorder)."""
     env = environment()
+    if bootstrapped:
+        ld = bootstrapped_ld_path(env.get('LD_LIBRARY_PATH'))
+        if ld is not None:
+            env['LD_LIBRARY_PATH'] = ld
+            env[BOOTSTRAP_GUARD] = '1'
     env.update({k: str(v) for k, v in overrides.items()})
     return env
 

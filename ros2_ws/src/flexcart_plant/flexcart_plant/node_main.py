@@ -7,17 +7,83 @@ rclpy shut down, in that order. rclpy's own handler shuts the context down from 
 whatever the node is doing: a callback publishing or taking at that moment failed (RCLError
 "publisher's context is invalid", RuntimeError "Unable to convert call argument") and
 destroying the node afterwards crashed in destroy_publisher (SIGSEGV) about once in 25 stops.
+
+Executor: rclpy.executors.SingleThreadedExecutor (make_executor; FLEXCART_EXECUTOR=events for
+rclpy.experimental.EventsExecutor, except for a node with sim-time timers, which it mishandles:
+sim_time_timers). Start gate: under the launcher the plant may wait before it spins
+(wait_start_gate).
 """
 from __future__ import annotations
 
+import os
+import select
 import sys
 
 import rclpy
+from rclpy.clock import ClockType
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from .node_entry import record_signals
 from .node_params import NodeConfigError
+
+
+EXECUTORS = ('events', 'single')
+# The SingleThreadedExecutor by default: the EventsExecutor measured at most ~15 % faster in lockstep
+# (README figures) and is the newer, less exercised path; FLEXCART_EXECUTOR=events selects it.
+DEFAULT_EXECUTOR = 'single'
+
+
+def sim_time_timers(node) -> bool:
+    """True when `node` runs with use_sim_time and has a timer on its ROS clock: rclpy 7.1.6's
+    EventsExecutor mishandles those (a 10 ms sim-time timer fired every executor round, then
+    with gaps of up to 20 s of sim time; upstream, rclcpp's EventsExecutor is documented not to
+    support the simulation clock). The project's nodes time with steady-clock timers only."""
+    try:
+        sim = bool(node.get_parameter('use_sim_time').value)
+    except Exception:  # not declared: no sim time
+        return False
+    return sim and any(t.clock.clock_type == ClockType.ROS_TIME for t in node.timers)
+
+
+def make_executor(kind: str | None = None, node=None):
+    """The executor the node executables spin: FLEXCART_EXECUTOR = 'single' (default,
+    rclpy.executors.SingleThreadedExecutor) or 'events' (rclpy.experimental.EventsExecutor).
+    A node with sim-time timers (sim_time_timers) gets the SingleThreadedExecutor."""
+    kind = kind or os.environ.get('FLEXCART_EXECUTOR') or DEFAULT_EXECUTOR
+    if kind not in EXECUTORS:
+        raise NodeConfigError(f'FLEXCART_EXECUTOR must be one of {", ".join(EXECUTORS)}, got {kind!r}')
+    if kind == 'events' and node is not None and sim_time_timers(node):
+        node.get_logger().info('sim-time timers: spinning a SingleThreadedExecutor, not the EventsExecutor')
+        kind = 'single'
+    context = None if node is None else node.context
+    if kind == 'single':
+        return SingleThreadedExecutor(context=context)
+    from rclpy.experimental import EventsExecutor
+    return EventsExecutor(context=context)
+
+
+START_GATE = 'FLEXCART_START_GATE'
+
+
+def wait_start_gate(stop) -> bool:
+    """With FLEXCART_START_GATE=<fd> (set by the launcher), wait until a byte arrives on that
+    pipe before the node spins: the launcher starts every process at once, and opens the gate of
+    the plant when the recorder has matched what it must record (the node is created meanwhile,
+    so its imports and discovery overlap the others'). False when stopped (a signal) or when the
+    launcher went away (end of file) before opening it."""
+    fd = os.environ.pop(START_GATE, None)
+    if not fd:
+        return True
+    fd = int(fd)
+    try:
+        while not stop:
+            ready, _, _ = select.select([fd], [], [], 0.1)
+            if ready:
+                return os.read(fd, 1) != b''
+        return False
+    finally:
+        os.close(fd)
 
 
 def run_node(factory, prog: str, args=None) -> int:
@@ -26,15 +92,17 @@ def run_node(factory, prog: str, args=None) -> int:
     if stop:
         return 0
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
+    node = executor = None
     try:
         try:
             node = factory()
+            executor = make_executor(node=node)
         except NodeConfigError as exc:
             print(f'{prog}: error: {exc}', file=sys.stderr, flush=True)
             return 2
-        executor = SingleThreadedExecutor()
         executor.add_node(node)
+        if not wait_start_gate(stop):
+            return 0
         finished = getattr(node, 'finished', None)   # the plant ends after `duration`
         # spin_once in a loop, not spin_until_future_complete: with a 1 kHz timer the latter grows
         # the process by ~12 MiB/min in rclpy 7.1.6 (measured by bench/bench_soak.py; a bare 1 kHz
@@ -45,6 +113,11 @@ def run_node(factory, prog: str, args=None) -> int:
             return int(finished.result() or 0)
         return 0
     finally:
+        if executor is not None:
+            # Before the node goes: the EventsExecutor holds callbacks on the node's entities.
+            if node is not None:
+                executor.remove_node(node)
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
