@@ -69,8 +69,10 @@ def test_sim_time_timers_are_detected_and_get_the_single_threaded_executor(ctx):
 
 @pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
 def test_project_nodes_have_no_sim_time_timers(ctx, mode):
-    # The launcher runs the lockstep controller with use_sim_time (it reads /clock).
-    ctl = PDControllerNode(context=ctx, parameter_overrides=[Parameter('mode', value=mode), SIM])
+    # The launcher runs the lockstep controller with use_sim_time (it reads /clock); in realtime
+    # the controller refuses use_sim_time (its ticks follow the wall clock).
+    ctl = PDControllerNode(context=ctx, parameter_overrides=[Parameter('mode', value=mode)]
+                           + ([SIM] if mode == 'lockstep' else []))
     plant = PlantNode(context=ctx, parameter_overrides=[Parameter('mode', value=mode)])
     try:
         assert list(ctl.timers) and list(plant.timers)

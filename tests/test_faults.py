@@ -286,7 +286,13 @@ def test_realtime_nodes_stop_cleanly_on_sigint_mid_run():
             try:
                 proc.wait(10)
             except subprocess.TimeoutExpired:
-                proc.kill()                # hung on the signal: fails below (returncode -9)
-                proc.wait(5)
+                # Hung on the signal: SIGABRT makes faulthandler (node_entry) print every thread's
+                # Python stack into the output below; fails below (returncode -6 or -9).
+                proc.send_signal(signal.SIGABRT)
+                try:
+                    proc.wait(5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait(5)
             out = proc.stdout.read()
             assert proc.returncode == 0 and 'Traceback' not in out, f'{name}, round {round_}:\n{out[-2000:]}'
