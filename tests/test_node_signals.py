@@ -6,9 +6,8 @@ Two ways a node is started:
 - by the launcher (`flexcart run`), which holds SIGINT/SIGTERM blocked until the node has its
   handlers (launcher.popen_holding_stop_signals): every moment from the Popen on is covered;
 - by hand or `ros2 run` (nothing held): every moment from the node's own first line on is
-  covered; before it, the interpreter's start-up is Python's. The test waits until the final
-  interpreter runs (after the ROS wheels' bootstrap re-exec: its environ has the guard, and it
-  has installed Python's SIGINT handler), then signals well inside the node's imports.
+  covered (the test waits for node_entry's handlers, then signals during the imports); before
+  it, the interpreter's start-up is Python's.
 """
 import os
 import signal
@@ -22,7 +21,6 @@ from flexcart_tools.launcher import CONTROLLER_EXE, PLANT_EXE, pick_domain_id, p
 DOMAIN = str(pick_domain_id())
 NODES = {'plant': PLANT_EXE, 'controller': CONTROLLER_EXE}
 ARGS = ['--ros-args', '-p', 'mode:=realtime', '-p', 'wait_subscribers:=1']
-GUARD = b'_ROS_WHEELS_BOOTSTRAP_COMPLETE=1'
 
 
 def _env():
@@ -52,30 +50,31 @@ def test_a_node_started_by_the_launcher_stops_cleanly_on_a_signal_at_any_moment(
         _finish(proc, f'{name}, {signum.name} {delay} s after the start')
 
 
-def _final_interpreter_running(pid) -> bool:
-    """The process is the interpreter after the bootstrap re-exec, with Python's SIGINT handler in."""
+def _node_handler_installed(pid) -> bool:
+    """node_entry's handlers are in: SIGTERM is caught (Python itself never catches SIGTERM)."""
     try:
-        with open(f'/proc/{pid}/environ', 'rb') as f:
-            if GUARD not in f.read().split(b'\0'):
-                return False
         with open(f'/proc/{pid}/status') as f:
             caught = next(int(line.split()[1], 16) for line in f if line.startswith('SigCgt:'))
     except (OSError, StopIteration):
         return False
-    return bool(caught & (1 << (signal.SIGINT - 1)))
+    return bool(caught & (1 << (signal.SIGTERM - 1)))
 
 
 @pytest.mark.parametrize('name', sorted(NODES))
-def test_a_node_started_by_hand_stops_cleanly_on_ctrl_c_during_its_imports(name):
-    # 0.2-0.4 s after the interpreter is up the node is importing rclpy/numpy/scipy (0.3-0.8 s);
-    # on the earlier code that gave a KeyboardInterrupt traceback and exit 1.
-    for delay in (0.2, 0.3, 0.4):
+def test_a_node_started_by_hand_stops_cleanly_on_ctrl_c_from_its_first_line_on(name):
+    # From node_entry's first line on: during the imports that follow at once (rclpy, numpy,
+    # scipy: 0.3-0.8 s), node creation, discovery. (Earlier, Python's own handler was in charge
+    # until run_node, after the imports: a KeyboardInterrupt traceback and exit 1; the launcher
+    # test above fails on that code. Before node_entry's first line the interpreter is starting,
+    # which no program can take over; waiting for the handler keeps this test off that window
+    # on a loaded machine, where it lasted longer than 0.2 s.)
+    for delay in (0.0, 0.05, 0.15, 0.3):
         proc = subprocess.Popen([str(NODES[name])] + ARGS, env=_env(), stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, text=True)
         t0 = time.monotonic()
-        while not _final_interpreter_running(proc.pid):
+        while not _node_handler_installed(proc.pid):
             assert proc.poll() is None and time.monotonic() - t0 < 30, 'the node never started'
             time.sleep(0.001)
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
-        _finish(proc, f'{name}, SIGINT {delay} s into its start-up')
+        _finish(proc, f'{name}, SIGINT {delay} s after its handlers were in')
