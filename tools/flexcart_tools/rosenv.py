@@ -58,22 +58,14 @@ _HEARTBEATS = """  <publisher profile_name="flexcart_writer" is_default_profile=
     </times>
   </subscriber>
 """
-# Discovery: a participant announces itself 5 times 100 ms apart when it is created, then every
-# 3 s. Nodes started together create their participants up to seconds apart on a loaded machine,
-# and a pair that missed each other's first announcements matched only at the next 3 s one
-# (the plant waited 0.02-1.9 s for its readers after "plant up", measured). 30 announcements
-# 50 ms apart cover the first 1.5 s of a participant, and a 1 s period thereafter bounds the
-# rest; a few hundred bytes a second on the loopback.
-_DISCOVERY = """      <builtin>
-        <discovery_config>
-          <leaseAnnouncement><sec>1</sec><nanosec>0</nanosec></leaseAnnouncement>
-          <initialAnnouncements>
-            <count>30</count>
-            <period><sec>0</sec><nanosec>50000000</nanosec></period>
-          </initialAnnouncements>
-        </discovery_config>
-      </builtin>
-"""
+# Discovery: Fast DDS's defaults (5 announcements 100 ms apart at creation, then every 3 s). A
+# profile of 30 announcements 50 ms apart, then every 1 s, cut the matching of nodes started
+# together (the plant had waited 0.02-1.9 s for its readers), but in the suite a test process then
+# hung in rcl_node_fini: rmw's destroy_participant spinning in DomainParticipant::set_listener
+# while a UDP receive thread sat in PDPListener::onNewCacheChangeAdded waiting for a mutex (gdb),
+# i.e. a participant torn down while a discovery message was being processed. More discovery
+# traffic makes that likelier, so the defaults are back until that deadlock is understood.
+_DISCOVERY = ''
 _UDP_ONLY = """      <defaultUnicastLocatorList>
         <locator><udpv4/></locator>
       </defaultUnicastLocatorList>
