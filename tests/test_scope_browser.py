@@ -91,8 +91,13 @@ def live_run(tmp_path):
     argv = [str(ROOT / 'tools' / 'flexcart'), 'run', '--live', str(port), '--mode', 'realtime',
             '--kp', str(KP0), '--kd', '0', '--setpoint', str(STEP0), '--duration', '300',
             '--domain-id', str(domain), '--bag', str(bag)]
+    # SIGINT back to its default in the child: a suite started as a background job of a
+    # non-interactive shell (`make test &`) inherits SIGINT ignored, and Python then installs no
+    # KeyboardInterrupt handler, so the SIGINT that ends the run below did nothing (two fresh-clone
+    # runs hung here at 60 s; SigIgn of the `flexcart run` process had SIGINT set).
     proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED='1'))
+                            env=dict(os.environ, PYTHONUNBUFFERED='1'),
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     yield {'proc': proc, 'port': port, 'domain': domain, 'bag': bag, 'log': tmp_path / 'run.log'}
     if proc.poll() is None:
         import psutil
@@ -115,10 +120,6 @@ def live_run(tmp_path):
     log.close()
 
 
-# One rerun: this test failed now and then in full-suite runs for a cause not found yet (issue 17 is
-# open for it; the closing note of the stop that added this line lists what was seen). A failure
-# twice in a row still fails the suite.
-@pytest.mark.flaky(reruns=1)
 def test_scope_page_shows_the_running_graph_and_retunes_the_controller(live_run):
     run_log = live_run['log']
     url = f'http://127.0.0.1:{live_run["port"]}/'
