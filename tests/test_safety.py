@@ -32,7 +32,7 @@ from flexcart_plant.plant_node import PlantNode
 from flexcart_tools.bags import load_run
 from flexcart_tools.launcher import CONTROLLER_EXE, fastdds_profiles_file, pick_domain_id, run_graph
 
-from test_nodes import Harness, P, command_msg, encoder_msg
+from test_nodes import Harness, P, command_msg, encoder_msg, realtime_plant
 
 ROOT = Path(__file__).resolve().parents[1]
 FLEXCART = ROOT / 'tools' / 'flexcart'
@@ -58,17 +58,6 @@ def cmd(voltage, source='ctl', sample=0, t_ns=None):
     m = command_msg(voltage, sample)
     m.header.frame_id = source
     return stamped(m, t_ns)
-
-
-def realtime_plant(h, **params):
-    overrides = [P('mode', 'realtime'), P('rate', 200.0)] + [P(k, v) for k, v in params.items()]
-    node = h.add(PlantNode(context=h.ctx, parameter_overrides=overrides))
-    states = h.listen(PlantState, 'plant_state')
-    h.listen(EncoderCounts, 'encoder')
-    pub = h.publisher(MotorCommand, 'motor_command')
-    h.start()
-    assert h.wait_for(lambda: pub.get_subscription_count() >= 1 and len(states) > 0)
-    return node, pub, states
 
 
 def feed(pub, make, seconds, period=0.005):
