@@ -22,8 +22,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'tools'))
 
 from flexcart_tools import bags  # noqa: E402
-from flexcart_tools.cmd_analyze import analyze_run  # noqa: E402
-from flexcart_tools.recorder import BagWriter, typestore  # noqa: E402
+from flexcart_tools.commands.analyze import analyze_run  # noqa: E402
+from flexcart_recorder.recorder import BagWriter, typestore  # noqa: E402
 
 
 def _put(mat, off, values, dtype):

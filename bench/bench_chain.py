@@ -1,4 +1,4 @@
-"""Benchmark: the Q5 chain study (flexcart_tools.chain) per chain length and grid, and the report
+"""Benchmark: the Q5 chain study (flexcart_core.chain) per chain length and grid, and the report
 section that uses it.
 
 Run (in the flexcart environment, preferably on a quiet machine):
@@ -18,8 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 for p in (ROOT / 'tools', ROOT / 'ros2_ws' / 'src' / 'flexcart_plant'):
     sys.path.insert(0, str(p))
 
-from flexcart_plant.params import load_params  # noqa: E402
-from flexcart_tools import chain, report  # noqa: E402
+from flexcart_core.params import load_params  # noqa: E402
+from flexcart_core import chain
+from flexcart_tools import report  # noqa: E402
 
 
 def best_of(fn, repeats: int) -> float:

@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'tools'))
 
 from flexcart_tools.bags import load_run  # noqa: E402
-from flexcart_tools.launcher import run_graph  # noqa: E402
+from flexcart_tools.graph.launcher import run_graph  # noqa: E402
 
 KP, KD, STEP = 20.0, 1.0, 0.01
 
@@ -94,11 +94,11 @@ def _floor_worker(role: str, kind: str, n: int, warmup: int) -> int:
     waiters = []
 
     def step_with(node, subscription, callback):
-        # kind 'direct': wait outside the executor (flexcart_plant.direct_wait), as the nodes'
+        # kind 'direct': wait outside the executor (flexcart_runtime.direct_wait), as the nodes'
         # lockstep fast path does; otherwise one executor round.
         if kind != 'direct' or role == 'both':
             return lambda: ex.spin_once(timeout_sec=0.1)
-        from flexcart_plant.direct_wait import DirectWait
+        from flexcart_runtime.direct_wait import DirectWait
         waiter = DirectWait(node, subscription)
         waiters.append(waiter)
 
@@ -152,8 +152,8 @@ def _floor_worker(role: str, kind: str, n: int, warmup: int) -> int:
 
 def floor_once(kind: str, processes: int, shared_memory: bool, n: int, warmup: int) -> float:
     """s per round trip of one ping-pong run (processes 1 or 2), in the graph's environment."""
-    from flexcart_tools import rosenv
-    from flexcart_tools.launcher import pick_domain_id
+    from flexcart_tools.graph import rosenv
+    from flexcart_tools.graph.launcher import pick_domain_id
     with tempfile.TemporaryDirectory(prefix='flexcart-floor-') as d:
         profiles = rosenv.fastdds_profiles_file(Path(d), shared_memory)
         env = rosenv.child_environment(ROS_DOMAIN_ID=str(pick_domain_id()), PYTHONUNBUFFERED='1',
@@ -212,9 +212,9 @@ def floor_summary() -> dict:
 
 def compute_cost(ticks: int = 5000) -> float:
     """Wall s per controller tick of the pure core: 2 Rig steps + 1 PD update."""
-    from flexcart_controller.pd import DiscretePD
-    from flexcart_plant.params import load_params
-    from flexcart_plant.rig import Rig
+    from flexcart_core.pd import DiscretePD
+    from flexcart_core.params import load_params
+    from flexcart_core.rig import Rig
     rig = Rig(load_params())
     pd = DiscretePD(KP, KD)
     t0 = time.perf_counter()

@@ -1,4 +1,4 @@
-"""Benchmark of the pytest rig (flexcart_tools.rig_harness, the `flexcart_rig` fixture).
+"""Benchmark of the pytest rig (flexcart_tools.graph.rig_harness, the `flexcart_rig` fixture).
 
 Prints, median of --repeats runs each, all in this one process run:
 - the floor: a bare ping-pong of the project's messages in one process and one executor
@@ -30,7 +30,7 @@ from rclpy.task import Future  # noqa: E402
 
 from flexcart_msgs.msg import EncoderCounts, MotorCommand  # noqa: E402
 
-from flexcart_tools.rig_harness import FlexcartRig, _init_context, _make_executor, pick_domain_id  # noqa: E402
+from flexcart_tools.graph.rig_harness import FlexcartRig, _init_context, _make_executor, pick_domain_id  # noqa: E402
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 RES = 2.275e-5

@@ -21,10 +21,10 @@ for p in (ROOT / 'tools', ROOT / 'ros2_ws' / 'src' / 'flexcart_plant', ROOT / 'r
 import numpy as np  # noqa: E402
 import scipy.linalg  # noqa: E402
 
-from flexcart_plant.model import plant_matrices  # noqa: E402
-from flexcart_plant.params import load_params  # noqa: E402
-from flexcart_plant.rig import Rig, dac_output  # noqa: E402
-from flexcart_tools.simulate import simulate  # noqa: E402
+from flexcart_core.model import plant_matrices  # noqa: E402
+from flexcart_core.params import load_params  # noqa: E402
+from flexcart_core.rig import Rig, dac_output  # noqa: E402
+from flexcart_core.simulate import simulate  # noqa: E402
 
 
 def best_of(fn, repeats=3):

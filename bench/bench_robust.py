@@ -33,11 +33,11 @@ ROOT = Path(__file__).resolve().parents[1]
 for p in (ROOT / 'tools', ROOT / 'ros2_ws' / 'src' / 'flexcart_plant'):
     sys.path.insert(0, str(p))
 
-from flexcart_plant import model  # noqa: E402
-from flexcart_plant.params import load_params  # noqa: E402
-from flexcart_tools import cluster  # noqa: E402
-from flexcart_tools.robust import robust_block, robust_shares, sample_plants  # noqa: E402
-from flexcart_tools.scan import scan_gain_plane  # noqa: E402
+from flexcart_core import model  # noqa: E402
+from flexcart_core.params import load_params  # noqa: E402
+from flexcart_core import cluster  # noqa: E402
+from flexcart_core.robust import robust_block, robust_shares, sample_plants  # noqa: E402
+from flexcart_core.scan import scan_gain_plane  # noqa: E402
 
 
 def _peak_rss_mb() -> float:
@@ -51,7 +51,7 @@ def _noop(x):
 
 def _warm(_):
     """Import the core and run one tiny task (a worker's first task pays its imports)."""
-    from flexcart_tools.scan import scan_block
+    from flexcart_core.scan import scan_block
     scan_block(np.array(model.SEED_G1_NUM, float), np.array(model.SEED_G1_DEN, float),
                np.array([40.0, 10.0]), np.array([1.8, 0.5]), 0.005, 'filtered-derivative')
     return os.getpid()
@@ -193,7 +193,7 @@ def main() -> int:
             n_tasks = len(cluster.scan_tasks(fkp.size * fkd.size, cluster.TASK_ROWS))
             FK, FD = [g.ravel() for g in np.meshgrid(fkp, fkd, indexing='ij')]
             ix = cluster.scan_tasks(FK.size, cluster.TASK_ROWS)[n_tasks // 2]
-            from flexcart_tools.scan import scan_block
+            from flexcart_core.scan import scan_block
             tracemalloc.start()
             scan_block(num, den, FK[ix], FD[ix], 0.005, 'filtered-derivative')
             task_peak = tracemalloc.get_traced_memory()[1] / 2 ** 20

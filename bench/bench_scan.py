@@ -24,11 +24,11 @@ ROOT = Path(__file__).resolve().parents[1]
 for p in (ROOT / 'tools', ROOT / 'ros2_ws' / 'src' / 'flexcart_plant'):
     sys.path.insert(0, str(p))
 
-from flexcart_plant import model  # noqa: E402
-from flexcart_plant.params import load_params  # noqa: E402
-from flexcart_tools.closedloop import closed_loop, controller_coefficients  # noqa: E402
-from flexcart_tools.scan import STAGES, scan_gain_plane  # noqa: E402
-from flexcart_tools.stepinfo import lti_stepinfo  # noqa: E402
+from flexcart_core import model  # noqa: E402
+from flexcart_core.params import load_params  # noqa: E402
+from flexcart_core.closedloop import closed_loop, controller_coefficients  # noqa: E402
+from flexcart_core.scan import STAGES, scan_gain_plane  # noqa: E402
+from flexcart_core.stepinfo import lti_stepinfo  # noqa: E402
 
 TAU = 0.005
 

@@ -28,8 +28,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'tools'))
 
 from flexcart_tools.bags import load_run  # noqa: E402
-from flexcart_tools.launcher import pick_domain_id, run_graph  # noqa: E402
-from flexcart_tools.scope_server import LiveScope, port_is_free  # noqa: E402
+from flexcart_tools.graph.launcher import pick_domain_id, run_graph  # noqa: E402
+from flexcart_tools.scope.server import LiveScope, port_is_free  # noqa: E402
 
 KP, KD, STEP = 40.0, 1.8, 0.01
 SKIP = 2.0   # s of start-up left out
@@ -69,7 +69,7 @@ class BrowserWatch(threading.Thread):
 
     def run(self):
         try:
-            from flexcart_tools.scope_browser import Page
+            from flexcart_tools.scope.browser import Page
             # The browser yields to the graph as the scope does (niceness 10): on this 2-core
             # machine it is the one process the rig would not share in a lab.
             with Page(self.url, nice=10) as page:

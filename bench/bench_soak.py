@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_graph import KD, KP, STEP, _period_stats  # noqa: E402
 from flexcart_tools.bags import load_run  # noqa: E402
-from flexcart_tools.launcher import run_graph  # noqa: E402
+from flexcart_tools.graph.launcher import run_graph  # noqa: E402
 
 MIB = 1024.0 * 1024.0
 START_UP = 10.0              # s of RSS samples per process left out of the growth figures
@@ -43,7 +43,7 @@ WARMUP = 2.0                 # s of plant time skipped for rates/latency (discov
 PLANT_PERIOD, CONTROLLER_PERIOD = 1e-3, 2e-3
 # Substrings of a child's command line that say which node it is (the installed executables are
 # Python scripts, so the executable itself is the interpreter).
-NODE_MARKERS = {'plant': 'plant_node', 'controller': 'pd_controller', 'recorder': 'flexcart_tools.recorder'}
+NODE_MARKERS = {'plant': 'plant_node', 'controller': 'pd_controller', 'recorder': 'flexcart_recorder.recorder'}
 
 
 def node_processes() -> dict:

@@ -81,7 +81,7 @@ def main() -> int:
     envs = {k: environment(r) for k, r in roots.items()}
     if args.bootstrap:
         sys.path.insert(0, str(ROOT / 'tools'))
-        from flexcart_tools.rosenv import BOOTSTRAP_GUARD, bootstrapped_ld_path
+        from flexcart_tools.graph.rosenv import BOOTSTRAP_GUARD, bootstrapped_ld_path
         skip = dict(envs['this'])
         skip['LD_LIBRARY_PATH'] = bootstrapped_ld_path(skip.get('LD_LIBRARY_PATH'))
         skip[BOOTSTRAP_GUARD] = '1'

@@ -20,7 +20,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'tools'))
 
 from flexcart_tools.bags import load_run  # noqa: E402
-from flexcart_tools.launcher import run_graph  # noqa: E402
+from flexcart_tools.graph.launcher import run_graph  # noqa: E402
 
 KP, KD, STEP = 20.0, 1.0, 0.01
 TRANSPORTS = {'udp': False, 'shared memory': True}

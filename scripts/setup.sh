@@ -82,7 +82,7 @@ WS_HASH=$( (cd ros2_ws/src && find . -type f \( -name '*.msg' -o -name '*.srv' -
     -o -name 'package.xml' -o -name 'setup.py' -o -name 'setup.cfg' -o -path '*/config/*' \) -print0 \
     | sort -z | xargs -0 sha256sum) | sha256sum | cut -d' ' -f1)
 if [ "$(cat ros2_ws/.stamp-build 2>/dev/null)" != "$WS_HASH" ] || [ ! -d ros2_ws/install/flexcart_msgs ]; then
-  say "colcon build (flexcart_msgs, flexcart_plant, flexcart_controller) ..."
+  say "colcon build (flexcart_msgs, flexcart_core, flexcart_runtime, flexcart_plant, flexcart_controller, flexcart_recorder) ..."
   # Earlier builds installed the executables as console-script wrappers (files); they are now
   # symlinks to the packages' bin/ scripts, which colcon will not write over a file.
   for exe in ros2_ws/install/flexcart_plant/lib/flexcart_plant/plant_node \
@@ -97,7 +97,8 @@ if [ "$(cat ros2_ws/.stamp-build 2>/dev/null)" != "$WS_HASH" ] || [ ! -d ros2_ws
   echo "$WS_HASH" > ros2_ws/.stamp-build
 fi
 for exe in ros2_ws/install/flexcart_plant/lib/flexcart_plant/plant_node \
-           ros2_ws/install/flexcart_controller/lib/flexcart_controller/pd_controller; do
+           ros2_ws/install/flexcart_controller/lib/flexcart_controller/pd_controller \
+           ros2_ws/install/flexcart_recorder/lib/flexcart_recorder/recorder; do
   [ -x "$exe" ] || fail "$exe missing after the build"
 done
 step="headless chromium for the browser tests"

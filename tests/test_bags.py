@@ -11,7 +11,7 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from flexcart_tools.bags import BagError, load_run
-from flexcart_tools.recorder import typestore
+from flexcart_recorder.recorder import typestore
 
 ROOT = Path(__file__).resolve().parents[1]
 ENC, CMD, ST = ('flexcart_msgs/msg/EncoderCounts', 'flexcart_msgs/msg/MotorCommand',
@@ -156,7 +156,7 @@ def _publish_for(seconds, period=0.002):
 
 def _start_recorder(bag):
     env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
-    proc = subprocess.Popen([sys.executable, '-m', 'flexcart_tools.recorder', '--bag', str(bag),
+    proc = subprocess.Popen([sys.executable, '-m', 'flexcart_recorder.recorder', '--bag', str(bag),
                              '--topics', 'encoder', 'plant_state', 'motor_command', '--flush-interval', '0.2',
                              '--meta', 'setpoint=0.01', '--meta', 'duration=100.0'],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)

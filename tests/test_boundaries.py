@@ -17,12 +17,12 @@ import mpmath as mp
 import numpy as np
 import pytest
 
-from flexcart_plant import model
-from flexcart_plant.params import load_params
-from flexcart_plant.rig import Rig
-from flexcart_tools.closedloop import closed_loop
-from flexcart_tools.scan import hurwitz_candidates, loop_metrics, scan_gain_plane
-from flexcart_tools.stepinfo import STABILITY_TOL, lti_stepinfo, strictly_stable
+from flexcart_core import model
+from flexcart_core.params import load_params
+from flexcart_core.rig import Rig
+from flexcart_core.closedloop import closed_loop
+from flexcart_core.scan import hurwitz_candidates, loop_metrics, scan_gain_plane
+from flexcart_core.stepinfo import STABILITY_TOL, lti_stepinfo, strictly_stable
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED_NUM, SEED_DEN = np.array(model.SEED_G1_NUM, float), np.array(model.SEED_G1_DEN, float)

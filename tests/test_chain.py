@@ -1,4 +1,4 @@
-"""Q5, longer chains (flexcart_tools.chain): structure of G1 for N carts, the gain-plane regions,
+"""Q5, longer chains (flexcart_core.chain): structure of G1 for N carts, the gain-plane regions,
 and how close the PD comes to the spec. Expectations are derived here by hand or computed with
 independent code (own state-space assembly, own Routh array, dense step simulation)."""
 import math
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from flexcart_plant.params import load_params
-from flexcart_tools import chain
+from flexcart_core.params import load_params
+from flexcart_core import chain
 
 # Appendix A values (copied; tests never read the seed). Extra carts repeat the passive cart.
 M1, M2, RG, NG, KT, KB, RA, LA = 0.96, 0.47, 0.00635, 3.71, 0.00767, 0.00767, 2.6, 180e-6

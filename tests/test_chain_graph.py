@@ -3,10 +3,10 @@ controller controls the last one, and the lockstep run equals the offline 3-cart
 sample (the same core, so the same numbers, to the bit)."""
 import numpy as np
 
-from flexcart_plant.params import load_params
+from flexcart_core.params import load_params
 from flexcart_tools.bags import load_run
-from flexcart_tools.launcher import run_graph
-from flexcart_tools.simulate import simulate
+from flexcart_tools.graph.launcher import run_graph
+from flexcart_core.simulate import simulate
 
 # Gains of the 3-cart feasible region (Q5 study: best pair Kp 21, Kd -0.6); a small step.
 KP, KD, STEP, DURATION = 21.0, -0.6, 0.01, 2.0

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexcart_tools.closedloop import closed_loop, controller_coefficients
+from flexcart_core.closedloop import closed_loop, controller_coefficients
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED_NUM = [106604.95, 6880865.21]

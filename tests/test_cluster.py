@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexcart_plant import model
-from flexcart_plant.params import load_params
-from flexcart_tools import cluster
-from flexcart_tools.cluster import DaskBackend, Progress, SerialBackend, tile
-from flexcart_tools.robust import design_gains, evaluate_gains, robust_shares, sample_plants
-from flexcart_tools.scan import scan_gain_plane
+from flexcart_core import model
+from flexcart_core.params import load_params
+from flexcart_core import cluster
+from flexcart_core.cluster import DaskBackend, Progress, SerialBackend, tile
+from flexcart_core.robust import design_gains, evaluate_gains, robust_shares, sample_plants
+from flexcart_core.scan import scan_gain_plane
 
 pytest.importorskip('distributed')
 ROOT = Path(__file__).resolve().parents[1]

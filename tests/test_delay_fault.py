@@ -11,12 +11,12 @@ the spec and move little (bounds below; measured: Ts 1.266 -> 1.247 s, OS 0.007 
 """
 import numpy as np
 
-from flexcart_controller.pd import DiscretePD
-from flexcart_plant.params import load_params
-from flexcart_plant.rig import Rig
+from flexcart_core.pd import DiscretePD
+from flexcart_core.params import load_params
+from flexcart_core.rig import Rig
 from flexcart_tools.bags import load_run
-from flexcart_tools.launcher import run_graph
-from flexcart_tools.stepinfo import sampled_stepinfo
+from flexcart_tools.graph.launcher import run_graph
+from flexcart_core.stepinfo import sampled_stepinfo
 
 KP, KD, STEP, DURATION = 20.0, 1.0, 0.01, 6.0
 DELAY = 5          # plant samples = 5 ms at 1 kHz

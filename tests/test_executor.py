@@ -29,9 +29,9 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from flexcart_msgs.msg import EncoderCounts, MotorCommand
 
 from flexcart_controller.pd_node import PDControllerNode
-from flexcart_plant.node_main import make_executor, sim_time_timers
+from flexcart_runtime.node_main import make_executor, sim_time_timers
 from flexcart_plant.plant_node import PlantNode
-from flexcart_tools.launcher import CONTROLLER_EXE, pick_domain_id
+from flexcart_tools.graph.launcher import CONTROLLER_EXE, pick_domain_id
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 SIM = Parameter('use_sim_time', Parameter.Type.BOOL, True)

@@ -21,10 +21,10 @@ from rosgraph_msgs.msg import Clock
 
 from flexcart_controller import pd_node
 from flexcart_controller.pd_node import PDControllerNode
-from flexcart_plant.direct_wait import alone_in_executor
-from flexcart_plant.params import load_params
+from flexcart_runtime.direct_wait import alone_in_executor
+from flexcart_core.params import load_params
 from flexcart_plant.plant_node import PlantNode
-from flexcart_tools.simulate import simulate
+from flexcart_core.simulate import simulate
 
 
 def P(name, value):

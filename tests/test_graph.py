@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexcart_plant.params import load_params
+from flexcart_core.params import load_params
 from flexcart_tools.bags import load_run
-from flexcart_tools.cmd_analyze import analyze_run
-from flexcart_tools.launcher import run_graph
-from flexcart_tools.simulate import simulate
+from flexcart_tools.commands.analyze import analyze_run
+from flexcart_tools.graph.launcher import run_graph
+from flexcart_core.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 KP, KD, STEP = 20.0, 1.0, 0.01

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexcart_plant.params import load_params
-from flexcart_tools.ladder import RUNG_NAMES, compare_runs, run_ladder
-from flexcart_tools.simulate import simulate
+from flexcart_core.params import load_params
+from flexcart_core.ladder import RUNG_NAMES, compare_runs, run_ladder
+from flexcart_core.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 KP, KD = 20.0, 1.0

@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from flexcart_tools.bags import load_run
-from flexcart_tools.launcher import run_graph
+from flexcart_tools.graph.launcher import run_graph
 
 ROOT = Path(__file__).resolve().parents[1]
 MSG_SRC = ROOT / 'ros2_ws' / 'src' / 'flexcart_msgs' / 'msg'
@@ -196,7 +196,7 @@ def test_sqlite3_storage_on_request_is_rosbag2_true_too(tmp_path):
 # ------------------------------------------------------------------------------ the recorder alone
 
 def _recorder(bag, *extra, topics=('encoder', 'plant_state', 'motor_command')):
-    proc = subprocess.Popen([sys.executable, '-m', 'flexcart_tools.recorder', '--bag', str(bag), '--topics', *topics,
+    proc = subprocess.Popen([sys.executable, '-m', 'flexcart_recorder.recorder', '--bag', str(bag), '--topics', *topics,
                              '--meta', 'setpoint=0.01', '--meta', 'duration=100.0', *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
     assert proc.stdout.readline().strip() == 'recorder: ready'

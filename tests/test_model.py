@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from flexcart_plant import model, symbolic
-from flexcart_plant.params import load_params, with_n_carts
+from flexcart_core import model, symbolic
+from flexcart_core.params import load_params, with_n_carts
 
 # Appendix A values, copied (tests must not read the shared seed).
 M1, M2, RG, NG, KT, KB, RA, LA = 0.96, 0.47, 0.00635, 3.71, 0.00767, 0.00767, 2.6, 180e-6
@@ -72,7 +72,7 @@ def test_interpretation_table_ranks_seed_reading_first(rig):
 
 
 def test_unknown_interpretation_is_a_params_error(rig):
-    from flexcart_plant.params import ParamsError
+    from flexcart_core.params import ParamsError
     with pytest.raises(ParamsError, match='interpretation'):
         model.g1_coefficients(rig, interpretation='nonsense')
 

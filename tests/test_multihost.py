@@ -16,8 +16,8 @@ import uuid
 import pytest
 
 from flexcart_tools.bags import load_run
-from flexcart_tools.cmd_analyze import analyze_run
-from flexcart_tools.launcher import run_graph
+from flexcart_tools.commands.analyze import analyze_run
+from flexcart_tools.graph.launcher import run_graph
 
 KP, KD, SETPOINT, DURATION = 20.0, 1.0, 0.01, 6.0
 

@@ -16,7 +16,7 @@ import time
 
 import pytest
 
-from flexcart_tools.launcher import CONTROLLER_EXE, PLANT_EXE, pick_domain_id, popen_holding_stop_signals
+from flexcart_tools.graph.launcher import (CONTROLLER_EXE, PLANT_EXE, pick_domain_id, popen_holding_stop_signals)
 
 DOMAIN = str(pick_domain_id())
 NODES = {'plant': PLANT_EXE, 'controller': CONTROLLER_EXE}

@@ -3,11 +3,11 @@ keeps running, meets the spec, and is still the offline noisy rig sample for sam
 seeded noise draws in the same core)."""
 import numpy as np
 
-from flexcart_plant.params import load_params
+from flexcart_core.params import load_params
 from flexcart_tools.bags import load_run
-from flexcart_tools.cmd_analyze import analyze_run
-from flexcart_tools.launcher import run_graph
-from flexcart_tools.simulate import simulate
+from flexcart_tools.commands.analyze import analyze_run
+from flexcart_tools.graph.launcher import run_graph
+from flexcart_core.simulate import simulate
 
 KP, KD, STEP, DURATION, NOISE, SEED = 20.0, 1.0, 0.01, 6.0, 2.0, 11
 

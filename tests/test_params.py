@@ -5,7 +5,7 @@ import math
 import pytest
 import yaml
 
-from flexcart_plant.params import ParamsError, load_params, params_from_dict, with_n_carts
+from flexcart_core.params import ParamsError, load_params, params_from_dict, with_n_carts
 
 
 @pytest.fixture(scope='module')

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from flexcart_controller.pd import DiscretePD, SetpointShaper
+from flexcart_core.pd import DiscretePD, SetpointShaper
 
 DT, TAU = 0.002, 0.005
 A_POLE = math.exp(-0.4)   # exp(-dt/tau) by hand: 0.670320046...

@@ -16,10 +16,10 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from flexcart_msgs.msg import EncoderCounts, MotorCommand
 
 from flexcart_controller.pd_node import PDControllerNode
-from flexcart_plant.params import load_params
-from flexcart_plant.rig import Rig
-from flexcart_tools.rig_run import RigError
-from flexcart_tools.simulate import simulate
+from flexcart_core.params import load_params
+from flexcart_core.rig import Rig
+from flexcart_tools.graph.rig_run import RigError
+from flexcart_core.simulate import simulate
 
 QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 RES = 2.275e-5        # m/count, the rig's encoder
@@ -182,7 +182,7 @@ def test_exception_in_the_users_callback_fails_the_run_with_it(flexcart_rig):
 
 
 def test_library_use_without_the_fixture_single_threaded_executor_gives_the_same_run():
-    from flexcart_tools.rig_harness import FlexcartRig
+    from flexcart_tools.graph.rig_harness import FlexcartRig
     runs = []
     for executor in ('single', 'events'):
         rig = FlexcartRig(executor=executor)

@@ -4,7 +4,7 @@ import re
 import numpy as np
 import pytest
 
-from flexcart_plant.params import load_params
+from flexcart_core.params import load_params
 from flexcart_tools import cli, report
 
 # Appendix A values (copied; tests never read the seed).
@@ -210,8 +210,8 @@ def scan_json(plant, tmp_path, capsys):
 
 @pytest.mark.parametrize('plant', ['derived', 'seed'])
 def test_gain_plane_sections_equal_flexcart_scan_json(plant, tmp_path, capsys):
-    from flexcart_plant import model
-    from flexcart_tools import cmd_scan
+    from flexcart_core import model
+    from flexcart_tools.commands import scan as cmd_scan
     ctx = report.ReportContext(load_params(), plant=plant)
     # The report's grid is the assignment's, the one `flexcart scan` uses by default.
     assert ctx.scan_kp == cmd_scan.DEFAULT_KP == (-200.0, 200.0, 401)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from flexcart_plant.params import load_params
-from flexcart_plant import rig as rigmod
-from flexcart_plant.rig import Rig, counts_to_position, dac_code, dac_output, position_to_counts
+from flexcart_core.params import load_params
+from flexcart_core import rig as rigmod
+from flexcart_core.rig import Rig, counts_to_position, dac_code, dac_output, position_to_counts
 
 # Appendix A values, copied (tests do not read ../shared).
 M1, M2 = 0.96, 0.47
@@ -231,7 +231,7 @@ def test_initial_position_outside_the_travel_is_rejected(params):
 
 
 def test_three_cart_chain_runs_and_respects_stops():
-    from flexcart_plant.params import with_n_carts
+    from flexcart_core.params import with_n_carts
     p3 = with_n_carts(load_params(), 3)
     rig = Rig(p3, initial_position=[0.3, 0.3, 0.3])
     for _ in range(2000):

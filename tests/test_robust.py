@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexcart_plant import model
-from flexcart_plant.params import load_params
-from flexcart_tools.closedloop import closed_loop
-from flexcart_tools.errors import FlexcartError
-from flexcart_tools.robust import design_gains, parse_uncertainty, robust_check, sample_plants
+from flexcart_core import model
+from flexcart_core.params import load_params
+from flexcart_core.closedloop import closed_loop
+from flexcart_core.errors import FlexcartError
+from flexcart_core.robust import design_gains, parse_uncertainty, robust_check, sample_plants
 
 ROOT = Path(__file__).resolve().parents[1]
 ZERO = {'masses': 0.0, 'spring_stiffness': 0.0, 'spring_damping': 0.0, 'armature_resistance': 0.0}

@@ -27,10 +27,10 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
 
 from flexcart_controller.pd_node import PDControllerNode
-from flexcart_plant.node_params import NodeConfigError
+from flexcart_runtime.node_params import NodeConfigError
 from flexcart_plant.plant_node import PlantNode
 from flexcart_tools.bags import load_run
-from flexcart_tools.launcher import CONTROLLER_EXE, fastdds_profiles_file, pick_domain_id, run_graph
+from flexcart_tools.graph.launcher import CONTROLLER_EXE, fastdds_profiles_file, pick_domain_id, run_graph
 
 from test_nodes import Harness, P, command_msg, encoder_msg, realtime_plant
 
@@ -159,7 +159,7 @@ def test_row8_stamp_sec_minus_2_31_is_refused_and_the_bag_stays_sane(h, tmp_path
     assert all(s.commanded_voltage == 1.0 for s in states if not s.command_timed_out)
     # The recorder writes such a message with the last sane bag time: start/end stay the run's.
     from rclpy.serialization import serialize_message
-    from flexcart_tools.recorder import BagWriter, _Orderer
+    from flexcart_recorder.recorder import BagWriter, _Orderer
     writer = BagWriter(tmp_path / 'bag')
     rec = _Orderer(writer, lambda topic, timeout: {})      # the recorder's path: ordering, then the writer
     rec.msgtypes['/motor_command'] = 'flexcart_msgs/msg/MotorCommand'
@@ -277,7 +277,7 @@ def test_row9_encoder_counts_2_31_are_refused_by_the_controller(h):
 def _write_bag(path, counts_passive, meta):
     """A small recorder-like bag: 1 kHz plant_state/encoder, commands every 2nd sample."""
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from flexcart_tools.recorder import typestore
+    from flexcart_recorder.recorder import typestore
     ts = typestore()
     E, C, S = (ts.types[f'flexcart_msgs/msg/{n}'] for n in ('EncoderCounts', 'MotorCommand', 'PlantState'))
     Time, Header = ts.types['builtin_interfaces/msg/Time'], ts.types['std_msgs/msg/Header']
@@ -547,7 +547,7 @@ def test_realtime_under_load_applies_fresh_newest_commands_and_follows_the_locks
 
 @pytest.mark.parametrize('form', ['filtered-derivative', 'filtered-pd'])
 def test_pd_restart_gives_the_p_law_at_the_present_error_without_a_kick(form):
-    from flexcart_controller.pd import DiscretePD
+    from flexcart_core.pd import DiscretePD
     pd = DiscretePD(20.0, 1.0, tau=0.005, dt=0.002, form=form)
     for y in (0.0, 0.001, 0.003):
         pd.update(0.01, y)

@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexcart_tools.closedloop import closed_loop
-from flexcart_tools.scan import pd_loop_polynomials, routh_first_column, scan_gain_plane
-from flexcart_tools.stepinfo import lti_stepinfo
+from flexcart_core.closedloop import closed_loop
+from flexcart_core.scan import pd_loop_polynomials, routh_first_column, scan_gain_plane
+from flexcart_core.stepinfo import lti_stepinfo
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED_NUM = [106604.95, 6880865.21]
@@ -135,8 +135,8 @@ def test_lightly_damped_and_grazing_points_agree_with_exact_stepinfo(kp, kd):
     # Found by a 4000-point comparison: a peak grazing the band right at the horizon, many
     # successive near-band peaks (pole at -0.018 +- 12j), near-equal successive overshoot peaks
     # (pole at -0.003 +- 21j), a 0.001 % late overshoot. Derived plant from the shipped rig.yaml.
-    from flexcart_plant import model
-    from flexcart_plant.params import load_params
+    from flexcart_core import model
+    from flexcart_core.params import load_params
     num, den = model.g1_coefficients(load_params())
     r = scan_gain_plane(num, den, [kp], [kd])
     info = closed_loop(num, den, kp, kd).stepinfo

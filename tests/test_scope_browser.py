@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexcart_plant.params import load_params
-from flexcart_tools import scope_browser
+from flexcart_core.params import load_params
+from flexcart_tools.scope import browser as scope_browser
 from flexcart_tools.bags import load_run
-from flexcart_tools.launcher import pick_domain_id
-from flexcart_tools.scope_server import port_is_free
+from flexcart_tools.graph.launcher import pick_domain_id
+from flexcart_tools.scope.server import port_is_free
 
 ROOT = Path(__file__).resolve().parents[1]
 KP0, KP1, STEP0, STEP1 = 40.0, 25.0, 0.01, 0.02

@@ -1,4 +1,4 @@
-"""The scope's pure part (flexcart_tools.scope_data): decimation, live stepinfo, notes.
+"""The scope's pure part (flexcart_tools.scope.data): decimation, live stepinfo, notes.
 
 Expectations are derived by hand: a first-order step y = r (1 - e^(-t/T)) has RiseTime
 T ln 9 and SettlingTime (2 % band) T ln 50, no overshoot; a second-order step with damping
@@ -10,14 +10,14 @@ import sys
 import numpy as np
 import pytest
 
-from flexcart_tools.scope_data import Decimator, LiveStep, Limits, ScopeData
+from flexcart_tools.scope.data import Decimator, LiveStep, Limits, ScopeData
 
 RES = 2.275e-5
 
 
 def test_scope_data_imports_no_rclpy():
     import subprocess
-    code = 'import sys, flexcart_tools.scope_data; sys.exit(1 if "rclpy" in sys.modules else 0)'
+    code = 'import sys, flexcart_tools.scope.data; sys.exit(1 if "rclpy" in sys.modules else 0)'
     assert subprocess.run([sys.executable, '-c', code]).returncode == 0
 
 

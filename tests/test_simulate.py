@@ -8,11 +8,11 @@ import control
 import numpy as np
 import pytest
 
-from flexcart_plant.params import load_params
-from flexcart_plant.model import g1
-from flexcart_plant.rig import Rig, counts_to_position
-from flexcart_controller.pd import DiscretePD
-from flexcart_tools.simulate import simulate, simulate_rig
+from flexcart_core.params import load_params
+from flexcart_core.model import g1
+from flexcart_core.rig import Rig, counts_to_position
+from flexcart_core.pd import DiscretePD
+from flexcart_core.simulate import simulate, simulate_rig
 
 ROOT = Path(__file__).resolve().parents[1]
 KP, KD, TAU = 20.0, 1.0, 0.005
@@ -174,7 +174,7 @@ def test_sampled_loop_of_every_pd_variant_approaches_its_continuous_loop(params,
 
 
 def test_three_cart_linear_loop_matches_python_control(params):
-    from flexcart_plant.params import with_n_carts
+    from flexcart_core.params import with_n_carts
     p3 = with_n_carts(params, 3)
     res = simulate(p3, KP, KD, setpoint=0.01, duration=4.0, fidelity='linear')
     T = control.feedback(_pd_tf('filtered-derivative') * g1(p3), 1)

@@ -5,7 +5,7 @@ import socket
 import subprocess
 import sys
 
-from flexcart_tools import launcher, rosenv
+from flexcart_tools.graph import launcher, rosenv
 
 
 def test_a_domain_whose_participant_port_is_held_is_in_use_and_not_picked(monkeypatch):

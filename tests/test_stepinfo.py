@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from flexcart_tools.stepinfo import FIELDS, lti_stepinfo, sampled_stepinfo
+from flexcart_core.stepinfo import FIELDS, lti_stepinfo, sampled_stepinfo
 
 T_TOL = 1e-4     # s
 PP_TOL = 1e-3    # percentage points

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import FlexcartError
+from flexcart_core.errors import FlexcartError
 
 ENCODER = 'flexcart_msgs/msg/EncoderCounts'
 COMMAND = 'flexcart_msgs/msg/MotorCommand'

@@ -1,6 +1,6 @@
 """`flexcart`: the command-line front of the design workbench, the launcher and the analysis.
 
-Each subcommand lives in a module `cmd_<name>.py` with `register(subparsers)`; this file only
+Each subcommand lives in a module `commands/<name>.py` with `register(subparsers)`; this file only
 dispatches and turns errors into one line on stderr with a non-zero exit (`--debug` shows the
 traceback).
 """
@@ -10,16 +10,12 @@ import argparse
 import importlib
 import sys
 
-from . import rosenv
-from .errors import FlexcartError
+from .graph import rosenv
 
-# (module, ...) in the order `flexcart --help` lists them. A module that is not there yet is
-# simply not offered.
+# The command modules (flexcart_tools.commands.<name>) in the order `flexcart --help` lists them.
 COMMAND_MODULES = (
-    'cmd_env', 'cmd_model', 'cmd_closed_loop', 'cmd_scan', 'cmd_simulate', 'cmd_report',
-    'cmd_run', 'cmd_analyze', 'cmd_demo', 'cmd_design', 'cmd_robust', 'cmd_ladder',
-    'cmd_scope',
-    'cmd_bag',
+    'env', 'model', 'closed_loop', 'scan', 'simulate', 'report', 'run', 'analyze', 'demo', 'design',
+    'robust', 'ladder', 'scope', 'bag',
 )
 
 
@@ -32,13 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help='ROS_AUTOMATIC_DISCOVERY_RANGE for the nodes started (default LOCALHOST)')
     sub = parser.add_subparsers(dest='command', metavar='COMMAND')
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f'.{name}', __package__)
-        except ModuleNotFoundError as exc:
-            if exc.name == f'{__package__}.{name}':
-                continue
-            raise
-        module.register(sub)
+        importlib.import_module(f'{__package__}.commands.{name}').register(sub)
     return parser
 
 
@@ -52,6 +42,9 @@ def main(argv: list[str] | None = None) -> int:
                 import os
                 os.environ['FLEXCART_DISCOVERY_RANGE'] = raw[i + 1]
         rosenv.ensure_environment()
+    # Only now is the workspace (flexcart_core among it) on the path.
+    from flexcart_core.errors import FlexcartError
+    from flexcart_core.params import ParamsError
     debug = '--debug' in raw
     try:
         parser = build_parser()
@@ -76,7 +69,6 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # a one-line report instead of a traceback, as promised
         if debug:
             raise
-        from flexcart_plant.params import ParamsError
         if isinstance(exc, ParamsError):
             print(f'flexcart: error: {exc}', file=sys.stderr)
             return 2

@@ -10,7 +10,9 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>flexcart_msgs</exec_depend>
-  <exec_depend>flexcart_plant</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>flexcart_core</exec_depend>
+  <exec_depend>flexcart_runtime</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <test_depend>python3-pytest</test_depend>
 

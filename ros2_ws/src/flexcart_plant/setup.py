@@ -1,5 +1,3 @@
-from glob import glob
-
 from setuptools import find_packages, setup
 
 package_name = 'flexcart_plant'
@@ -13,13 +11,12 @@ setup(
         ('share/' + package_name, ['package.xml']),
         # The executable is a plain script (see bin/plant_node), where `ros2 run` looks for it.
         ('lib/' + package_name, ['bin/plant_node']),
-        ('share/' + package_name + '/config', glob('config/*.yaml')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='flexcart developers',
     maintainer_email='flexcart@example.org',
-    description='The simulated Quanser IP02 + LFJ rig: model core and plant node.',
+    description='The simulated Quanser IP02 + LFJ rig: the plant node.',
     license='Apache-2.0',
     tests_require=['pytest'],
 )

@@ -81,7 +81,7 @@ def report_data(ctx: ReportContext, sections: list[Section] | None = None) -> di
 
 
 def _header(ctx: ReportContext) -> str:
-    from flexcart_plant import model
+    from flexcart_core import model
     n = ctx.params.n_carts
     plant = ('G1 derived from the parameters, ' + esc(model.SEED_INTERPRETATIONS['physical'][0]) if ctx.plant == 'derived'
              else 'the seed&rsquo;s printed G1 for the transfer-function sections (the time simulations integrate '

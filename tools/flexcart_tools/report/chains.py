@@ -25,7 +25,7 @@ def _case(c, npts: int) -> dict:
 
 
 def chains_data(ctx: ReportContext) -> dict:
-    from flexcart_plant import model
+    from flexcart_core import model
     study = ctx.chain_study()
     cases = study.cases
     first = cases[0].scan
@@ -73,7 +73,7 @@ LADDER_REMEDY = {'derivative_on': 'measurement', 'rate_limit': 0.2, 'prefilter_t
 
 def ladder_data(ctx: ReportContext) -> dict:
     """The same steps through the rungs of `flexcart ladder`; graph rungs as ctx.cache['ladder_graph']."""
-    from ..ladder import run_ladder
+    from flexcart_core.ladder import run_ladder
     kp, kd, how = ctx.chosen_gains()
     graph = ctx.cache.get('ladder_graph', 'none')
     rungs = run_ladder(ctx.params, kp, kd, setpoints=ctx.cache.get('ladder_steps', (0.01, 0.1)), duration=6.0,

@@ -12,8 +12,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..chain import DEFAULT_KD as ASSIGNMENT_KD
-from ..chain import DEFAULT_KP as ASSIGNMENT_KP
+from flexcart_core.chain import DEFAULT_KD as ASSIGNMENT_KD
+from flexcart_core.chain import DEFAULT_KP as ASSIGNMENT_KP
 
 PLANTS = ('derived', 'seed')
 
@@ -57,7 +57,7 @@ class ReportContext:
     @property
     def g1(self) -> tuple[np.ndarray, np.ndarray]:
         """(num, den) of the plant's G1 (monic den, trailing 0)."""
-        from flexcart_plant import model
+        from flexcart_core import model
         if self.plant == 'seed':
             return np.array(model.SEED_G1_NUM, float), np.array(model.SEED_G1_DEN, float)
         return self.physical_g1
@@ -65,7 +65,7 @@ class ReportContext:
     @property
     def physical_g1(self) -> tuple[np.ndarray, np.ndarray]:
         """G1 derived from the parameters (what the time simulations integrate)."""
-        from flexcart_plant import model
+        from flexcart_core import model
         return self._once('g1', lambda: model.g1_coefficients(self.params))
 
     @property
@@ -76,13 +76,13 @@ class ReportContext:
     @property
     def facts(self) -> dict:
         """modelfacts.model_facts of the plant's G1 (what `flexcart model --json` prints)."""
-        from ..modelfacts import model_facts
+        from flexcart_core.modelfacts import model_facts
         return self._once(('facts', self.plant), lambda: model_facts(*self.g1, self.params, self.plant))
 
     def scan(self):
         """The gain-plane ScanResult of the plant's G1 on scan_kp x scan_kd."""
-        from ..chain import grid
-        from ..scan import scan_gain_plane
+        from flexcart_core.chain import grid
+        from flexcart_core.scan import scan_gain_plane
         return self._once(('scan', self.plant), lambda: scan_gain_plane(
             *self.g1, grid(self.scan_kp), grid(self.scan_kd), tau=self.tau, form=self.form))
 
@@ -100,21 +100,21 @@ class ReportContext:
         return best['kp'], best['kd'], 'the feasible pair of the scan with the shortest settling time'
 
     def closed_loop(self, kp: float, kd: float):
-        from ..closedloop import closed_loop
+        from flexcart_core.closedloop import closed_loop
         return self._once(('cl', self.plant, kp, kd), lambda: closed_loop(*self.g1, kp, kd, tau=self.tau,
                                                                           form=self.form))
 
     def simulations(self, kp: float, kd: float, duration: float = 10.0) -> dict:
         """{'linear': SimResult, 'rig': SimResult} of a step_size step with these gains."""
-        from ..simulate import simulate
+        from flexcart_core.simulate import simulate
         return self._once(('sim', kp, kd, duration), lambda: {
             fid: simulate(self.params, kp, kd, setpoint=self.step_size, duration=duration, fidelity=fid,
                           tau=self.tau, pd_form=self.form) for fid in ('linear', 'rig')})
 
     def chain_study(self):
-        """The N-cart study (flexcart_tools.chain) over chain_carts on chain_kp x chain_kd."""
-        from flexcart_plant.params import ParamsError
-        from .. import chain
+        """The N-cart study (flexcart_core.chain) over chain_carts on chain_kp x chain_kd."""
+        from flexcart_core.params import ParamsError
+        from flexcart_core import chain
 
         def compute():
             try:

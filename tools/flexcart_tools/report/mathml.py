@@ -88,9 +88,9 @@ def general_tf(num, den, num_letter: str = 'b', den_letter: str = 'a', names=Non
 
 
 def symbolic_g1(n_carts: int) -> dict:
-    """G1 of the sympy derivation (flexcart_plant.symbolic) as MathML: the factored numerator over
+    """G1 of the sympy derivation (flexcart_core.symbolic) as MathML: the factored numerator over
     the denominator collected in s, and each monic coefficient (b_k, a_k) as its own formula."""
-    from flexcart_plant import symbolic
+    from flexcart_core import symbolic
     d = symbolic.derive(n_carts)
     num_expr = sp.factor(sum(c * s ** (len(d.num) - 1 - i) for i, c in enumerate(d.num)))
     den = terms([(sp.factor(c), len(d.den) - 1 - i) for i, c in enumerate(d.den) if c != 0], dot=True)

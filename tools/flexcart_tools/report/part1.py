@@ -10,7 +10,7 @@ from .context import ReportContext
 
 
 def model_data(ctx: ReportContext) -> dict:
-    from flexcart_plant import model
+    from flexcart_core import model
     me, be, force = model.reflected_motor(ctx.params)
     num, den = ctx.g1
     return {'plant': ctx.plant, 'n_carts': ctx.params.n_carts, 'reflected_mass': me, 'reflected_friction': be,
@@ -18,7 +18,7 @@ def model_data(ctx: ReportContext) -> dict:
 
 
 def poles_data(ctx: ReportContext) -> dict:
-    from flexcart_plant import model
+    from flexcart_core import model
     f = ctx.facts
     seed_poles = model.roots_of(model.SEED_G1_DEN) if ctx.params.n_carts == 2 and ctx.plant == 'derived' else None
     rows = []
@@ -77,8 +77,8 @@ def velocity_step_responses(params, g2, t_end: float = 2.0, n: int = 2001) -> di
     exact ZOH, 12-bit D/A), the latter scaled to 1 V by the voltage the D/A actually applied."""
     from scipy import signal
     from scipy.integrate import solve_ivp
-    from flexcart_plant import model
-    from flexcart_plant.rig import Rig
+    from flexcart_core import model
+    from flexcart_core.rig import Rig
     num, den = g2
     t = np.linspace(0.0, t_end, n)
     # Analytic: Y(s) = G2(s)/s = sum r_i/(s - p_i) -> y(t) = sum r_i exp(p_i t).
@@ -104,7 +104,7 @@ def velocity_step_responses(params, g2, t_end: float = 2.0, n: int = 2001) -> di
 
 def simulation_data(ctx: ReportContext) -> dict:
     """Q3 on the physical model of the parameters (what the simulations integrate)."""
-    from ..stepinfo import lti_stepinfo
+    from flexcart_core.stepinfo import lti_stepinfo
     num, den = ctx.physical_g1
     resp = velocity_step_responses(ctx.params, (num, den[:-1]))
     t, ya, ys = resp['t'], resp['analytic'], resp['simulated']
@@ -129,7 +129,7 @@ def energy_data(ctx: ReportContext) -> dict:
 
 
 def bonus_data(ctx: ReportContext) -> dict:
-    from flexcart_plant import model, symbolic
+    from flexcart_core import model, symbolic
     from . import mathml
     p = ctx.params
     out = {'n_carts': p.n_carts, 'symbolic': None, 'seed': None}

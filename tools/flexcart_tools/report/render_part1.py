@@ -105,7 +105,7 @@ def stepinfo(d: dict) -> str:
 def simulation(d: dict) -> str:
     return ('<p>A 1 V step of Va on the physical model of the parameters. Largest difference between the '
             f'numerical simulation and the analytic solution: <b>{fmt(d["max_difference"], 3)} m/s</b> (final value '
-            f'{fmt(d["final_value"])} m/s). The discrete rig (flexcart_plant.rig: exact ZOH at 1 kHz, 12-bit D/A, '
+            f'{fmt(d["final_value"])} m/s). The discrete rig (flexcart_core.rig: exact ZOH at 1 kHz, 12-bit D/A, '
             'scaled by the voltage the D/A applied) differs from the analytic curve by at most '
             f'{fmt(d["rig_max_difference"], 3)} m/s over {fmt(d["rig_duration"], 3)} s. The left panels show the '
             f'first {fmt(d["window"], 3)} s, where the response moves; the right ones the whole '

@@ -1,5 +1,5 @@
 """The pd_controller executable's entry point (signals taken over before the heavy imports)."""
-from flexcart_plant.node_entry import run
+from flexcart_runtime.node_entry import run
 
 
 def main(args=None) -> int:

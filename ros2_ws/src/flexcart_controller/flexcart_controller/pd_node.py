@@ -1,6 +1,6 @@
 """The PD controller node: non-collocated PD on the last (passive) cart's encoder.
 
-A thin ROS shell around `flexcart_controller.pd.DiscretePD` (ramp-invariant discretization of
+A thin ROS shell around `flexcart_core.pd.DiscretePD` (ramp-invariant discretization of
 the filtered PD, saturated at +-voltage_limit): EncoderCounts in, MotorCommand out.
 
 Topics (relative): subscribes `encoder` (flexcart_msgs/EncoderCounts), publishes
@@ -19,7 +19,7 @@ Modes:
               the plant may re-publish a pending sample safely.
 Run-time changes (validated, the old value kept on refusal): kp, kd, setpoint.
 Alone in its executor the node waits for samples outside the executor for 20 ms slices
-(flexcart_plant.direct_wait); a parameter change then takes effect within one slice.
+(flexcart_runtime.direct_wait); a parameter change then takes effect within one slice.
 """
 from __future__ import annotations
 
@@ -37,12 +37,12 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from flexcart_msgs.msg import EncoderCounts, MotorCommand
 
-from flexcart_plant.direct_wait import DirectWait, alone_in_executor
-from flexcart_plant.node_main import run_node
-from flexcart_plant.node_params import NodeConfigError, accept_integers_for_doubles, declare_checked
-from flexcart_plant.ratelog import RateLimitedLog
+from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
+from flexcart_runtime.node_main import run_node
+from flexcart_runtime.node_params import NodeConfigError, accept_integers_for_doubles, declare_checked
+from flexcart_runtime.ratelog import RateLimitedLog
 
-from .pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper
+from flexcart_core.pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper
 
 ENCODER_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 COMMAND_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
@@ -66,7 +66,7 @@ DOUBLE_PARAMETERS = ('kp', 'kd', 'tau', 'setpoint', 'rate', 'voltage_limit', 'en
 def _default_resolution() -> tuple[float, int]:
     """(encoder_resolution m/count, n_carts) from the shipped params file, if it can be found."""
     try:
-        from flexcart_plant.params import load_params
+        from flexcart_core.params import load_params
         p = load_params()
         return p.encoder_resolution, p.n_carts
     except Exception:  # no flexcart_plant on the path: the rig's values
@@ -76,7 +76,7 @@ def _default_resolution() -> tuple[float, int]:
 def _default_travel() -> float:
     """The cart travel between the end stops (m) from the shipped params file, else the rig's."""
     try:
-        from flexcart_plant.params import load_params
+        from flexcart_core.params import load_params
         return float(load_params().travel)
     except Exception:  # no flexcart_plant on the path
         return 0.814
@@ -322,7 +322,7 @@ class PDControllerNode(Node):
             self._drain_encoder()
             return
         # Lockstep fast path: wait for the plant's next samples right here, for one slice of
-        # wall time, instead of one executor round per sample (see flexcart_plant.direct_wait);
+        # wall time, instead of one executor round per sample (see flexcart_runtime.direct_wait);
         # timers, parameter changes and /clock are served when the slice ends.
         self.direct_encoder.take_until(time.monotonic() + DIRECT_SLICE, self._handle_encoder)
 

@@ -1,6 +1,6 @@
 """The plant node: the simulated Quanser IP02 + LFJ rig on the wire.
 
-A thin ROS shell around `flexcart_plant.rig.Rig` (the same discrete model `flexcart simulate
+A thin ROS shell around `flexcart_core.rig.Rig` (the same discrete model `flexcart simulate
 --fidelity rig` runs): it translates MotorCommand messages into `Rig.step()` calls and the rig's
 state into EncoderCounts (what the Q4 counters count) and PlantState (ground truth).
 
@@ -57,12 +57,12 @@ from rclpy.task import Future
 from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
 from rosgraph_msgs.msg import Clock
 
-from .direct_wait import DirectWait, alone_in_executor
-from .node_main import run_node
-from .node_params import NodeConfigError, declare_checked
-from .params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
-from .ratelog import RateLimitedLog
-from .rig import Rig, event_root_finder
+from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
+from flexcart_runtime.node_main import run_node
+from flexcart_runtime.node_params import NodeConfigError, declare_checked
+from flexcart_core.params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
+from flexcart_runtime.ratelog import RateLimitedLog
+from flexcart_core.rig import Rig, event_root_finder
 
 # Reliable, deep keep-last: a recorder that falls behind by a few hundred samples loses nothing
 # (the recorder's reader is keep-all, so what reached it stays until it is taken).

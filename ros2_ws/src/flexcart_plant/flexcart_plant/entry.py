@@ -1,0 +1,6 @@
+"""The plant_node executable's entry point (signals taken over before the heavy imports)."""
+from flexcart_runtime.node_entry import run
+
+
+def main(args=None) -> int:
+    return run('flexcart_plant.plant_node', args)

@@ -1,0 +1,56 @@
+"""The node executables' entry points: SIGINT/SIGTERM are taken over before anything heavy loads.
+
+A console script calls main() only after importing main's module; for the plant that meant
+rclpy, numpy and scipy first, 0.5-0.8 s in which Python's default handler turned a Ctrl-C into
+a KeyboardInterrupt traceback from inside some import (exit 1), and a SIGTERM killed the process
+with no clean-up. So the entry points live here, in a module that imports only the standard
+library. It installs its handlers first, then unblocks SIGINT/SIGTERM (the launcher starts the
+nodes with both blocked, so that not even the interpreter's own start-up can be interrupted:
+the signal waits until this module takes it), then imports the node module:
+- a signal during the imports ends the process at once with exit 0: nothing exists yet that
+  needs cleaning up (no context, no node, no file), and an exception raised into an import can
+  come out as something else (numpy turned one into "Importing the numpy C-extensions failed");
+- from the node's creation on, a signal only sets a flag (node_main.run_node ends its loop,
+  destroys the node, shuts rclpy down: exit 0).
+Started without the launcher (`ros2 run`, by hand), the interpreter's own start-up before the
+first line of this module (~0.1 s) is Python's, as for any Python program.
+"""
+from __future__ import annotations
+
+import faulthandler
+import importlib
+import os
+import signal
+import sys
+
+STOP_SIGNALS: list[int] = []          # every SIGINT/SIGTERM received, oldest first
+HANDLED = (signal.SIGINT, signal.SIGTERM)
+
+
+def _exit_at_once(signum, frame):
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    os._exit(0)
+
+
+def _record(signum, frame):
+    STOP_SIGNALS.append(signum)
+
+
+def record_signals() -> list[int]:
+    """From now on a signal only sets the flag (no exception under a callback); the flag list."""
+    for signum in HANDLED:
+        signal.signal(signum, _record)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, HANDLED)
+    return STOP_SIGNALS
+
+
+def run(module: str, args=None) -> int:
+    """Import `module` under the start-up handler, then return its main(args)."""
+    faulthandler.enable()        # a crash in the middleware leaves the Python stack in the log
+    for signum in HANDLED:
+        signal.signal(signum, _exit_at_once)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, HANDLED)   # a signal held by the launcher lands here
+    node_module = importlib.import_module(module)
+    record_signals()
+    return node_module.main(args)

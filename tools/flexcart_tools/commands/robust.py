@@ -1,0 +1,70 @@
+"""`flexcart robust --kp KP --kd KD`: Monte Carlo of the PD loop over the rig's parameter uncertainty."""
+from __future__ import annotations
+
+from . import common
+from .closed_loop import add_controller_args, check_controller_args
+from flexcart_core.errors import FlexcartError
+
+
+def add_monte_carlo_args(parser, samples: int) -> None:
+    parser.add_argument('--samples', type=int, default=samples, help=f'Monte Carlo samples (default {samples})')
+    parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
+    parser.add_argument('--uncertainty', action='append', metavar='KEY=FRACTION', default=[],
+                        help='relative half-width of the uniform uncertainty of a parameter (repeatable); defaults: '
+                             'masses=0.1 spring_stiffness=0.1 spring_damping=0.2 armature_resistance=0.1; '
+                             'KEY=0 holds a parameter at its nominal value')
+
+
+def monte_carlo_setup(args):
+    """(params, uncertainty) from the common plant args and the Monte Carlo args."""
+    if getattr(args, 'plant', 'derived') == 'seed':
+        raise FlexcartError("--plant seed is the seed's fixed numeric G1: the Monte Carlo perturbs the physical "
+                            "parameters, use --plant derived")
+    if args.samples < 1 or args.samples > 1_000_000:
+        raise FlexcartError(f'--samples must be between 1 and 1000000, got {args.samples}')
+    plant = common.plant_from_args(args)
+    from flexcart_core.robust import parse_uncertainty
+    return plant, parse_uncertainty(args.uncertainty, plant.params)
+
+
+def register(sub) -> None:
+    p = sub.add_parser('robust', help='Monte Carlo over parameter uncertainty: share of samples stable / meeting the spec',
+                       description='Sample the uncertain rig parameters (uniform, relative half-widths), rebuild G1 '
+                                   'from the physics for each sample and report the fraction of samples that are '
+                                   'stable and meet each requirement, and the worst case.')
+    add_controller_args(p)
+    add_monte_carlo_args(p, samples=1000)
+    common.add_plant_args(p)
+    from flexcart_core.cluster import add_backend_args
+    add_backend_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    check_controller_args(args)
+    plant, uncertainty = monte_carlo_setup(args)
+    from flexcart_core.cluster import TASK_ROWS, backend_from_args, progress_from_args, tile
+    from flexcart_core.robust import robust_check
+    with backend_from_args(args) as backend:
+        rep = robust_check(plant.params, args.kp, args.kd, samples=args.samples, seed=args.seed,
+                           uncertainty=uncertainty, tau=args.tau, form=args.pd_form, backend=backend,
+                           progress=progress_from_args(args, len(tile(args.samples, 1, TASK_ROWS)), 'monte carlo'))
+    if args.json:
+        common.print_json(rep)
+        return 0
+    unc = ', '.join(f'{k} +-{100 * v:g} %' for k, v in rep['uncertainty'].items())
+    print(f'Monte Carlo: {rep["samples"]} samples (seed {rep["seed"]}), uniform: {unc}')
+    print(f'PD {rep["pd_form"]}: Kp = {rep["kp"]:g} V/m, Kd = {rep["kd"]:g} V*s/m, tau = {rep["tau"]:g} s')
+    f = rep['fractions']
+    print(f'stable:               {100 * f["stable"]:6.2f} %')
+    print(f'settling time < 5 s:  {100 * f["settling"]:6.2f} %')
+    print(f'overshoot < 10 %:     {100 * f["overshoot"]:6.2f} %')
+    print(f'|sse| < 5 %:          {100 * f["sse"]:6.2f} %')
+    print(f'all requirements:     {100 * f["all"]:6.2f} %')
+    w = rep['worst_case']
+    if 'settling_time' in w:
+        print(f'worst case (stable samples): settling time {w["settling_time"]:.4f} s, overshoot {w["overshoot"]:.3f} %, '
+              f'|sse| {w["abs_sse"]:.3g}')
+    if w['unstable_samples']:
+        print(f'unstable samples: {w["unstable_samples"]}')
+    return 0

@@ -1,0 +1,102 @@
+"""`flexcart scan`: the (Kp, Kd) gain plane, batched: stability, settling, overshoot, damping, SSE."""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from . import common
+from .closed_loop import add_controller_args, check_controller_args
+from flexcart_core.errors import FlexcartError
+
+DEFAULT_KP = (-200.0, 200.0, 401)
+DEFAULT_KD = (-10.0, 10.0, 201)
+MAX_POINTS = 20_000_000
+
+
+def add_grid_args(parser, kp=DEFAULT_KP, kd=DEFAULT_KD) -> None:
+    parser.add_argument('--kp', nargs=3, metavar=('MIN', 'MAX', 'N'), default=None,
+                        help=f'Kp grid, V/m (default {kp[0]:g} {kp[1]:g} {kp[2]})')
+    parser.add_argument('--kd', nargs=3, metavar=('MIN', 'MAX', 'N'), default=None,
+                        help=f'Kd grid, V*s/m (default {kd[0]:g} {kd[1]:g} {kd[2]})')
+
+
+def grid_from_args(value, default, name: str) -> np.ndarray:
+    if value is None:
+        lo, hi, n = default
+    else:
+        try:
+            lo, hi, n = float(value[0]), float(value[1]), value[2]
+            if float(n) != int(float(n)):
+                raise ValueError
+            n = int(float(n))
+        except ValueError:
+            raise FlexcartError(f'{name} expects MIN MAX N (numbers, N an integer), got {" ".join(value)}') from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise FlexcartError(f'{name}: MIN and MAX must be finite numbers')
+    if n < 1:
+        raise FlexcartError(f'{name}: N must be >= 1, got {n}')
+    if n > 1 and not hi > lo:
+        raise FlexcartError(f'{name}: MAX must be greater than MIN, got {lo:g} {hi:g}')
+    return np.linspace(lo, hi, n)
+
+
+def register(sub) -> None:
+    p = sub.add_parser('scan', help='batched scan of the (Kp, Kd) plane: stability, settling time, overshoot, feasible region',
+                       description='Scan the gain plane for the PD loop: stability, exact 2 %% settling time, overshoot, '
+                                   'damping ratio of the dominant poles and steady-state error on every grid point; '
+                                   'writes scan.json, scan.npz and figures to --out.')
+    add_grid_args(p)
+    p.add_argument('--out', metavar='DIR', default='flexcart-scan', help='output folder (default ./flexcart-scan)')
+    p.add_argument('--no-figures', action='store_true', help='skip the PNG figures (json and npz only)')
+    add_controller_args(p, gains=False)
+    common.add_plant_args(p)
+    from flexcart_core.cluster import add_backend_args
+    add_backend_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    check_controller_args(args, gains=False)
+    kp = grid_from_args(args.kp, DEFAULT_KP, '--kp')
+    kd = grid_from_args(args.kd, DEFAULT_KD, '--kd')
+    if kp.size * kd.size > MAX_POINTS:
+        raise FlexcartError(f'grid of {kp.size * kd.size} points is larger than {MAX_POINTS}')
+    plant = common.plant_from_args(args)
+    from flexcart_core.cluster import TASK_ROWS, backend_from_args, progress_from_args, scan_tasks
+    from flexcart_core.scan import scan_gain_plane, write_scan_outputs
+    with backend_from_args(args) as backend:
+        cpu0 = time.process_time()
+        wall0 = time.perf_counter()
+        result = scan_gain_plane(plant.num, plant.den, kp, kd, args.tau, args.pd_form, backend=backend,
+                                 progress=progress_from_args(args, len(scan_tasks(kp.size * kd.size, TASK_ROWS)), 'scan'))
+        cpu = time.process_time() - cpu0
+        wall = time.perf_counter() - wall0
+        workers = backend.workers
+    try:
+        summary, files = write_scan_outputs(result, args.out, {'plant': plant.source, 'cpu_time_s': cpu, 'wall_time_s': wall,
+                                                     'backend': backend.name, 'workers': workers},
+                                            figures=not args.no_figures)
+    except OSError as exc:
+        raise FlexcartError(f'cannot write to --out {args.out}: {exc.strerror or exc}') from None
+    out = args.out
+    summary['files'] = files
+    if args.json:
+        common.print_json(summary)
+        return 0
+    best = summary['best_feasible']
+    print(f'gain-plane scan ({plant.source} plant, PD {args.pd_form}, tau = {args.tau:g} s): '
+          f'{kp.size} Kp x {kd.size} Kd = {kp.size * kd.size} points in '
+          + (f'{cpu:.3f} s CPU' if backend.name == 'serial' else f'{wall:.3f} s on {workers} Dask workers'))
+    print(f'stable: {summary["stable_count"]} points; feasible (Ts < 5 s, OS < 10 %, |SSE| < 5 %): '
+          f'{summary["feasible_count"]} points')
+    if best:
+        kpr, kdr = summary['feasible_kp_range'], summary['feasible_kd_range']
+        print(f'feasible Kp {kpr["min"]:g} .. {kpr["max"]:g} V/m, Kd {kdr["min"]:g} .. {kdr["max"]:g} V*s/m')
+        print(f'best feasible (shortest settling): Kp = {best["kp"]:g}, Kd = {best["kd"]:g}: '
+              f'Ts = {best["settling_time"]:.4f} s, OS = {best["overshoot"]:.3f} %')
+    else:
+        print('no feasible point on this grid')
+    print(f'wrote {out}/scan.json, scan.npz' + ('' if args.no_figures else ' and figures'))
+    return 0
