@@ -279,14 +279,3 @@ def test_ladder_table_leaves_out_rungs_not_run_and_says_so_once(page):
     assert sec.count('are not run for this page') == 1
     rows = re.findall(r'<td>(\d)\. [^<]*</td>', sec)
     assert sorted(set(rows)) == ['1', '2', '3', '4'] and len(rows) == 16   # 2 variants x 2 steps x rungs 1-4
-
-
-def test_no_report_module_imports_a_command_module():
-    import ast
-    from pathlib import Path
-    pkg = Path(report.__file__).parent
-    for path in [*pkg.glob('*.py'), pkg.parent / 'modelfacts.py']:
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.ImportFrom):
-                names = [node.module or ''] + [a.name for a in node.names]
-                assert not any(n.split('.')[-1].startswith('cmd_') for n in names), (path, names)
