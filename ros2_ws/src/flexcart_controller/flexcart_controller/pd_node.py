@@ -42,6 +42,7 @@ from flexcart_runtime.node_main import run_node
 from flexcart_runtime.node_params import NodeConfigError, accept_integers_for_doubles, declare_checked
 from flexcart_runtime.ratelog import RateLimitedLog
 
+from flexcart_core.params import load_params
 from flexcart_core.pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper
 
 ENCODER_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
@@ -61,25 +62,6 @@ JUMP_MARGIN = 50                 # counts allowed beyond max_speed between two s
 DOUBLE_PARAMETERS = ('kp', 'kd', 'tau', 'setpoint', 'rate', 'voltage_limit', 'encoder_timeout',
                      'encoder_resolution', 'plant_rate', 'rate_limit', 'prefilter_tau', 'max_speed',
                      'max_sample_age')
-
-
-def _default_resolution() -> tuple[float, int]:
-    """(encoder_resolution m/count, n_carts) from the shipped params file, if it can be found."""
-    try:
-        from flexcart_core.params import load_params
-        p = load_params()
-        return p.encoder_resolution, p.n_carts
-    except Exception:  # no flexcart_plant on the path: the rig's values
-        return 2.275e-5, 2
-
-
-def _default_travel() -> float:
-    """The cart travel between the end stops (m) from the shipped params file, else the rig's."""
-    try:
-        from flexcart_core.params import load_params
-        return float(load_params().travel)
-    except Exception:  # no flexcart_plant on the path
-        return 0.814
 
 
 class PDControllerNode(Node):
@@ -153,7 +135,8 @@ class PDControllerNode(Node):
         return declare_checked(self, name, default, description, **kwargs)
 
     def _declare_all(self) -> None:
-        res, n_carts = _default_resolution()
+        rig = load_params()   # the rig's data sheet (flexcart_core's rig.yaml): the defaults below
+        res, n_carts = rig.encoder_resolution, rig.n_carts
         self.kp = self._declare('kp', 20.0, 'proportional gain (V/m); > 0 unless allow_unstable',
                                 floats=KP_RANGE, read_only=False)
         self.allow_unstable = self._declare('allow_unstable', False, 'accept kp <= 0 (no stable loop has '
@@ -166,7 +149,7 @@ class PDControllerNode(Node):
         self.setpoint = self._declare('setpoint', 0.0, 'reference position of the last cart, from its '
                                       'start-up position (m); |setpoint| <= travel / 2 - '
                                       f'{SETPOINT_MARGIN:g} m', floats=SETPOINT_RANGE, read_only=False)
-        self.travel = _default_travel()
+        self.travel = float(rig.travel)
         self.max_sample_age = self._declare(
             'max_sample_age', 0.0, 'realtime: a tick whose newest encoder sample is older than this (by '
             'its stamp) is skipped (s); 0 = one controller period', floats=(0.0, 3600.0))

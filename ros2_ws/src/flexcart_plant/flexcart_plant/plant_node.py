@@ -46,11 +46,10 @@ import uuid
 
 import numpy as np
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock as RclpyClock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 
@@ -59,8 +58,9 @@ from rosgraph_msgs.msg import Clock
 
 from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
 from flexcart_runtime.node_main import run_node
-from flexcart_runtime.node_params import NodeConfigError, declare_checked
-from flexcart_core.params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
+from flexcart_runtime.node_params import NodeConfigError
+from .parameters import declare_plant_parameters
+from flexcart_core.params import ParamsError
 from flexcart_runtime.ratelog import RateLimitedLog
 from flexcart_core.rig import Rig, event_root_finder
 
@@ -78,41 +78,13 @@ STARTUP_TIMEOUT = 60.0   # s wall the plant waits for the answer to sample 0 in 
 PROGRESS_PERIOD = 0.5    # s wall between progress lines on stdout (parameter progress)
 DIRECT_SLICE = 0.02      # s wall of lockstep hand-offs outside the executor per command callback
 
-MODES = ('lockstep', 'realtime')
-
-
-# RigParams field -> description (units). Ranges are checked by params_from_dict (> 0 / >= 0).
-_RIG_FIELD_DOCS = {
-    'masses': 'cart masses, index 0 active cart (kg)',
-    'cart_friction': 'viscous friction of each cart (N*s/m)',
-    'spring_stiffness': 'stiffness of each coupling spring (N/m)',
-    'spring_damping': 'viscous damping of each coupling (N*s/m)',
-    'pinion_radius': 'motor pinion radius rg (m)',
-    'gear_ratio': 'planetary gearbox ratio N (-)',
-    'torque_constant': 'motor torque constant Kt (N*m/A)',
-    'backemf_constant': 'back-EMF constant Kb (V*s/rad)',
-    'armature_resistance': 'armature resistance Ra (ohm)',
-    'armature_inductance': 'armature inductance La (H)',
-    'motor_friction': 'motor shaft viscous friction Bm (N*m*s/rad)',
-    'motor_inertia': 'rotor inertia Jm (kg*m^2)',
-    'travel': 'cart travel between the end stops, centred on x = 0 (m)',
-    'encoder_resolution': 'cart encoder resolution (m/count)',
-    'encoder_bits': 'encoder counter width (bit, counts wrap signed)',
-    'dac_bits': 'D/A resolution (bit)',
-    'dac_range': 'D/A full scale +-dac_range (V)',
-    'amplifier_gain': 'power amplifier gain (V/V)',
-    'voltage_limit': 'amplifier supply limit +-voltage_limit at the motor (V)',
-    'max_current': 'recommended maximum motor current (A)',
-}
-
-
 class PlantNode(Node):
     """The rig. Raises NodeConfigError (one line, naming the parameter) on bad parameters."""
 
     def __init__(self, **kwargs):
         super().__init__('flexcart_plant', **kwargs)
         try:
-            self._declare_all()
+            declare_plant_parameters(self)
         except rclpy.exceptions.ParameterException as exc:
             raise NodeConfigError(str(exc)) from None
         except ParamsError as exc:
@@ -172,7 +144,6 @@ class PlantNode(Node):
         self.controller_lost = False
         self.republished = 0
 
-        self.declared_subscriber_wait = self.wait_subscribers
         if self.mode == 'realtime':
             # Steady clock: the samples follow time.monotonic() (see _on_realtime_tick), and so
             # does the controller's timer, so a system clock step moves neither.
@@ -191,86 +162,6 @@ class PlantNode(Node):
         super().destroy_node()
 
     # ---------------------------------------------------------------- parameters
-    def _declare(self, name, default, description, **kwargs):
-        return declare_checked(self, name, default, description, **kwargs)
-
-    def _declare_all(self) -> None:
-        params_file = self._declare('params_file', str(default_params_path()),
-                                    'rig parameters YAML (default: the installed config/rig.yaml)')
-        file_params = load_params(params_file)
-        n_carts = self._declare('n_carts', file_params.n_carts, 'number of carts in the chain',
-                                ints=(1, 20))
-        base = with_n_carts(file_params, n_carts)
-        values = {}
-        for name, value in base.as_dict().items():
-            default = [float(v) for v in value] if isinstance(value, list) else value
-            values[name] = self._declare(name, default, _RIG_FIELD_DOCS[name])
-        try:
-            self.rig_params: RigParams = base.replace(**values)
-        except ParamsError as exc:
-            raise NodeConfigError(str(exc)) from None
-
-        self.initial_position = self._declare(
-            'initial_position', 0.0, 'initial position of every cart (m, from the travel centre)',
-            floats=(-base.travel / 2, base.travel / 2))
-        desc = ParameterDescriptor(description='per-cart initial positions (m); unset = initial_position '
-                                               'for every cart', read_only=True)
-        per_cart = self.declare_parameter('initial_positions', Parameter.Type.DOUBLE_ARRAY, desc).value
-        self.initial_positions = [] if per_cart is None else [float(x) for x in per_cart]
-        if not self.initial_positions:
-            pass
-        elif len(self.initial_positions) != n_carts:
-            raise NodeConfigError(f'parameter initial_positions: needs {n_carts} values, '
-                                  f'got {len(self.initial_positions)}')
-        elif any(not math.isfinite(x) or abs(x) > base.travel / 2 for x in self.initial_positions):
-            raise NodeConfigError('parameter initial_positions: every value must be finite and within '
-                                  f'+-{base.travel / 2:g} m')
-        self.encoder_noise = self._declare('encoder_noise', 0.0, 'encoder noise std dev (counts)',
-                                           floats=(0.0, 1e4))
-        self.rng_seed = self._declare('rng_seed', 0, 'seed of encoder noise and drops', ints=(0, 2**31 - 1))
-        self.drop_probability = self._declare(
-            'drop_probability', 0.0, 'probability that an encoder sample is not published (seeded)',
-            floats=(0.0, 1.0))
-        self.encoder_delay_samples = self._declare(
-            'encoder_delay_samples', 0, 'encoder message of sample k carries the counts of sample k - d '
-            '(delay in plant periods; 0 = none)', ints=(0, 10000))
-        self.rate = self._declare('rate', 1000.0, 'plant step rate (Hz)', floats=(1.0, 100000.0))
-        self.mode = self._declare('mode', 'lockstep', "'lockstep' (plant owns time) or 'realtime'",
-                                  choices=MODES)
-        self.controller_rate = self._declare('controller_rate', 500.0,
-                                             'controller rate (Hz); lockstep decimation D = rate/controller_rate',
-                                             floats=(0.001, 100000.0))
-        ratio = self.rate / self.controller_rate
-        if self.mode == 'lockstep' and (abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1):
-            raise NodeConfigError(f'parameter controller_rate: rate / controller_rate must be a positive '
-                                  f'integer, got {self.rate:g} / {self.controller_rate:g} = {ratio:g}')
-        self.decimation = max(1, int(round(ratio)))
-        self.command_timeout = self._declare(
-            'command_timeout', 0.05, 'a command older than this drives the amplifier to 0 V (s)',
-            floats=(1e-4, 3600.0))
-        self.duration = self._declare('duration', 0.0, 'simulated run length (s); 0 = run forever',
-                                      floats=(0.0, 1e7))
-        self.wait_subscribers = self._declare(
-            'wait_subscribers', 1,
-            'start only when encoder has this many subscribers (controller [+ recorder]); '
-            'plant_state and /clock then need wait_subscribers - 1', ints=(0, 100))
-        self.republish_period = self._declare(
-            'republish_period', 0.5, 'lockstep: re-publish an unanswered sample after this long (s wall)',
-            floats=(1e-3, 60.0))
-        self.lockstep_timeout = self._declare(
-            'lockstep_timeout', 5.0, 'lockstep: wall time without an answer before the controller is '
-            'taken as lost and the tick runs at 0 V (s)', floats=(1e-3, 3600.0))
-        self.progress = self._declare('progress', False, 'print "progress <sim s>" lines on stdout')
-        self.owner_timeout = self._declare(
-            'owner_timeout', 0.5, 'the source owning the motor is released after this long without '
-            'a command from it; the next source heard then owns it (s)', floats=(1e-3, 3600.0))
-        if self.owner_timeout < self.command_timeout:
-            raise NodeConfigError(f'parameter owner_timeout: must be >= command_timeout '
-                                  f'({self.command_timeout:g} s), got {self.owner_timeout:g}')
-        if self.mode == 'realtime' and self.get_parameter('use_sim_time').value:
-            raise NodeConfigError('parameter use_sim_time: must be false in realtime (the samples follow '
-                                  'the wall clock; sim time is what the plant publishes in lockstep)')
-
     def _on_set_parameters(self, params) -> SetParametersResult:
         # Every plant parameter is fixed once the rig runs (declared read_only); refuse with a reason.
         return SetParametersResult(successful=False,
