@@ -26,7 +26,8 @@ for p in (ROOT / 'tools', ROOT / 'ros2_ws' / 'src' / 'flexcart_plant'):
 
 from flexcart_core import model  # noqa: E402
 from flexcart_core.params import load_params  # noqa: E402
-from flexcart_core.closedloop import closed_loop, controller_coefficients  # noqa: E402
+from flexcart_core.closedloop import closed_loop  # noqa: E402
+from flexcart_core.pd import controller_coefficients  # noqa: E402
 from flexcart_core.scan import STAGES, scan_gain_plane  # noqa: E402
 from flexcart_core.stepinfo import lti_stepinfo  # noqa: E402
 

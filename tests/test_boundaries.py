@@ -21,7 +21,8 @@ from flexcart_core import model
 from flexcart_core.params import load_params
 from flexcart_core.rig import Rig
 from flexcart_core.closedloop import closed_loop
-from flexcart_core.scan import hurwitz_candidates, loop_metrics, scan_gain_plane
+from flexcart_core.scan import loop_metrics, scan_gain_plane
+from flexcart_core.scan.polynomials import hurwitz_candidates
 from flexcart_core.stepinfo import STABILITY_TOL, lti_stepinfo, strictly_stable
 
 ROOT = Path(__file__).resolve().parents[1]

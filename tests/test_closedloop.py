@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexcart_core.closedloop import closed_loop, controller_coefficients
+from flexcart_core.closedloop import closed_loop
+from flexcart_core.pd import PD_FORMS, controller_coefficients
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED_NUM = [106604.95, 6880865.21]
@@ -79,7 +80,7 @@ def test_stability_agrees_with_routh_hurwitz_over_random_gains():
     kps = rng.uniform(-200, 200, 400)
     kds = rng.uniform(-10, 10, 400)
     stable_seen = 0
-    for form in ('filtered-derivative', 'filtered-pd'):
+    for form in PD_FORMS:
         for kp, kd in zip(kps, kds):
             loop = closed_loop(SEED_NUM, SEED_DEN, kp, kd, 0.005, form, with_stepinfo=False)
             assert loop.stable == routh_stable(loop.den), (kp, kd, form)

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from flexcart_core.pd import DiscretePD, SetpointShaper
+from flexcart_core.pd import PD_FORMS, DiscretePD, SetpointShaper
 
 DT, TAU = 0.002, 0.005
 A_POLE = math.exp(-0.4)   # exp(-dt/tau) by hand: 0.670320046...
@@ -46,7 +46,7 @@ def test_filtered_pd_step_response_hand_computed_and_dc_gain_kp():
     assert got[-1] == pytest.approx(kp, rel=1e-12)
 
 
-@pytest.mark.parametrize('form', ['filtered-derivative', 'filtered-pd'])
+@pytest.mark.parametrize('form', PD_FORMS)
 def test_sinusoid_response_matches_the_continuous_law_at_low_frequency(form):
     kp, kd = 20.0, 1.0
     f = 5.0
@@ -76,7 +76,7 @@ def test_derivative_on_measurement_has_no_setpoint_kick():
     assert kick == pytest.approx(kp * 0.1 + kd * 164.8399769821804 * 0.1)
 
 
-@pytest.mark.parametrize('form', ['filtered-derivative', 'filtered-pd'])
+@pytest.mark.parametrize('form', PD_FORMS)
 def test_derivative_on_measurement_gives_the_same_loop_law_at_constant_setpoint(form):
     a = DiscretePD(15.0, 0.8, form=form, derivative_on='error', voltage_limit=1e6)
     b = DiscretePD(15.0, 0.8, form=form, derivative_on='measurement', voltage_limit=1e6)

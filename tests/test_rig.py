@@ -10,8 +10,10 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from flexcart_core.params import load_params
+from flexcart_core import quantizers
 from flexcart_core import rig as rigmod
-from flexcart_core.rig import Rig, counts_to_position, dac_code, dac_output, position_to_counts
+from flexcart_core.quantizers import counts_to_position, dac_code, dac_output, position_to_counts
+from flexcart_core.rig import Rig
 
 # Appendix A values, copied (tests do not read ../shared).
 M1, M2 = 0.96, 0.47
@@ -87,7 +89,7 @@ def test_constant_voltage_reaches_hand_derived_terminal_velocity(params):
 
 def test_dac_quantizes_to_the_12_bit_code_grid_over_10_volts(params):
     lsb = 20.0 / 4096
-    assert rigmod.dac_lsb(params) == lsb
+    assert quantizers.dac_lsb(params) == lsb
     assert dac_code(5.0, params) == 1024 and dac_output(5.0, params) == 5.0
     assert dac_output(0.0024, params) == 0.0                 # below half an LSB
     assert dac_output(0.0025, params) == lsb
@@ -111,7 +113,7 @@ def test_encoder_counts_nearest_count_from_the_start_position(params):
     assert position_to_counts([0.4 * RES, 0.6 * RES, -0.4 * RES, -0.6 * RES, 100 * RES], params).tolist() == \
         [0, 1, 0, -1, 100]
     # 24-bit signed wrap
-    assert rigmod.wrap_counts([2 ** 23, 2 ** 23 - 1, -2 ** 23 - 1], 24).tolist() == [-2 ** 23, 2 ** 23 - 1, 2 ** 23 - 1]
+    assert quantizers.wrap_counts([2 ** 23, 2 ** 23 - 1, -2 ** 23 - 1], 24).tolist() == [-2 ** 23, 2 ** 23 - 1, 2 ** 23 - 1]
     rig = Rig(params, initial_position=[0.1, 0.12])
     assert rig.encoder_counts().tolist() == [0, 0]          # Q4 zeroed at start-up
     for _ in range(400):

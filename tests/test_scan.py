@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from flexcart_core.closedloop import closed_loop
-from flexcart_core.scan import pd_loop_polynomials, routh_first_column, scan_gain_plane
+from flexcart_core.scan import pd_loop_polynomials, scan_gain_plane
+from flexcart_core.scan.polynomials import routh_first_column
 from flexcart_core.stepinfo import lti_stepinfo
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,8 +10,9 @@ import pytest
 
 from flexcart_core.params import load_params
 from flexcart_core.model import g1
-from flexcart_core.rig import Rig, counts_to_position
-from flexcart_core.pd import DiscretePD
+from flexcart_core.quantizers import counts_to_position
+from flexcart_core.rig import Rig
+from flexcart_core.pd import PD_FORMS, DiscretePD
 from flexcart_core.simulate import simulate, simulate_rig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,7 +31,7 @@ def _pd_tf(form):
     return KP + KD * s / (TAU * s + 1) if form == 'filtered-derivative' else (KP + KD * s) / (TAU * s + 1)
 
 
-@pytest.mark.parametrize('form', ['filtered-derivative', 'filtered-pd'])
+@pytest.mark.parametrize('form', PD_FORMS)
 def test_linear_loop_matches_python_control_feedback(params, form):
     res = simulate(params, KP, KD, setpoint=0.01, duration=4.0, fidelity='linear', pd_form=form)
     G = g1(params)
@@ -61,7 +62,7 @@ def test_linear_sampled_stepinfo_agrees_with_exact(params):
     info, exact = res.stepinfo(), res.exact_stepinfo
     assert info['SettlingTime'] == pytest.approx(exact['SettlingTime'], abs=2e-4)
     assert info['RiseTime'] == pytest.approx(exact['RiseTime'], abs=2e-4)
-    assert res.sse < 1e-6
+    assert abs(res.sse) < 1e-6
 
 
 def test_rig_loop_is_the_lockstep_contract_sample_for_sample(params):

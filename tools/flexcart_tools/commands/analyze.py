@@ -25,7 +25,7 @@ def register(subparsers) -> None:
 
 def analyze_run(data, setpoint: float, params=None) -> dict:
     """Figures of a RunData (bags.load_run). Times in s, positions in m, SI throughout."""
-    from flexcart_core.closedloop import spec_checks
+    from flexcart_core.spec import spec_checks, steady_state_error
     from flexcart_core.stepinfo import sampled_stepinfo
     res = data.meta_float('encoder_resolution', params.encoder_resolution if params else 2.275e-5)
     enc, st = data.encoder, data.state
@@ -40,7 +40,7 @@ def analyze_run(data, setpoint: float, params=None) -> dict:
         info = sampled_stepinfo(t, y, y_initial=0.0)
         tail = max(1, int(round(0.01 * y.size)))
         y_final = float(np.mean(y[-tail:]))
-        sse = (setpoint - y_final) / setpoint if setpoint else float('nan')
+        sse = steady_state_error(setpoint, y_final)
         out[name] = {'stepinfo': info, 'sse': sse, 'final_value': y_final,
                      'meets_spec': spec_checks(True, info, sse)}
     # The keys of `closed-loop`: the measured (encoder) view is the one the spec is judged on.

@@ -4,7 +4,9 @@ from __future__ import annotations
 import math
 
 from . import common
-from flexcart_core.closedloop import (DEFAULT_TAU, PD_FORMS, SPEC_OVERSHOOT, SPEC_SETTLING_TIME, SPEC_SSE, closed_loop)
+from flexcart_core.closedloop import closed_loop
+from flexcart_core.pd import DEFAULT_TAU, PD_FORMS
+from flexcart_core.spec import SPEC_OVERSHOOT, SPEC_SETTLING_TIME, SPEC_SSE
 from flexcart_core.errors import FlexcartError
 
 

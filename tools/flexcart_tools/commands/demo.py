@@ -61,11 +61,12 @@ def _check(args, params):
 
 def _design(params, samples):
     from flexcart_core import model
-    from .design import DESIGN_KD, DESIGN_KP
-    from flexcart_core.robust import design_figure, design_gains
+    from flexcart_core.robust import design_gains
+    from flexcart_core.scan.grid import DESIGN_KD, DESIGN_KP, grid
+    from flexcart_tools.plots.design import design_figure
     num, den = model.g1_coefficients(params)
-    kp_values = np.linspace(*DESIGN_KP[:2], DESIGN_KP[2])
-    kd_values = np.linspace(*DESIGN_KD[:2], DESIGN_KD[2])
+    kp_values = grid(DESIGN_KP)
+    kd_values = grid(DESIGN_KD)
     result = design_gains(num, den, params, kp_values, kd_values, samples=samples, seed=0)
     if result.kp is None:
         raise FlexcartError('the design found no gain pair meeting the spec on this rig; see flexcart scan')
@@ -85,7 +86,8 @@ def run(args) -> int:
     from ..bags import load_run
     from .analyze import analyze_run, plot_run
     from ..graph.launcher import run_graph
-    from flexcart_core.simulate import plot_result, simulate
+    from flexcart_core.simulate import simulate
+    from flexcart_tools.plots.signals import plot_result
 
     params = load_params(args.params)
     _check(args, params)
@@ -154,7 +156,7 @@ def run(args) -> int:
             ('SettlingTime (s)', lambda s: s['lin']['stepinfo']['SettlingTime'],
              lambda s: s['rec']['stepinfo']['SettlingTime']),
             ('Overshoot (%)', lambda s: s['lin']['stepinfo']['Overshoot'], lambda s: s['rec']['stepinfo']['Overshoot']),
-            ('SSE (% of step)', lambda s: 100 * s['lin']['sse'], lambda s: 100 * abs(s['rec']['sse'])),
+            ('SSE (% of step)', lambda s: 100 * abs(s['lin']['sse']), lambda s: 100 * abs(s['rec']['sse'])),
             ('peak command (V)', lambda s: s['lin']['peak_command'], lambda s: s['rec']['peaks'].get('command')),
             ('peak motor voltage (V)', lambda s: s['lin']['peak_voltage'], lambda s: s['rec']['peaks']['voltage']),
             ('peak current (A)', lambda s: s['lin']['peak_current'], lambda s: s['rec']['peaks']['current']),
@@ -162,7 +164,7 @@ def run(args) -> int:
             ('meets Ts < 5 s', lambda s: s['lin_spec']['settling'], lambda s: s['rec']['meets_spec']['settling']),
             ('meets OS < 10 %', lambda s: s['lin_spec']['overshoot'], lambda s: s['rec']['meets_spec']['overshoot']),
             ('meets SSE < 5 %', lambda s: s['lin_spec']['sse'], lambda s: s['rec']['meets_spec']['sse'])]
-    from flexcart_core.closedloop import spec_checks
+    from flexcart_core.spec import spec_checks
     views = {}
     for label, col in columns.items():
         lin = col['linear']

@@ -9,11 +9,7 @@ from .closed_loop import add_controller_args, check_controller_args
 from .robust import add_monte_carlo_args, monte_carlo_setup
 from .scan import add_grid_args, grid_from_args
 from flexcart_core.errors import FlexcartError
-
-# Coarser than the scan: the robust share is evaluated for every sample at every nominal-feasible
-# point. Kp <= 0 is never stable (the characteristic polynomial's constant term is Kp*b0).
-DESIGN_KP = (0.0, 200.0, 101)
-DESIGN_KD = (-10.0, 10.0, 101)
+from flexcart_core.scan.grid import DESIGN_KD, DESIGN_KP
 
 
 def register(sub) -> None:
@@ -38,7 +34,8 @@ def run(args) -> int:
     kd = grid_from_args(args.kd, DESIGN_KD, '--kd')
     plant, uncertainty = monte_carlo_setup(args)
     from flexcart_core.cluster import backend_from_args, progress_from_args
-    from flexcart_core.robust import design_figure, design_gains
+    from flexcart_core.robust import design_gains
+    from flexcart_tools.plots.design import design_figure
     with backend_from_args(args) as backend:
         result = design_gains(plant.num, plant.den, plant.params, kp, kd, samples=args.samples, seed=args.seed,
                               uncertainty=uncertainty, tau=args.tau, form=args.pd_form, backend=backend,

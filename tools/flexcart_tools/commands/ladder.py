@@ -7,6 +7,7 @@ from pathlib import Path
 
 from .simulate import check_rates
 from flexcart_core.errors import FlexcartError
+from flexcart_core.pd import PD_FORMS
 
 
 def register(sub) -> None:
@@ -24,7 +25,7 @@ def register(sub) -> None:
                    help='step size(s) of the passive cart (m); default a small and a large step: 0.01 0.1')
     p.add_argument('--duration', type=float, default=6.0, help='simulated time per run (s, default 6)')
     p.add_argument('--tau', type=float, default=0.005, help='derivative filter time constant (s)')
-    p.add_argument('--pd-form', choices=['filtered-derivative', 'filtered-pd'], default='filtered-derivative')
+    p.add_argument('--pd-form', choices=PD_FORMS, default='filtered-derivative')
     p.add_argument('--plant-rate', type=float, default=1000.0, help='plant rate (Hz, default 1000)')
     p.add_argument('--controller-rate', type=float, default=500.0, help='controller rate (Hz, default 500)')
     p.add_argument('--graph', choices=['none', 'lockstep', 'all'], default='all',

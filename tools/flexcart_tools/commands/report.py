@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 
 from flexcart_core.errors import FlexcartError
+from flexcart_core.pd import PD_FORMS
 
 
 def register(sub) -> None:
@@ -17,7 +18,7 @@ def register(sub) -> None:
     p.add_argument('--kp', type=float, help='proportional gain Kp (V/m) of the design shown; with --kd')
     p.add_argument('--kd', type=float, help='derivative gain Kd (V*s/m) of the design shown; with --kp')
     p.add_argument('--tau', type=float, default=0.005, help='derivative filter time constant (s, default 0.005)')
-    p.add_argument('--form', choices=['filtered-derivative', 'filtered-pd'], default='filtered-derivative',
+    p.add_argument('--form', choices=PD_FORMS, default='filtered-derivative',
                    help='PD form (default filtered-derivative: Kp + Kd s/(tau s + 1))')
     p.add_argument('--step', type=float, default=0.1, help='reference step of the closed-loop simulation (m, default 0.1)')
     p.add_argument('--plant', choices=['derived', 'seed'], default='derived',

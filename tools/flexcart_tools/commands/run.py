@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from flexcart_core.errors import FlexcartError
+from flexcart_core.pd import PD_FORMS
 
 
 def register(subparsers) -> None:
@@ -12,7 +13,7 @@ def register(subparsers) -> None:
     p.add_argument('--kp', type=float, required=True, help='proportional gain (V/m)')
     p.add_argument('--kd', type=float, required=True, help='derivative gain (V*s/m)')
     p.add_argument('--tau', type=float, default=0.005, help='derivative filter time constant (s, default 0.005)')
-    p.add_argument('--pd-form', choices=['filtered-derivative', 'filtered-pd'], default='filtered-derivative')
+    p.add_argument('--pd-form', choices=PD_FORMS, default='filtered-derivative')
     p.add_argument('--derivative-on', choices=['error', 'measurement'], default='error')
     p.add_argument('--setpoint', type=float, default=0.01, help='step of the last cart (m, default 0.01)')
     p.add_argument('--duration', type=float, default=10.0, help='simulated seconds (default 10)')

@@ -1,17 +1,18 @@
 """`flexcart scan`: the (Kp, Kd) gain plane, batched: stability, settling, overshoot, damping, SSE."""
 from __future__ import annotations
 
+import json
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 
 from . import common
 from .closed_loop import add_controller_args, check_controller_args
 from flexcart_core.errors import FlexcartError
+from flexcart_core.scan.grid import DEFAULT_KD, DEFAULT_KP, grid
 
-DEFAULT_KP = (-200.0, 200.0, 401)
-DEFAULT_KD = (-10.0, 10.0, 201)
 MAX_POINTS = 20_000_000
 
 
@@ -39,7 +40,7 @@ def grid_from_args(value, default, name: str) -> np.ndarray:
         raise FlexcartError(f'{name}: N must be >= 1, got {n}')
     if n > 1 and not hi > lo:
         raise FlexcartError(f'{name}: MAX must be greater than MIN, got {lo:g} {hi:g}')
-    return np.linspace(lo, hi, n)
+    return grid((lo, hi, n))
 
 
 def register(sub) -> None:
@@ -57,6 +58,25 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def write_scan_outputs(result, out_dir, extra: dict | None = None, figures: bool = True):
+    """scan.json (summary + extra), scan.npz and the PNG figures in out_dir.
+
+    Returns (summary dict as written, {name: path})."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = result.summary()
+    summary.update(extra or {})
+    (out / 'scan.json').write_text(json.dumps(common.to_jsonable(summary), indent=2, allow_nan=False) + '\n')
+    result.save_npz(out / 'scan.npz')
+    files = {'json': str(out / 'scan.json'), 'npz': str(out / 'scan.npz')}
+    if figures:
+        from flexcart_tools.plots.scan import scan_figures
+        files.update(scan_figures(result, out))
+    return summary, files
+
+
+
+
 def run(args) -> int:
     check_controller_args(args, gains=False)
     kp = grid_from_args(args.kp, DEFAULT_KP, '--kp')
@@ -65,7 +85,7 @@ def run(args) -> int:
         raise FlexcartError(f'grid of {kp.size * kd.size} points is larger than {MAX_POINTS}')
     plant = common.plant_from_args(args)
     from flexcart_core.cluster import TASK_ROWS, backend_from_args, progress_from_args, scan_tasks
-    from flexcart_core.scan import scan_gain_plane, write_scan_outputs
+    from flexcart_core.scan import scan_gain_plane
     with backend_from_args(args) as backend:
         cpu0 = time.process_time()
         wall0 = time.perf_counter()

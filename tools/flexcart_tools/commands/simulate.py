@@ -5,14 +5,16 @@ import math
 from pathlib import Path
 
 from flexcart_core.errors import FlexcartError
+from flexcart_core.pd import DEFAULT_TAU, PD_FORMS, controller_divisor
 
 
 def add_controller_args(p, setpoint_default: float = 0.1) -> None:
     """PD and reference-shaping options shared with `flexcart ladder`."""
     p.add_argument('--kp', type=float, required=True, help='proportional gain (V/m)')
     p.add_argument('--kd', type=float, required=True, help='derivative gain (V*s/m)')
-    p.add_argument('--tau', type=float, default=0.005, help='derivative filter time constant (s, default 0.005)')
-    p.add_argument('--pd-form', choices=['filtered-derivative', 'filtered-pd'], default='filtered-derivative',
+    p.add_argument('--tau', type=float, default=DEFAULT_TAU,
+                   help=f'derivative filter time constant (s, default {DEFAULT_TAU:g})')
+    p.add_argument('--pd-form', choices=PD_FORMS, default='filtered-derivative',
                    help="'filtered-derivative' Kp + Kd s/(tau s+1) (default) or 'filtered-pd' (Kp + Kd s)/(tau s+1)")
     p.add_argument('--setpoint', type=float, default=setpoint_default,
                    help=f'step of the passive cart from its start position (m, default {setpoint_default})')
@@ -51,8 +53,7 @@ def check_rates(args) -> None:
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):
             raise FlexcartError(f'--{name.replace("_", "-")} must be > 0 Hz, got {v}')
-    ratio = args.plant_rate / args.controller_rate
-    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+    if controller_divisor(args.plant_rate, args.controller_rate) is None:
         raise FlexcartError(f'--plant-rate must be a whole multiple of --controller-rate, got '
                             f'{args.plant_rate:g} and {args.controller_rate:g} Hz')
 
@@ -80,7 +81,8 @@ def register(sub) -> None:
 def run(args) -> int:
     from flexcart_core.params import load_params
     from .common import print_json
-    from flexcart_core.simulate import plot_result, simulate
+    from flexcart_core.simulate import simulate
+    from flexcart_tools.plots.signals import plot_result
 
     check_controller_args(args)
     if not (math.isfinite(args.duration) and args.duration > 0):

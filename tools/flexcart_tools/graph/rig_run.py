@@ -8,7 +8,7 @@ RigRun and says, in one line, what is missing. Nothing here imports rclpy.
 
 Step-response figures follow the rest of the project: MATLAB stepinfo field names
 (stepinfo.sampled_stepinfo), the passive (last) cart, displacement from where it started, and the
-spec of closedloop.spec_checks (SettlingTime < 5 s, Overshoot < 10 %, |sse| < 5 % of the step),
+spec of spec.spec_checks (SettlingTime < 5 s, Overshoot < 10 %, |sse| < 5 % of the step),
 judged as `flexcart analyze` judges a bag: stepinfo with the response's own final value (mean of
 the last 1 % of the samples), sse = (setpoint - final) / setpoint.
 """
@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flexcart_core.closedloop import spec_checks
+from flexcart_core.spec import spec_checks, steady_state_error
 from flexcart_core.errors import FlexcartError
 from flexcart_core.stepinfo import nan_stepinfo, sampled_stepinfo
 
@@ -100,10 +100,10 @@ class RigRun:
     def sse(self, setpoint: float, source: str = 'truth') -> float:
         """Steady-state error as a fraction of the step: (setpoint - final value) / setpoint."""
         setpoint = _check_setpoint(setpoint)
-        return (setpoint - self.final_value(source)) / setpoint
+        return steady_state_error(setpoint, self.final_value(source))
 
     def spec_checks(self, setpoint: float, source: str = 'truth') -> dict:
-        """{'settling': Ts < 5 s, 'overshoot': OS < 10 %, 'sse': |sse| < 5 %} as closedloop.spec_checks,
+        """{'settling': Ts < 5 s, 'overshoot': OS < 10 %, 'sse': |sse| < 5 %} as spec.spec_checks,
         from stepinfo(None, source) and sse(setpoint, source); all False if the run diverged."""
         setpoint = _check_setpoint(setpoint)
         y = self.displacement(source)

@@ -1,8 +1,8 @@
 """What every section of the report works from, and the results sections share (computed once).
 
 Units: SI; gains Kp (V/m), Kd (V*s/m), tau (s). The gain plane of Part 2 and of Q5 is the
-assignment's grid, the one `flexcart scan` uses by default (`chain.DEFAULT_KP/KD`: Kp -200..200
-step 1, Kd -10..10 step 0.1), so every count, range and best pair of the page is the one
+assignment's grid, the one `flexcart scan` uses by default (`flexcart_core.scan.grid.DEFAULT_KP/KD`:
+Kp -200..200 step 1, Kd -10..10 step 0.1), so every count, range and best pair of the page is the one
 `flexcart scan --json` prints for the same plant: both come from `ScanResult.summary()`.
 """
 from __future__ import annotations
@@ -12,8 +12,9 @@ from typing import Callable
 
 import numpy as np
 
-from flexcart_core.chain import DEFAULT_KD as ASSIGNMENT_KD
-from flexcart_core.chain import DEFAULT_KP as ASSIGNMENT_KP
+from flexcart_core.scan.grid import DEFAULT_KD as ASSIGNMENT_KD
+from flexcart_core.scan.grid import DEFAULT_KP as ASSIGNMENT_KP
+from flexcart_core.scan.grid import grid
 
 PLANTS = ('derived', 'seed')
 
@@ -81,7 +82,6 @@ class ReportContext:
 
     def scan(self):
         """The gain-plane ScanResult of the plant's G1 on scan_kp x scan_kd."""
-        from flexcart_core.chain import grid
         from flexcart_core.scan import scan_gain_plane
         return self._once(('scan', self.plant), lambda: scan_gain_plane(
             *self.g1, grid(self.scan_kp), grid(self.scan_kd), tau=self.tau, form=self.form))
@@ -118,8 +118,8 @@ class ReportContext:
 
         def compute():
             try:
-                return chain.chain_study(self.params, self.chain_carts, chain.grid(self.chain_kp),
-                                         chain.grid(self.chain_kd), tau=self.tau, form=self.form)
+                return chain.chain_study(self.params, self.chain_carts, grid(self.chain_kp),
+                                         grid(self.chain_kd), tau=self.tau, form=self.form)
             except ParamsError as exc:
                 raise SectionSkipped(f'the chains cannot be built from these parameters ({exc})') from None
         return self._once('chain', compute)

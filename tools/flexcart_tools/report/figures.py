@@ -125,7 +125,7 @@ def _extent(kp, kd):
 
 def region_code(stable, feasible, settling_time, overshoot, regions) -> np.ndarray:
     """Index into `regions` per grid point: unstable, stable (or split: too slow / overshoot), feasible."""
-    from flexcart_core.closedloop import SPEC_OVERSHOOT, SPEC_SETTLING_TIME
+    from flexcart_core.spec import SPEC_OVERSHOOT, SPEC_SETTLING_TIME
     code = np.zeros(stable.shape, int)
     if 'stable' in regions:
         code[stable] = regions.index('stable')

@@ -30,7 +30,7 @@ def region_ranges(mask: np.ndarray, r) -> tuple[dict | None, dict | None]:
 
 
 def closed_loop_data(ctx: ReportContext) -> dict:
-    from flexcart_core.closedloop import controller_coefficients
+    from flexcart_core.pd import controller_coefficients
     kp, kd, how = ctx.chosen_gains()
     cl = ctx.closed_loop(kp, kd)
     cn, cd = controller_coefficients(kp, kd, ctx.tau, ctx.form)
@@ -68,7 +68,7 @@ def surfaces_data(ctx: ReportContext) -> dict:
         out['settling'] = {'min': float(np.nanmin(ts)), 'max': float(np.nanmax(ts)),
                            'argmin': (float(r.kp_values[i]), float(r.kd_values[j]))}
         out['overshoot'] = {'min': float(np.nanmin(os_)), 'max': float(np.nanmax(os_))}
-    from flexcart_core.closedloop import SPEC_OVERSHOOT, SPEC_SETTLING_TIME
+    from flexcart_core.spec import SPEC_OVERSHOOT, SPEC_SETTLING_TIME
     cap_ts = (f'Settling time (2 % band) over the stable region, clipped at {SETTLING_CLIP:g} s; red on the floor: '
               f'the {SPEC_SETTLING_TIME:g} s requirement')
     cap_os = (f'Overshoot over the stable region, clipped at {OVERSHOOT_CLIP:g} %; red on the floor: the '
@@ -117,7 +117,7 @@ def feasible_data(ctx: ReportContext) -> dict:
 
 
 def _spec(info: dict, sse: float) -> dict:
-    from flexcart_core.closedloop import SPEC_OVERSHOOT, SPEC_SETTLING_TIME, SPEC_SSE
+    from flexcart_core.spec import SPEC_OVERSHOOT, SPEC_SETTLING_TIME, SPEC_SSE
     ts, os_ = info['SettlingTime'], info['Overshoot']
     ok = {'settling_time': math.isfinite(ts) and ts < SPEC_SETTLING_TIME,
           'overshoot': math.isfinite(os_) and os_ < SPEC_OVERSHOOT,

@@ -6,7 +6,7 @@ This module
 - decimates them for the page (`Decimator`: one point per `period` of run time, the first
   sample of each bucket, forwarded at once),
 - follows the latest step of the setpoint at the full rate (`LiveStep`: MATLAB stepinfo of the
-  samples since the step, the SSE and the spec check of `closedloop.spec_checks`, recomputed
+  samples since the step, the SSE and the spec check of `spec.spec_checks`, recomputed
   whenever asked, so it updates as the response settles),
 - says when the supply saturates, the current passes the recommendation or a cart is at an end
   stop (`ScopeData.notes`), from every sample (a 1 ms saturation is never decimated away).
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flexcart_core.closedloop import SPEC_OVERSHOOT, SPEC_SETTLING_TIME, SPEC_SSE, spec_checks
+from flexcart_core.spec import SPEC_OVERSHOOT, SPEC_SETTLING_TIME, SPEC_SSE, spec_checks, steady_state_error
 from flexcart_core.stepinfo import FIELDS, nan_stepinfo, sampled_stepinfo
 
 POSITION_COLUMNS = ('t', 'active', 'passive', 'setpoint', 'wall')
@@ -69,7 +69,7 @@ class LiveStep:
       stepinfo   MATLAB stepinfo (`stepinfo.sampled_stepinfo`, y_initial = y0, y_final the
                  mean of the last 1 % of the samples), times from t0
       sse        (r - y_final) / (r - y0), a fraction of the step (as `flexcart analyze`)
-      meets_spec closedloop.spec_checks: SettlingTime < 5 s, Overshoot < 10 %, |SSE| < 5 %
+      meets_spec spec.spec_checks: SettlingTime < 5 s, Overshoot < 10 %, |SSE| < 5 %
       settled    the response has stayed in the 2 % band for SETTLED_HOLD s after SettlingTime
                  (until then every figure is provisional and may still change)
     """
@@ -108,7 +108,7 @@ class LiveStep:
         tail = max(1, int(round(0.01 * y.size)))
         y_final = float(np.mean(y[-tail:]))
         info = sampled_stepinfo(t, y, y_initial=self.y0, y_final=y_final)
-        sse = (self.r - y_final) / (self.r - self.y0)
+        sse = steady_state_error(self.r, y_final, self.y0)
         ts = info['SettlingTime']
         settled = bool(math.isfinite(ts) and t[-1] - ts >= SETTLED_HOLD)
         meets = spec_checks(True, info, sse)

@@ -42,7 +42,8 @@ from flexcart_runtime.node_main import run_node
 from flexcart_runtime.node_params import NodeConfigError, accept_integers_for_doubles, declare_checked
 from flexcart_runtime.ratelog import RateLimitedLog
 
-from flexcart_core.pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper
+from flexcart_core.pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper, controller_divisor
+from flexcart_core.quantizers import position_from_counts
 
 ENCODER_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 COMMAND_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
@@ -188,10 +189,11 @@ class PDControllerNode(Node):
         self.plant_rate = self._declare('plant_rate', 1000.0, 'plant step rate (Hz); lockstep D = '
                                         'plant_rate / rate', floats=(1.0, 1e6))
         ratio = self.plant_rate / self.rate
-        if self.mode == 'lockstep' and (abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1):
+        divisor = controller_divisor(self.plant_rate, self.rate)
+        if self.mode == 'lockstep' and divisor is None:
             raise NodeConfigError(f'parameter rate: plant_rate / rate must be a positive integer, got '
                                   f'{self.plant_rate:g} / {self.rate:g} = {ratio:g}')
-        self.decimation = max(1, int(round(ratio)))
+        self.decimation = divisor or max(1, int(round(ratio)))
         self.rate_limit = self._declare('rate_limit', 0.0, 'reference slew limit (m/s); 0 = none',
                                         floats=(0.0, 100.0))
         self.prefilter_tau = self._declare('prefilter_tau', 0.0, 'reference prefilter 1/(tau s + 1) time '
@@ -359,7 +361,7 @@ class PDControllerNode(Node):
             self.pd.reset()                                               # a new run started
             self.shaper.reset()
             self.get_logger().info('sample 0 again: a new plant run, controller reset')
-        u = self.pd.update(self._reference(), msg.counts[-1] * self.encoder_resolution)
+        u = self.pd.update(self._reference(), position_from_counts(msg.counts[-1], self.encoder_resolution))
         self.answered_sample, self.answered_voltage = k, u
         self._send(k, u, msg.header.stamp)
 
@@ -441,7 +443,7 @@ class PDControllerNode(Node):
             if self.encoder_lost:
                 self.get_logger().info('encoder samples again: control resumes')
                 self.encoder_lost = False
-            y = self.latest_counts[-1] * self.encoder_resolution
+            y = position_from_counts(self.latest_counts[-1], self.encoder_resolution)
             r = self._reference()
             gap_ns = None if self.used_stamp_ns is None else self.latest_stamp_ns - self.used_stamp_ns
             if gap_ns is not None and gap_ns > self.encoder_timeout * 1e9:

@@ -25,23 +25,13 @@ from scipy.optimize import brentq
 from . import model
 from .params import RigParams, with_n_carts
 
-from .closedloop import DEFAULT_TAU, SPEC_OVERSHOOT, SPEC_SETTLING_TIME, closed_loop
-from .scan import ScanResult, scan_gain_plane
+from .closedloop import closed_loop
+from .pd import DEFAULT_TAU
+from .scan.grid import DEFAULT_KD, DEFAULT_KP, grid
+from .scan.result import ScanResult, scan_gain_plane
+from .spec import SPEC_OVERSHOOT, SPEC_SETTLING_TIME
 
 DEFAULT_CARTS = (2, 3, 4)
-# The assignment's gain plane at the resolution of `flexcart scan` (1 V/m x 0.1 V*s/m). A 2-, 3-
-# or 4-cart scan of it takes 0.3-0.6 s CPU here (bench/bench_chain.py), so longer chains need no
-# coarser grid. Finer grids can land on points a hair inside the stability boundary (a mode with
-# Re ~ -1e-3 1/s, settling in thousands of seconds) that the scan hands to the per-point stepinfo:
-# 801 x 401 takes 13 s (N = 3) and 30-100 s (N = 4) for one or two such points.
-DEFAULT_KP = (-200.0, 200.0, 401)
-DEFAULT_KD = (-10.0, 10.0, 201)
-
-
-def grid(spec) -> np.ndarray:
-    """np.linspace(min, max, n) of a (min, max, n) triple."""
-    lo, hi, n = spec
-    return np.linspace(float(lo), float(hi), int(n))
 
 
 def open_loop_phase(num, den, w, zeros=None, poles=None) -> np.ndarray:

@@ -1,10 +1,8 @@
 """The PD loop around G1 under unity feedback: closed-loop TF, poles, stability, SSE, stepinfo.
 
-PD forms (tau is the derivative filter time constant, s):
-    'filtered-derivative'  C(s) = Kp + Kd s/(tau s + 1) = ((Kp tau + Kd) s + Kp)/(tau s + 1)
-    'filtered-pd'          C(s) = (Kp + Kd s)/(tau s + 1)
-Kp in V/m, Kd in V*s/m. Closed loop T = C G1/(1 + C G1), characteristic polynomial
-Cd*Gd + Cn*Gn.
+C(s) = Cn/Cd is pd.controller_coefficients (the PD forms, tau the derivative filter time
+constant, s; Kp in V/m, Kd in V*s/m). Closed loop T = C G1/(1 + C G1), characteristic polynomial
+Cd*Gd + Cn*Gn; the spec (spec.py) is judged on its exact stepinfo and SSE.
 """
 from __future__ import annotations
 
@@ -13,29 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .pd import DEFAULT_TAU, controller_coefficients
+from .spec import spec_checks
 from .stepinfo import lti_stepinfo, nan_stepinfo, strictly_stable
-
-PD_FORMS = ('filtered-derivative', 'filtered-pd')
-DEFAULT_TAU = 0.005          # s, the seed's 1/200 s filter
-# The seed's requirements on the passive cart's step response.
-SPEC_SETTLING_TIME = 5.0     # s
-SPEC_OVERSHOOT = 10.0        # percent
-SPEC_SSE = 0.05              # fraction of the step
-
-
-def controller_coefficients(kp: float, kd: float, tau: float = DEFAULT_TAU,
-                            form: str = 'filtered-derivative') -> tuple[np.ndarray, np.ndarray]:
-    """(num, den) of C(s), highest power first."""
-    if form not in PD_FORMS:
-        raise ValueError(f'unknown PD form {form!r} (choose from {", ".join(PD_FORMS)})')
-    if not (math.isfinite(tau) and tau >= 0.0):
-        raise ValueError(f'tau must be a finite number >= 0, got {tau}')
-    if form == 'filtered-derivative':
-        num = np.array([kp * tau + kd, kp], dtype=float)
-    else:
-        num = np.array([kd, kp], dtype=float)
-    den = np.array([tau, 1.0], dtype=float)
-    return num, den
 
 
 def _poly_add(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -46,16 +24,6 @@ def _poly_add(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _trim(c: np.ndarray) -> np.ndarray:
     nz = np.flatnonzero(c != 0.0)
     return c[nz[0]:] if nz.size else np.zeros(1)
-
-
-def spec_checks(stable: bool, info: dict, sse: float) -> dict:
-    """{"settling": Ts < 5 s, "overshoot": OS < 10 %, "sse": |sse| < 0.05}; all False if unstable."""
-    if not stable:
-        return {'settling': False, 'overshoot': False, 'sse': False}
-    ts, os_ = info['SettlingTime'], info['Overshoot']
-    return {'settling': bool(math.isfinite(ts) and ts < SPEC_SETTLING_TIME),
-            'overshoot': bool(math.isfinite(os_) and os_ < SPEC_OVERSHOOT),
-            'sse': bool(math.isfinite(sse) and abs(sse) < SPEC_SSE)}
 
 
 @dataclass
@@ -71,10 +39,6 @@ class ClosedLoop:
     sse: float                   # unit-step steady-state error 1 - T(0) (final value theorem); NaN if unstable
     stepinfo: dict = field(default_factory=nan_stepinfo)
     meets_spec: dict = field(default_factory=dict)
-
-    @property
-    def characteristic_polynomial(self) -> np.ndarray:
-        return self.den
 
     @property
     def tf(self):

@@ -187,12 +187,6 @@ def g2(params: RigParams, interpretation: str = 'physical'):
     return control.tf(num, den)
 
 
-def seed_g1():
-    """The seed's printed numeric G1 as a TransferFunction."""
-    import control
-    return control.tf(list(SEED_G1_NUM), list(SEED_G1_DEN))
-
-
 # ---------------------------------------------------------------------------------------------
 # Readings of the parameters, and the comparison with the seed's printed G1.
 #

@@ -1,4 +1,4 @@
-"""The discrete PD law of the flexcart controller (plain Python, no ROS).
+"""The PD law of the flexcart controller (plain Python, no ROS): continuous C(s) and its discretization.
 
 Continuous laws (unity feedback, e = r - y, y the controlled cart's position in m, u in V):
     'filtered-derivative' (default):  C(s) = Kp + Kd s / (tau s + 1)
@@ -33,8 +33,36 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 PD_FORMS = ('filtered-derivative', 'filtered-pd')
 DERIVATIVE_ON = ('error', 'measurement')
+DEFAULT_TAU = 0.005          # s, the seed's 1/200 s derivative filter
+
+
+def controller_coefficients(kp: float, kd: float, tau: float = DEFAULT_TAU,
+                            form: str = 'filtered-derivative') -> tuple[np.ndarray, np.ndarray]:
+    """(num, den) of the continuous C(s), highest power first:
+    'filtered-derivative' ((Kp tau + Kd) s + Kp)/(tau s + 1), 'filtered-pd' (Kd s + Kp)/(tau s + 1).
+
+    kp, kd: scalars, or arrays (M,) for a batch of gain pairs (then num is (2, M))."""
+    if form not in PD_FORMS:
+        raise ValueError(f'unknown PD form {form!r} (choose from {", ".join(PD_FORMS)})')
+    if not (math.isfinite(tau) and tau >= 0.0):
+        raise ValueError(f'tau must be a finite number >= 0, got {tau}')
+    s_coefficient = kp * tau + kd if form == 'filtered-derivative' else kd
+    num = np.array([s_coefficient, kp], dtype=float)
+    den = np.array([tau, 1.0], dtype=float)
+    return num, den
+
+
+def controller_divisor(plant_rate: float, controller_rate: float) -> int | None:
+    """D = plant_rate / controller_rate if it is a whole number >= 1 (the controller answers every
+    D-th plant sample in lockstep), else None."""
+    ratio = plant_rate / controller_rate
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        return None
+    return int(round(ratio))
 
 
 def _finite(name: str, value, positive: bool = False) -> float:
@@ -60,7 +88,7 @@ class DiscretePD:
     derivative_on in DERIVATIVE_ON.
     """
 
-    def __init__(self, kp: float, kd: float, tau: float = 0.005, dt: float = 0.002,
+    def __init__(self, kp: float, kd: float, tau: float = DEFAULT_TAU, dt: float = 0.002,
                  form: str = 'filtered-derivative', voltage_limit: float = 5.0,
                  derivative_on: str = 'error'):
         if form not in PD_FORMS:

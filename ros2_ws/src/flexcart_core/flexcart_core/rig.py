@@ -24,18 +24,7 @@ Limitation: only the sign at the end of each (sub)step is checked, so a cart tha
 stop and comes back within one step (1 ms) would be missed; at the rig's speeds (< 1 m/s, a
 1 mm excursion per step at most) this does not happen for any state the dynamics can reach.
 
-D/A rounding: LSB = 2*dac_range / 2^dac_bits (20 V / 4096 = 4.8828125 mV on the Q4);
-code = round(v / LSB) (ties to even, numpy's rint), clipped to [-2^(bits-1), 2^(bits-1) - 1];
-the D/A outputs code * LSB. +-5 V is exactly code +-1024, so the saturated motor voltage is
-exact.
-
-Encoder: the Q4 counter is zeroed at start-up, so counts measure the displacement d from the
-start position. We take the counter to be zeroed with the encoder in the middle of a count cell
-(edges at +-(k + 1/2) counts from the start), so the count is the signed number of edges
-crossed, floor(d / res + 1/2): nearest-count rounding with a symmetric +-res/2 error (a floor at
-the start would bias every reading by -res/2). Optional Gaussian noise (std in counts) jitters
-the edge positions; one draw per sample, seeded. The counter is 24-bit signed: counts wrap
-modulo 2^24 into [-2^23, 2^23).
+D/A and encoders: quantizers.py (one definition of each, also used here on the per-step path).
 """
 from __future__ import annotations
 
@@ -48,60 +37,13 @@ import scipy.linalg
 
 from .model import plant_matrices
 from .params import RigParams
+from .quantizers import clip_code, dac_lsb, dac_unclipped_code, encoder_count, volts_from_code
 
 # Bisection/brentq tolerance on the event time inside a step (s).
 _EVENT_TIME_TOL = 1e-13
 # At most this many events (stop hits / releases) are resolved within one plant step; more
 # than that means chattering at a stop, and the rest of the step is integrated as is.
 _MAX_EVENTS_PER_STEP = 8
-
-
-# ---------------------------------------------------------------------------------------------
-# Pure helpers
-# ---------------------------------------------------------------------------------------------
-
-def dac_lsb(params: RigParams) -> float:
-    """The D/A step (V): 2*dac_range / 2^dac_bits."""
-    return 2.0 * params.dac_range / (1 << params.dac_bits)
-
-
-def dac_code(commanded_voltage: float, params: RigParams) -> int:
-    """The D/A code for a commanded voltage: round(v / LSB) (ties to even), clipped to the code range."""
-    v = float(commanded_voltage)
-    if not math.isfinite(v):
-        raise ValueError(f'commanded voltage must be finite, got {v!r}')
-    half = 1 << (params.dac_bits - 1)
-    # Python's round() on a float rounds ties to even, like numpy's rint.
-    return min(max(round(v / dac_lsb(params)), -half), half - 1)
-
-
-def dac_output(commanded_voltage: float, params: RigParams) -> float:
-    """Voltage at the motor terminals (V): D/A quantization, amplifier gain, then +-voltage_limit."""
-    out = dac_code(commanded_voltage, params) * dac_lsb(params) * params.amplifier_gain
-    return float(min(max(out, -params.voltage_limit), params.voltage_limit))
-
-
-def wrap_counts(counts, bits: int):
-    """Signed wrap of a counter of `bits` bits: into [-2^(bits-1), 2^(bits-1))."""
-    half = 1 << (bits - 1)
-    return (np.asarray(counts, dtype=np.int64) + half) % (1 << bits) - half
-
-
-def position_to_counts(displacement, params: RigParams, noise=0.0) -> np.ndarray:
-    """Counts for a displacement from the start-up position (m): floor(d/res + 1/2 + noise), wrapped."""
-    d = np.asarray(displacement, dtype=float)
-    raw = np.floor(d / params.encoder_resolution + 0.5 + noise).astype(np.int64)
-    return wrap_counts(raw, params.encoder_bits)
-
-
-def counts_to_position(counts, params: RigParams, origin=0.0):
-    """Displacement in metres for encoder counts (plus `origin`, the start-up position, if known).
-
-    Returns a float for a scalar count, an ndarray for an array of counts.
-    """
-    c = np.asarray(counts)
-    pos = c * params.encoder_resolution + origin
-    return float(pos) if pos.ndim == 0 else pos
 
 
 # ---------------------------------------------------------------------------------------------
@@ -219,8 +161,6 @@ class Rig:
         self._rng = np.random.default_rng(rng_seed)
         self._lsb = dac_lsb(params)
         self._half_code = 1 << (params.dac_bits - 1)
-        self._count_half = 1 << (params.encoder_bits - 1)
-        self._count_modulus = 1 << params.encoder_bits
         self._A, self._B = plant_matrices(params)
         self._A.setflags(write=False)
         self._x = np.zeros(2 * n + 1)
@@ -247,10 +187,10 @@ class Rig:
             raise ValueError(f'commanded voltage must be finite, got {commanded_voltage!r}')
         p = self.params
         lsb = self._lsb
-        code = round(v / lsb)                      # ties to even, as dac_code()
-        self._code = min(max(code, -self._half_code), self._half_code - 1)
+        code = dac_unclipped_code(v, lsb)
+        self._code = clip_code(code, self._half_code)
         if self.dac_quantization:
-            u = (self._code if self.saturation else code) * lsb * p.amplifier_gain
+            u = volts_from_code(self._code if self.saturation else code, lsb) * p.amplifier_gain
         else:
             u = v * p.amplifier_gain
         if self.saturation:
@@ -282,14 +222,13 @@ class Rig:
     # -- internals -----------------------------------------------------------------------------
 
     def _read_encoders(self) -> np.ndarray:
-        # position_to_counts() per cart in plain floats (this runs every plant step).
+        # encoder_count per cart in plain floats (this runs every plant step).
         n = self.n_carts
-        res = self.params.encoder_resolution
+        res, bits = self.params.encoder_resolution, self.params.encoder_bits
         noise = self._rng.normal(0.0, self.encoder_noise, n) if self.encoder_noise > 0 else (0.0,) * n
-        half, modulus = self._count_half, self._count_modulus
         x, x0 = self._x, self.initial_position
-        return np.array([(math.floor((float(x[k]) - float(x0[k])) / res + 0.5 + float(noise[k])) + half) % modulus
-                         - half for k in range(n)], dtype=np.int64)
+        return np.array([encoder_count(float(x[k]) - float(x0[k]), res, bits, float(noise[k])) for k in range(n)],
+                        dtype=np.int64)
 
     def state_vector(self) -> np.ndarray:
         """A copy of the state x = [positions (m), velocities (m/s), current (A)] of this sample."""

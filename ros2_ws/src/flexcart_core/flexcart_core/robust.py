@@ -13,8 +13,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .closedloop import DEFAULT_TAU, SPEC_OVERSHOOT, SPEC_SETTLING_TIME, SPEC_SSE
-from .scan import loop_metrics, pd_loop_polynomials, scan_gain_plane
+from .errors import FlexcartError
+from .pd import DEFAULT_TAU
+from .scan.metrics import loop_metrics
+from .scan.polynomials import pd_loop_polynomials
+from .scan.result import scan_gain_plane
+from .spec import spec_masks
 
 # Relative half-widths of the uniform uncertainty (issue 6 defaults).
 DEFAULT_UNCERTAINTY = {
@@ -30,7 +34,6 @@ def parse_uncertainty(items, params) -> dict:
     """['masses=0.1', 'armature_resistance=0'] -> {key: width}, starting from the defaults.
 
     Keys are RigParams fields holding positive numbers (or lists of them); widths in [0, 1)."""
-    from .errors import FlexcartError
     spec = dict(DEFAULT_UNCERTAINTY)
     numeric = {k for k, v in params.as_dict().items()
                if isinstance(v, float) or (isinstance(v, list) and v and all(isinstance(x, float) for x in v))}
@@ -161,13 +164,9 @@ def evaluate_gains(plants: PlantSamples, kp, kd, tau: float = DEFAULT_TAU, form:
 def spec_counts(m: dict) -> dict:
     """Numbers of samples (axis 0) stable / meeting each requirement / all, per gain pair (int64)."""
     stable = m['stable']
-    ts, os_, sse = m['settling_time'], m['overshoot'], m['sse']
-    with np.errstate(invalid='ignore'):
-        settling_ok = stable & (ts < SPEC_SETTLING_TIME)
-        overshoot_ok = stable & (os_ < SPEC_OVERSHOOT)
-        sse_ok = stable & (np.abs(np.nan_to_num(sse, nan=np.inf)) < SPEC_SSE)
-    return {'stable': stable.sum(axis=0, dtype=np.int64), 'settling': settling_ok.sum(axis=0, dtype=np.int64),
-            'overshoot': overshoot_ok.sum(axis=0, dtype=np.int64), 'sse': sse_ok.sum(axis=0, dtype=np.int64),
+    ok = spec_masks(stable, m['settling_time'], m['overshoot'], m['sse'])
+    return {'stable': stable.sum(axis=0, dtype=np.int64), 'settling': ok['settling'].sum(axis=0, dtype=np.int64),
+            'overshoot': ok['overshoot'].sum(axis=0, dtype=np.int64), 'sse': ok['sse'].sum(axis=0, dtype=np.int64),
             'all': m['feasible'].sum(axis=0, dtype=np.int64)}
 
 
@@ -292,37 +291,3 @@ def design_gains(plant_num, plant_den, params, kp_values, kd_values, *, samples:
     return DesignResult(nominal.kp_values, nominal.kd_values, nominal.feasible, nominal.settling_time, share,
                         kp, kd, best, ts_best, os_best, plants.count, seed, plants.uncertainty, timings)
 
-
-def design_figure(result: DesignResult, path) -> str:
-    """Nominal feasible region beside the share of samples meeting the spec (robust region outlined)."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import ListedColormap
-
-    extent = [result.kp_values[0], result.kp_values[-1], result.kd_values[0], result.kd_values[-1]]
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), sharey=True)
-    axes[0].imshow(result.nominal_feasible.T.astype(float), origin='lower', extent=extent, aspect='auto',
-                   cmap=ListedColormap(['#dddddd', '#238b45']), vmin=0, vmax=1, interpolation='nearest')
-    axes[0].set_title(f'Nominal feasible region ({int(result.nominal_feasible.sum())} points)')
-    img = axes[1].imshow(np.ma.masked_invalid(result.share).T, origin='lower', extent=extent, aspect='auto',
-                         cmap='viridis', vmin=0, vmax=1, interpolation='nearest')
-    robust = np.nan_to_num(result.share, nan=0.0) >= 1.0
-    if robust.any() and (~robust).any():
-        axes[1].contour(result.kp_values, result.kd_values, robust.T.astype(float), levels=[0.5], colors='r',
-                        linewidths=1.2)
-    axes[1].set_title(f'Share of {result.samples} samples meeting the spec\n(red: all samples, '
-                      f'{int(robust.sum())} points)', fontsize=10)
-    fig.colorbar(img, ax=axes[1], label='share of samples')
-    for ax in axes:
-        ax.set_xlabel('Kp (V/m)')
-        if result.kp is not None:
-            ax.plot(result.kp, result.kd, 'r*', ms=12)
-    axes[0].set_ylabel('Kd (V s/m)')
-    if result.kp is not None:
-        fig.suptitle(f'Robust design: Kp = {result.kp:g}, Kd = {result.kd:g} '
-                     f'({100 * result.best_share:.1f} % of samples meet Ts < 5 s, OS < 10 %, |SSE| < 5 %)')
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)

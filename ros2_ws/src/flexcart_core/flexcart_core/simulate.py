@@ -25,9 +25,10 @@ import scipy.linalg
 
 from .model import plant_matrices
 from .params import RigParams
-from .rig import Rig, counts_to_position, dac_code
-from .pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper
-
+from .pd import DEFAULT_TAU, DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper, controller_divisor
+from .quantizers import counts_to_position, dac_code, position_from_counts
+from .rig import Rig
+from .spec import steady_state_error
 from .stepinfo import lti_stepinfo, nan_stepinfo, sampled_stepinfo
 
 FIDELITIES = ('linear', 'rig')
@@ -113,10 +114,8 @@ class SimResult:
         """The controlled cart's position as the encoder sees it (m, absolute); truth for 'linear'."""
         if self.counts is None:
             return self.position[:, -1]
-        return self.initial_position[-1] + self.counts[:, -1] * (self._resolution())
-
-    def _resolution(self) -> float:
-        return self.settings['encoder_resolution']
+        return position_from_counts(self.counts[:, -1], self.settings['encoder_resolution'],
+                                    self.initial_position[-1])
 
     def stepinfo(self, source: str = 'truth', settling_band: float = 0.02) -> dict:
         """MATLAB-style stepinfo of the controlled cart (sampled data, linear interpolation).
@@ -138,10 +137,8 @@ class SimResult:
 
     @property
     def sse(self) -> float:
-        """Steady-state error as a fraction of the step: |target - final| / |setpoint|."""
-        if self.setpoint == 0:
-            return math.nan
-        return abs(self.target - self.final_position) / abs(self.setpoint)
+        """Steady-state error, signed, as a fraction of the step (spec.steady_state_error)."""
+        return steady_state_error(self.target, self.final_position, float(self.initial_position[-1]))
 
     def summary(self) -> dict:
         """JSON-ready figures of the run."""
@@ -187,11 +184,11 @@ def _check(kp, kd, tau, pd_form, derivative_on, plant_rate, controller_rate, dur
         raise ValueError(f'duration must be > 0 s, got {duration}')
     if not (plant_rate > 0 and controller_rate > 0):
         raise ValueError('plant_rate and controller_rate must be > 0 Hz')
-    ratio = plant_rate / controller_rate
-    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+    divisor = controller_divisor(plant_rate, controller_rate)
+    if divisor is None:
         raise ValueError(f'plant_rate ({plant_rate} Hz) must be a whole multiple of controller_rate '
                          f'({controller_rate} Hz)')
-    return int(round(ratio))
+    return divisor
 
 
 def _initial(params: RigParams, initial_position) -> np.ndarray:
@@ -217,7 +214,7 @@ def _settings(params, kp, kd, tau, pd_form, derivative_on, plant_rate, controlle
 # Linear fidelity
 # ---------------------------------------------------------------------------------------------
 
-def closed_loop_matrices(params: RigParams, kp: float, kd: float, tau: float = 0.005,
+def closed_loop_matrices(params: RigParams, kp: float, kd: float, tau: float = DEFAULT_TAU,
                          pd_form: str = 'filtered-derivative', derivative_on: str = 'error',
                          prefilter_tau: float | None = None):
     """Continuous closed loop X' = Acl X + Bcl r, X = [plant x (2N+1), z1, z2 (, r_f)].
@@ -285,7 +282,7 @@ def reference_signal(t: np.ndarray, setpoint: float, rate_limit: float | None) -
 
 
 def simulate_linear(params: RigParams, kp: float, kd: float, setpoint: float = 0.1, duration: float = 10.0,
-                    tau: float = 0.005, pd_form: str = 'filtered-derivative', plant_rate: float = 1000.0,
+                    tau: float = DEFAULT_TAU, pd_form: str = 'filtered-derivative', plant_rate: float = 1000.0,
                     derivative_on: str = 'error', initial_position=0.0, rate_limit: float | None = None,
                     prefilter_tau: float | None = None) -> SimResult:
     """The continuous linear loop sampled at 1/plant_rate (exact at the samples)."""
@@ -343,8 +340,45 @@ def _exact_stepinfo(Acl, Bcl, n, setpoint, y0):
 # Rig fidelity (lockstep, sample for sample what the node graph does)
 # ---------------------------------------------------------------------------------------------
 
+class _RigTrace:
+    """The time series of a lockstep rig run, filled sample by sample (T samples, n carts)."""
+
+    def __init__(self, T: int, n: int):
+        self.position = np.empty((T, n))
+        self.velocity = np.empty((T, n))
+        self.current = np.empty(T)
+        self.voltage = np.empty(T)
+        self.power = np.empty(T)
+        self.command = np.empty(T)
+        self.unsat = np.empty(T)
+        self.reference = np.empty(T)
+        self.counts = np.empty((T, n), dtype=np.int64)
+        self.stops = np.empty((T, n), dtype=bool)
+        self.codes = np.empty(T, dtype=np.int64)
+        self._n = n
+        self._no_stop = np.zeros(n, dtype=bool)
+
+    def record(self, k: int, rig: Rig, code: int) -> None:
+        """The rig's state at sample k; code: the D/A code of the step that led to it."""
+        n = self._n
+        x = rig.state_vector()
+        self.position[k] = x[:n]
+        self.velocity[k] = x[n:2 * n]
+        self.current[k] = x[2 * n]
+        v = rig.applied_voltage
+        self.voltage[k] = v
+        self.power[k] = v * x[2 * n]
+        held = rig.held_carts
+        if held:
+            self.stops[k] = [i in held for i in range(n)]
+        else:
+            self.stops[k] = self._no_stop
+        self.counts[k] = rig.encoder_counts()
+        self.codes[k] = code
+
+
 def simulate_rig(params: RigParams, kp: float, kd: float, setpoint: float = 0.1, duration: float = 10.0,
-                 tau: float = 0.005, pd_form: str = 'filtered-derivative', plant_rate: float = 1000.0,
+                 tau: float = DEFAULT_TAU, pd_form: str = 'filtered-derivative', plant_rate: float = 1000.0,
                  controller_rate: float = 500.0, derivative_on: str = 'error', initial_position=0.0,
                  rate_limit: float | None = None, prefilter_tau: float | None = None,
                  encoder_noise: float = 0.0, rng_seed=None, *, dac_quantization: bool = True,
@@ -361,65 +395,32 @@ def simulate_rig(params: RigParams, kp: float, kd: float, setpoint: float = 0.1,
     limit = params.voltage_limit if saturation else math.inf
     pd = DiscretePD(kp, kd, tau=tau, dt=D * dt, form=pd_form, voltage_limit=limit, derivative_on=derivative_on)
     shaper = SetpointShaper(rate_limit=rate_limit, prefilter_tau=prefilter_tau, dt=D * dt)
-    T = steps + 1
-    position = np.empty((T, n))
-    velocity = np.empty((T, n))
-    current = np.empty(T)
-    voltage = np.empty(T)
-    power = np.empty(T)
-    command = np.empty(T)
-    unsat = np.empty(T)
-    reference = np.empty(T)
-    counts = np.empty((T, n), dtype=np.int64)
-    stops = np.empty((T, n), dtype=bool)
-    codes = np.empty(T, dtype=np.int64)
-    res = params.encoder_resolution
+    trace = _RigTrace(steps + 1, n)
+    trace.record(0, rig, 0)
     last = n - 1
-
-    no_stop = np.zeros(n, dtype=bool)
-
-    def record(k):
-        x = rig.state_vector()
-        position[k] = x[:n]
-        velocity[k] = x[n:2 * n]
-        current[k] = x[2 * n]
-        v = rig.applied_voltage
-        voltage[k] = v
-        power[k] = v * x[2 * n]
-        held = rig.held_carts
-        if held:
-            stops[k] = [i in held for i in range(n)]
-        else:
-            stops[k] = no_stop
-        counts[k] = rig.encoder_counts()
-        codes[k] = last_code[0]
-
-    last_code = [0]
-    record(0)
     u = u_raw = r_k = 0.0
     for k in range(steps + 1):
         if k % D == 0:
             r_k = shaper.update(setpoint) if shaper.active else float(setpoint)
             if encoder_quantization:
-                y = counts_to_position(counts[k, last], params)
+                y = counts_to_position(trace.counts[k, last], params)
             else:
-                y = float(position[k, last] - x0[last])
+                y = float(trace.position[k, last] - x0[last])
             u = pd.update(r_k, y)
             u_raw = pd.last_unsaturated
-        command[k] = u
-        unsat[k] = u_raw
-        reference[k] = r_k
+        trace.command[k] = u
+        trace.unsat[k] = u_raw
+        trace.reference[k] = r_k
         if k == steps:
             break
         rig.step(u)
-        last_code[0] = dac_code(u, params)
-        record(k + 1)
+        trace.record(k + 1, rig, dac_code(u, params))
     return SimResult(
-        fidelity='rig', t=np.arange(T) * dt, position=position, velocity=velocity, current=current,
-        voltage=voltage, power=power, command=command, reference=reference,
-        setpoint=float(setpoint), initial_position=x0, voltage_limit=params.voltage_limit,
-        max_current=params.max_current, travel=params.travel, counts=counts, at_end_stop=stops,
-        unsaturated_command=unsat, dac_code=codes,
+        fidelity='rig', t=np.arange(steps + 1) * dt, position=trace.position, velocity=trace.velocity,
+        current=trace.current, voltage=trace.voltage, power=trace.power, command=trace.command,
+        reference=trace.reference, setpoint=float(setpoint), initial_position=x0,
+        voltage_limit=params.voltage_limit, max_current=params.max_current, travel=params.travel,
+        counts=trace.counts, at_end_stop=trace.stops, unsaturated_command=trace.unsat, dac_code=trace.codes,
         settings=_settings(params, kp, kd, tau, pd_form, derivative_on, plant_rate, controller_rate, rate_limit,
                            prefilter_tau, encoder_noise=encoder_noise, dac_quantization=dac_quantization,
                            saturation=saturation, end_stops=end_stops,
@@ -427,7 +428,7 @@ def simulate_rig(params: RigParams, kp: float, kd: float, setpoint: float = 0.1,
 
 
 def simulate(params: RigParams, kp: float, kd: float, setpoint: float = 0.1, duration: float = 10.0,
-             fidelity: str = 'linear', tau: float = 0.005, pd_form: str = 'filtered-derivative',
+             fidelity: str = 'linear', tau: float = DEFAULT_TAU, pd_form: str = 'filtered-derivative',
              plant_rate: float = 1000.0, controller_rate: float = 500.0, derivative_on: str = 'error',
              initial_position=0.0, rate_limit: float | None = None, prefilter_tau: float | None = None,
              encoder_noise: float = 0.0, rng_seed=None) -> SimResult:
@@ -450,49 +451,3 @@ def simulate(params: RigParams, kp: float, kd: float, setpoint: float = 0.1, dur
     return simulate_rig(params, kp, kd, setpoint, duration, tau, pd_form, plant_rate, controller_rate,
                         derivative_on, initial_position, rate_limit, prefilter_tau, encoder_noise, rng_seed)
 
-
-# ---------------------------------------------------------------------------------------------
-# Figure
-# ---------------------------------------------------------------------------------------------
-
-def plot_result(result: SimResult, path, title: str | None = None, overlays=()) -> None:
-    """Four panels: cart positions (+ target), voltage, current (+- max_current), power. PNG."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
-    t = result.t
-    n = result.position.shape[1]
-    for i in range(n):
-        label = 'active cart 0' if i == 0 else ('passive cart (controlled)' if i == n - 1 else f'cart {i}')
-        axes[0].plot(t, result.position[:, i], label=label)
-    axes[0].axhline(result.target, color='k', ls=':', lw=0.8, label='target')
-    axes[0].set_ylabel('position (m)')
-    axes[0].legend(loc='best', fontsize=8)
-    style = dict(drawstyle='steps-pre') if result.fidelity == 'rig' else {}
-    if result.fidelity == 'rig':
-        axes[1].plot(t, result.unsaturated_command, color='0.6', lw=0.8, drawstyle='steps-post',
-                     label='PD output (before D/A, unsaturated)')
-    axes[1].plot(t, result.voltage, label='motor voltage', **style)
-    axes[1].axhline(result.voltage_limit, color='r', ls='--', lw=0.8)
-    axes[1].axhline(-result.voltage_limit, color='r', ls='--', lw=0.8)
-    # Show the PD's demand beyond the supply, but keep the +-limit band readable.
-    lim = min(max(1.2 * result.voltage_limit, 1.1 * result.peak_command), 4 * result.voltage_limit)
-    axes[1].set_ylim(-lim, lim)
-    axes[1].set_ylabel('voltage (V)')
-    axes[1].legend(loc='best', fontsize=8)
-    axes[2].plot(t, result.current)
-    axes[2].axhline(result.max_current, color='r', ls='--', lw=0.8, label='recommended max')
-    axes[2].axhline(-result.max_current, color='r', ls='--', lw=0.8)
-    axes[2].set_ylabel('current (A)')
-    axes[2].legend(loc='best', fontsize=8)
-    axes[3].plot(t, result.power)
-    axes[3].set_ylabel('power (W)')
-    axes[3].set_xlabel('time (s)')
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
-    s = result.settings
-    fig.suptitle(title or f"{result.fidelity} fidelity: Kp={s['kp']:g}, Kd={s['kd']:g}, step {result.setpoint:g} m")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -61,6 +61,7 @@ from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
 from flexcart_runtime.node_main import run_node
 from flexcart_runtime.node_params import NodeConfigError, declare_checked
 from flexcart_core.params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
+from flexcart_core.pd import controller_divisor
 from flexcart_runtime.ratelog import RateLimitedLog
 from flexcart_core.rig import Rig, event_root_finder
 
@@ -241,10 +242,11 @@ class PlantNode(Node):
                                              'controller rate (Hz); lockstep decimation D = rate/controller_rate',
                                              floats=(0.001, 100000.0))
         ratio = self.rate / self.controller_rate
-        if self.mode == 'lockstep' and (abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1):
+        divisor = controller_divisor(self.rate, self.controller_rate)
+        if self.mode == 'lockstep' and divisor is None:
             raise NodeConfigError(f'parameter controller_rate: rate / controller_rate must be a positive '
                                   f'integer, got {self.rate:g} / {self.controller_rate:g} = {ratio:g}')
-        self.decimation = max(1, int(round(ratio)))
+        self.decimation = divisor or max(1, int(round(ratio)))
         self.command_timeout = self._declare(
             'command_timeout', 0.05, 'a command older than this drives the amplifier to 0 V (s)',
             floats=(1e-4, 3600.0))
