@@ -13,6 +13,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.parameter import Parameter
 
 from flexcart_core.params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
+from flexcart_core.pd import controller_divisor
 from flexcart_runtime.node_params import NodeConfigError, declare_checked
 
 MODES = ('lockstep', 'realtime')
@@ -95,10 +96,11 @@ def declare_plant_parameters(node) -> None:
                                          'controller rate (Hz); lockstep decimation D = rate/controller_rate',
                                          floats=(0.001, 100000.0))
     ratio = node.rate / node.controller_rate
-    if node.mode == 'lockstep' and (abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1):
+    divisor = controller_divisor(node.rate, node.controller_rate)
+    if node.mode == 'lockstep' and divisor is None:
         raise NodeConfigError(f'parameter controller_rate: rate / controller_rate must be a positive '
                               f'integer, got {node.rate:g} / {node.controller_rate:g} = {ratio:g}')
-    node.decimation = max(1, int(round(ratio)))
+    node.decimation = divisor or max(1, int(round(ratio)))
     node.command_timeout = _declare(node, 
         'command_timeout', 0.05, 'a command older than this drives the amplifier to 0 V (s)',
         floats=(1e-4, 3600.0))
