@@ -22,7 +22,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'tools'))
 
 from flexcart_tools import bags  # noqa: E402
-from flexcart_tools.commands.analyze import analyze_run  # noqa: E402
+from flexcart_tools.analysis import analyze_run  # noqa: E402
 from flexcart_recorder.recorder import BagWriter, typestore  # noqa: E402
 
 

@@ -22,7 +22,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from flexcart_msgs.msg import MotorCommand, PlantState
 
 from flexcart_tools.bags import load_run
-from flexcart_tools.commands.analyze import analyze_run
+from flexcart_tools.analysis import analyze_run
 from flexcart_tools.graph.launcher import (CONTROLLER_EXE, PLANT_EXE, fastdds_profiles_file, pick_domain_id, popen_holding_stop_signals, run_graph)
 
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)

@@ -13,7 +13,7 @@ import pytest
 
 from flexcart_core.params import load_params
 from flexcart_tools.bags import load_run
-from flexcart_tools.commands.analyze import analyze_run
+from flexcart_tools.analysis import analyze_run
 from flexcart_tools.graph.launcher import run_graph
 from flexcart_core.simulate import simulate
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from flexcart_core.params import load_params
-from flexcart_core.ladder import RUNG_NAMES, compare_runs, run_ladder
+from flexcart_core.ladder import RUNG_NAMES, compare_runs
+from flexcart_tools.graph.ladder_graph import run_ladder
 from flexcart_core.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[1]

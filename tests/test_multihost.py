@@ -16,7 +16,7 @@ import uuid
 import pytest
 
 from flexcart_tools.bags import load_run
-from flexcart_tools.commands.analyze import analyze_run
+from flexcart_tools.analysis import analyze_run
 from flexcart_tools.graph.launcher import run_graph
 
 KP, KD, SETPOINT, DURATION = 20.0, 1.0, 0.01, 6.0

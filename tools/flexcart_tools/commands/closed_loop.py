@@ -4,26 +4,8 @@ from __future__ import annotations
 import math
 
 from . import common
-from flexcart_core.closedloop import (DEFAULT_TAU, PD_FORMS, SPEC_OVERSHOOT, SPEC_SETTLING_TIME, SPEC_SSE, closed_loop)
+from flexcart_core.closedloop import SPEC_OVERSHOOT, SPEC_SETTLING_TIME, SPEC_SSE, closed_loop
 from flexcart_core.errors import FlexcartError
-
-
-def add_controller_args(parser, gains: bool = True) -> None:
-    if gains:
-        parser.add_argument('--kp', type=float, required=True, help='proportional gain, V/m')
-        parser.add_argument('--kd', type=float, required=True, help='derivative gain, V*s/m')
-    parser.add_argument('--tau', type=float, default=DEFAULT_TAU, help='derivative filter time constant, s (default 0.005)')
-    parser.add_argument('--pd-form', choices=PD_FORMS, default='filtered-derivative',
-                        help="'filtered-derivative': Kp + Kd s/(tau s+1) (default); 'filtered-pd': (Kp + Kd s)/(tau s+1)")
-
-
-def check_controller_args(args, gains: bool = True) -> None:
-    if gains:
-        common.check_finite('--kp', args.kp)
-        common.check_finite('--kd', args.kd)
-    common.check_finite('--tau', args.tau)
-    if args.tau < 0:
-        raise FlexcartError(f'--tau must be >= 0 s, got {args.tau}')
 
 
 def register(sub) -> None:
@@ -31,13 +13,13 @@ def register(sub) -> None:
                        description='Close the loop around G1 with the PD (unity feedback on the controlled cart) '
                                    'and report stability, poles, the unit-step stepinfo, the steady-state error '
                                    '(final value theorem) and the three requirements.')
-    add_controller_args(p)
+    common.add_controller_args(p)
     common.add_plant_args(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    check_controller_args(args)
+    common.check_controller_args(args, tau_zero=True)
     plant = common.plant_from_args(args)
     try:
         loop = closed_loop(plant.num, plant.den, args.kp, args.kd, args.tau, args.pd_form)

@@ -1,4 +1,9 @@
-"""Arguments and plant selection shared by the analysis commands."""
+"""The arguments the commands share, each defined and validated once, and the plant selection.
+
+Groups: the PD controller (--kp/--kd, --tau, the PD form), the plant (--params, --carts,
+--plant), the rates of the node graph (--plant-rate, --controller-rate), the gain grid
+(--kp/--kd MIN MAX N) and the Monte Carlo (--samples, --seed, --uncertainty).
+"""
 from __future__ import annotations
 
 import json
@@ -7,17 +12,103 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flexcart_core.chain import DEFAULT_KD, DEFAULT_KP
+from flexcart_core.closedloop import DEFAULT_TAU, PD_FORMS
 from flexcart_core.errors import FlexcartError
 
+# The grid of `flexcart design` (and the demo's design step): coarser than the scan's, since the
+# robust share is evaluated for every sample at every nominal-feasible point. Kp <= 0 is never
+# stable (the characteristic polynomial's constant term is Kp*b0).
+DESIGN_KP = (0.0, 200.0, 101)
+DESIGN_KD = (-10.0, 10.0, 101)
 
-def add_plant_args(parser, carts: bool = True) -> None:
+
+def check_finite(name: str, value: float) -> float:
+    if value is None or not math.isfinite(value):
+        raise FlexcartError(f'{name} must be a finite number, got {value}')
+    return value
+
+
+# ------------------------------------------------------------------------------ the PD controller
+
+def add_gain_args(parser, required: bool = True, help_suffix: str = '') -> None:
+    """--kp and --kd: required, or optional and then given together or not at all."""
+    parser.add_argument('--kp', type=float, required=required, help=f'proportional gain, V/m{help_suffix}')
+    parser.add_argument('--kd', type=float, required=required, help=f'derivative gain, V*s/m{help_suffix}')
+
+
+def add_controller_args(parser, gains: str | None = 'required', form_flag: str = '--pd-form') -> None:
+    """The gains ('required', 'optional' or None: not asked), --tau and the PD form (`form_flag`:
+    --pd-form, or --form for `flexcart report`)."""
+    if gains:
+        add_gain_args(parser, required=gains == 'required', help_suffix='' if gains == 'required' else ' (with the other gain)')
+    parser.add_argument('--tau', type=float, default=DEFAULT_TAU,
+                        help=f'derivative filter time constant, s (default {DEFAULT_TAU:g})')
+    parser.add_argument(form_flag, choices=PD_FORMS, default=PD_FORMS[0],
+                        help="'filtered-derivative': Kp + Kd s/(tau s+1) (default); 'filtered-pd': (Kp + Kd s)/(tau s+1)")
+
+
+def check_gains(args) -> None:
+    """Finite gains, both or neither."""
+    if (args.kp is None) != (args.kd is None):
+        raise FlexcartError('--kp and --kd go together')
+    if args.kp is not None:
+        check_finite('--kp', args.kp)
+        check_finite('--kd', args.kd)
+
+
+def check_controller_args(args, gains: bool = True, tau_zero: bool = False) -> None:
+    """check_gains and a finite tau > 0; tau = 0 (the ideal PD) where the loop is only analysed
+    (`tau_zero`), never where the discrete PD runs."""
+    if gains:
+        check_gains(args)
+    check_finite('--tau', args.tau)
+    if tau_zero and args.tau < 0:
+        raise FlexcartError(f'--tau must be >= 0 s, got {args.tau}')
+    if not tau_zero and args.tau <= 0:
+        raise FlexcartError(f'--tau must be > 0 s, got {args.tau}')
+
+
+# ------------------------------------------------------------------------------ the plant
+
+def add_params_args(parser, carts: bool = True) -> None:
     parser.add_argument('--params', metavar='FILE', help='rig parameters YAML (default: the shipped rig.yaml)')
-    parser.add_argument('--plant', choices=['derived', 'seed'], default='derived',
-                        help="'derived': G1 built from the parameters (default); 'seed': the seed's printed G1")
     if carts:
         parser.add_argument('--carts', type=int, metavar='N',
                             help='number of carts in the chain (default: as in the parameters file; the rig has 2)')
+
+
+def add_plant_args(parser, carts: bool = True) -> None:
+    """--params, --carts, --plant and --json of the analysis commands."""
+    add_params_args(parser, carts)
+    parser.add_argument('--plant', choices=['derived', 'seed'], default='derived',
+                        help="'derived': G1 built from the parameters (default); 'seed': the seed's printed G1")
+    add_json_arg(parser)
+
+
+def add_json_arg(parser) -> None:
     parser.add_argument('--json', action='store_true', help='print one JSON object on stdout')
+
+
+def check_carts(args) -> None:
+    carts = getattr(args, 'carts', None)
+    if carts is not None and carts < 1:
+        raise FlexcartError(f'--carts must be >= 1, got {carts}')
+
+
+def params_from_args(args):
+    """RigParams of --params and --carts."""
+    from flexcart_core.params import ParamsError, load_params
+    check_carts(args)
+    try:
+        return load_params(getattr(args, 'params', None), n_carts=getattr(args, 'carts', None))
+    except ParamsError as exc:
+        raise FlexcartError(str(exc)) from None
+
+
+def check_seed_plant(plant: str, params) -> None:
+    if plant == 'seed' and params.n_carts != 2:
+        raise FlexcartError("--plant seed is the seed's 2-cart G1; it cannot be combined with --carts other than 2")
 
 
 @dataclass
@@ -36,18 +127,100 @@ class Plant:
 
 def plant_from_args(args) -> Plant:
     from flexcart_core import model
-    from flexcart_core.params import load_params
-    carts = getattr(args, 'carts', None)
-    if carts is not None and carts < 1:
-        raise FlexcartError(f'--carts must be >= 1, got {carts}')
-    params = load_params(getattr(args, 'params', None), n_carts=carts)
+    params = params_from_args(args)
     if getattr(args, 'plant', 'derived') == 'seed':
-        if params.n_carts != 2:
-            raise FlexcartError("--plant seed is the seed's 2-cart G1; it cannot be combined with --carts other than 2")
+        check_seed_plant('seed', params)
         return Plant(np.array(model.SEED_G1_NUM, float), np.array(model.SEED_G1_DEN, float), params, 'seed')
     num, den = model.g1_coefficients(params)
     return Plant(num, den, params, 'derived')
 
+
+# ------------------------------------------------------------------------------ rates of the node graph
+
+def add_rate_args(parser) -> None:
+    parser.add_argument('--plant-rate', type=float, default=1000.0, help='plant sample rate (Hz, default 1000)')
+    parser.add_argument('--controller-rate', type=float, default=500.0, help='controller rate (Hz, default 500)')
+
+
+def check_rates(args) -> None:
+    """--plant-rate and --controller-rate: positive, the plant rate a whole multiple (lockstep D)."""
+    for name in ('plant_rate', 'controller_rate'):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v > 0):
+            raise FlexcartError(f'--{name.replace("_", "-")} must be > 0 Hz, got {v}')
+    ratio = args.plant_rate / args.controller_rate
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise FlexcartError(f'--plant-rate must be a whole multiple of --controller-rate, got '
+                            f'{args.plant_rate:g} and {args.controller_rate:g} Hz')
+
+
+# ------------------------------------------------------------------------------ the gain grid
+
+def add_grid_args(parser, kp=DEFAULT_KP, kd=DEFAULT_KD) -> None:
+    parser.add_argument('--kp', nargs=3, metavar=('MIN', 'MAX', 'N'), default=None,
+                        help=f'Kp grid, V/m (default {kp[0]:g} {kp[1]:g} {kp[2]})')
+    parser.add_argument('--kd', nargs=3, metavar=('MIN', 'MAX', 'N'), default=None,
+                        help=f'Kd grid, V*s/m (default {kd[0]:g} {kd[1]:g} {kd[2]})')
+
+
+def grid_from_args(value, default, name: str) -> np.ndarray:
+    if value is None:
+        lo, hi, n = default
+    else:
+        try:
+            lo, hi, n = float(value[0]), float(value[1]), value[2]
+            if float(n) != int(float(n)):
+                raise ValueError
+            n = int(float(n))
+        except ValueError:
+            raise FlexcartError(f'{name} expects MIN MAX N (numbers, N an integer), got {" ".join(value)}') from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise FlexcartError(f'{name}: MIN and MAX must be finite numbers')
+    if n < 1:
+        raise FlexcartError(f'{name}: N must be >= 1, got {n}')
+    if n > 1 and not hi > lo:
+        raise FlexcartError(f'{name}: MAX must be greater than MIN, got {lo:g} {hi:g}')
+    return np.linspace(lo, hi, n)
+
+
+# ------------------------------------------------------------------------------ the Monte Carlo
+
+def add_monte_carlo_args(parser, samples: int) -> None:
+    parser.add_argument('--samples', type=int, default=samples, help=f'Monte Carlo samples (default {samples})')
+    parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
+    parser.add_argument('--uncertainty', action='append', metavar='KEY=FRACTION', default=[],
+                        help='relative half-width of the uniform uncertainty of a parameter (repeatable); defaults: '
+                             'masses=0.1 spring_stiffness=0.1 spring_damping=0.2 armature_resistance=0.1; '
+                             'KEY=0 holds a parameter at its nominal value')
+
+
+def monte_carlo_setup(args):
+    """(plant, uncertainty) from the plant args and the Monte Carlo args."""
+    if getattr(args, 'plant', 'derived') == 'seed':
+        raise FlexcartError("--plant seed is the seed's fixed numeric G1: the Monte Carlo perturbs the physical "
+                            "parameters, use --plant derived")
+    if args.samples < 1 or args.samples > 1_000_000:
+        raise FlexcartError(f'--samples must be between 1 and 1000000, got {args.samples}')
+    plant = plant_from_args(args)
+    from flexcart_core.robust import parse_uncertainty
+    return plant, parse_uncertainty(args.uncertainty, plant.params)
+
+
+# ------------------------------------------------------------------------------ the live scope page
+
+def check_scope_args(port: int, address: str, window: float) -> None:
+    """The page's port (free), address and window: of `flexcart scope` and `flexcart run --live`."""
+    from ..scope.server import WINDOW_RANGE, port_is_free
+    if not 1 <= port <= 65535:
+        raise FlexcartError(f'--port must be in 1..65535, got {port}')
+    lo, hi = WINDOW_RANGE
+    if not lo <= window <= hi:
+        raise FlexcartError(f'--window must be within [{lo:g}, {hi:g}] s, got {window:g}')
+    if not port_is_free(address, port):
+        raise FlexcartError(f'port {port} on {address} is in use (choose another with --port)')
+
+
+# ------------------------------------------------------------------------------ output
 
 def to_jsonable(value):
     """numpy scalars/arrays, complex numbers and NaN made JSON-safe (NaN -> null)."""
@@ -73,7 +246,16 @@ def print_json(obj) -> None:
     print(json.dumps(to_jsonable(obj), indent=2, allow_nan=False))
 
 
-def check_finite(name: str, value: float) -> float:
-    if value is None or not math.isfinite(value):
-        raise FlexcartError(f'{name} must be a finite number, got {value}')
-    return value
+def write_json(path, obj) -> None:
+    path.write_text(json.dumps(to_jsonable(obj), indent=2, allow_nan=False) + '\n')
+
+
+def make_out_dir(path, flag: str = '--out'):
+    """The output folder, created (parents too)."""
+    from pathlib import Path
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise FlexcartError(f'cannot create {flag} {out}: {exc.strerror}') from None
+    return out

@@ -1,19 +1,8 @@
 """`flexcart design`: gains maximising the share of Monte Carlo samples that meet the spec."""
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 from . import common
-from .closed_loop import add_controller_args, check_controller_args
-from .robust import add_monte_carlo_args, monte_carlo_setup
-from .scan import add_grid_args, grid_from_args
-from flexcart_core.errors import FlexcartError
-
-# Coarser than the scan: the robust share is evaluated for every sample at every nominal-feasible
-# point. Kp <= 0 is never stable (the characteristic polynomial's constant term is Kp*b0).
-DESIGN_KP = (0.0, 200.0, 101)
-DESIGN_KD = (-10.0, 10.0, 101)
+from .common import DESIGN_KD, DESIGN_KP
 
 
 def register(sub) -> None:
@@ -22,10 +11,10 @@ def register(sub) -> None:
                                    'Monte Carlo samples of the rig; pick the pair with the largest share of samples '
                                    'meeting Ts < 5 s, OS < 10 %, |SSE| < 5 % (ties: shortest nominal settling time). '
                                    'Writes design.json and robust_region.png to --out.')
-    add_grid_args(p, kp=DESIGN_KP, kd=DESIGN_KD)
+    common.add_grid_args(p, kp=DESIGN_KP, kd=DESIGN_KD)
     p.add_argument('--out', metavar='DIR', default='flexcart-design', help='output folder (default ./flexcart-design)')
-    add_monte_carlo_args(p, samples=200)
-    add_controller_args(p, gains=False)
+    common.add_monte_carlo_args(p, samples=200)
+    common.add_controller_args(p, gains=None)
     common.add_plant_args(p)
     from flexcart_core.cluster import add_backend_args
     add_backend_args(p)
@@ -33,26 +22,22 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    check_controller_args(args, gains=False)
-    kp = grid_from_args(args.kp, DESIGN_KP, '--kp')
-    kd = grid_from_args(args.kd, DESIGN_KD, '--kd')
-    plant, uncertainty = monte_carlo_setup(args)
+    common.check_controller_args(args, gains=False, tau_zero=True)
+    kp = common.grid_from_args(args.kp, DESIGN_KP, '--kp')
+    kd = common.grid_from_args(args.kd, DESIGN_KD, '--kd')
+    plant, uncertainty = common.monte_carlo_setup(args)
     from flexcart_core.cluster import backend_from_args, progress_from_args
     from flexcart_core.robust import design_figure, design_gains
     with backend_from_args(args) as backend:
         result = design_gains(plant.num, plant.den, plant.params, kp, kd, samples=args.samples, seed=args.seed,
                               uncertainty=uncertainty, tau=args.tau, form=args.pd_form, backend=backend,
                               progress_factory=lambda total, label: progress_from_args(args, total, label))
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise FlexcartError(f'cannot create --out {out}: {exc.strerror}') from None
+    out = common.make_out_dir(args.out)
     summary = result.summary()
     summary['tau'] = args.tau
     summary['pd_form'] = args.pd_form
     summary['figure'] = design_figure(result, out / 'robust_region.png')
-    (out / 'design.json').write_text(json.dumps(common.to_jsonable(summary), indent=2, allow_nan=False) + '\n')
+    common.write_json(out / 'design.json', summary)
     if args.json:
         common.print_json(summary)
         return 0

@@ -3,9 +3,8 @@ from __future__ import annotations
 
 import math
 import sys
-from pathlib import Path
 
-from .simulate import check_rates
+from . import common
 from flexcart_core.errors import FlexcartError
 
 
@@ -18,15 +17,11 @@ def register(sub) -> None:
                     'large step; print one table of stepinfo and peak current per rung and write overlay '
                     'figures. --remedy adds the standard remedy (derivative on the measurement + reference '
                     'rate limit / prefilter) through the same rungs.')
-    p.add_argument('--kp', type=float, required=True, help='proportional gain (V/m)')
-    p.add_argument('--kd', type=float, required=True, help='derivative gain (V*s/m)')
+    common.add_controller_args(p)
     p.add_argument('--setpoint', type=float, nargs='+', metavar='R', default=[0.01, 0.1],
                    help='step size(s) of the passive cart (m); default a small and a large step: 0.01 0.1')
     p.add_argument('--duration', type=float, default=6.0, help='simulated time per run (s, default 6)')
-    p.add_argument('--tau', type=float, default=0.005, help='derivative filter time constant (s)')
-    p.add_argument('--pd-form', choices=['filtered-derivative', 'filtered-pd'], default='filtered-derivative')
-    p.add_argument('--plant-rate', type=float, default=1000.0, help='plant rate (Hz, default 1000)')
-    p.add_argument('--controller-rate', type=float, default=500.0, help='controller rate (Hz, default 500)')
+    common.add_rate_args(p)
     p.add_argument('--graph', choices=['none', 'lockstep', 'all'], default='all',
                    help="graph rungs to run: 'all' (5 lockstep and 6 realtime, default), 'lockstep' or 'none'")
     p.add_argument('--remedy', action='store_true',
@@ -36,51 +31,37 @@ def register(sub) -> None:
                    help='remedy reference rate limit (m/s, default 0.2; 0 for none)')
     p.add_argument('--prefilter-tau', type=float, default=0.0, metavar='S',
                    help='remedy reference prefilter time constant (s, default 0 = none)')
-    p.add_argument('--params', metavar='FILE', help='rig parameters YAML (default: the shipped rig.yaml)')
-    p.add_argument('--carts', type=int, metavar='N', help='number of carts')
+    common.add_params_args(p)
     p.add_argument('--out', metavar='DIR', help='write ladder_*.png, ladder.json and the graph bags into DIR')
     p.add_argument('--json', action='store_true', help='print one JSON object {"rungs": [...]} on stdout')
     p.set_defaults(func=run)
 
 
 def _check(args) -> None:
-    for name in ('kp', 'kd'):
-        v = getattr(args, name)
-        if not math.isfinite(v):
-            raise FlexcartError(f'--{name} must be a finite number, got {v}')
+    common.check_controller_args(args)
     for r in args.setpoint:
         if not math.isfinite(r) or r == 0:
             raise FlexcartError(f'--setpoint values must be finite and non-zero, got {r}')
     if not (math.isfinite(args.duration) and 0 < args.duration <= 600):
         raise FlexcartError(f'--duration must be in (0, 600] s, got {args.duration}')
-    if not (math.isfinite(args.tau) and args.tau > 0):
-        raise FlexcartError(f'--tau must be > 0 s, got {args.tau}')
     for name in ('rate_limit', 'prefilter_tau'):
         v = getattr(args, name)
         if not (math.isfinite(v) and v >= 0):
             raise FlexcartError(f'--{name.replace("_", "-")} must be >= 0 (0 = none), got {v}')
-    check_rates(args)
-    if args.carts is not None and args.carts < 1:
-        raise FlexcartError(f'--carts must be >= 1, got {args.carts}')
+    common.check_rates(args)
 
 
 def run(args) -> int:
-    from flexcart_core.params import load_params
-    from .common import print_json, to_jsonable
-    from flexcart_core.ladder import plot_ladder, run_ladder
+    from ..graph.ladder_graph import run_ladder
+    from ..plots.ladder import write_ladder_figure
 
     _check(args)
-    params = load_params(args.params, n_carts=args.carts)
+    params = common.params_from_args(args)
     remedy = None
     if args.remedy or args.remedy_only:
         remedy = {'derivative_on': 'measurement', 'rate_limit': args.rate_limit or None,
                   'prefilter_tau': args.prefilter_tau or None}
-    out = Path(args.out) if args.out else None
-    if out is not None:
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise FlexcartError(f'--out {out}: cannot create the folder ({exc.strerror})') from None
+    out = common.make_out_dir(args.out) if args.out else None
     show = (lambda msg: print(f'ladder: {msg}', file=sys.stderr)) if not args.json else None
     rungs = run_ladder(params, args.kp, args.kd, setpoints=tuple(args.setpoint), duration=args.duration,
                        tau=args.tau, pd_form=args.pd_form, plant_rate=args.plant_rate,
@@ -92,15 +73,14 @@ def run(args) -> int:
         for variant, tag in (('as designed', 'designed'), ('remedy', 'remedy')):
             if any(g.variant == variant for g in rungs):
                 path = out / f'ladder_{tag}.png'
-                plot_ladder(rungs, path, variant)
+                write_ladder_figure(rungs, path, variant)
                 figures.append(str(path))
     doc = {'kp': args.kp, 'kd': args.kd, 'tau': args.tau, 'pd_form': args.pd_form, 'duration': args.duration,
            'remedy': remedy, 'rungs': [g.row() for g in rungs], 'figures': figures}
     if out is not None:
-        import json
-        (out / 'ladder.json').write_text(json.dumps(to_jsonable(doc), indent=2))
+        common.write_json(out / 'ladder.json', doc)
     if args.json:
-        print_json(doc)
+        common.print_json(doc)
         return 0
     print_table(doc)
     return 0

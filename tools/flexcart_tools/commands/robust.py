@@ -2,29 +2,6 @@
 from __future__ import annotations
 
 from . import common
-from .closed_loop import add_controller_args, check_controller_args
-from flexcart_core.errors import FlexcartError
-
-
-def add_monte_carlo_args(parser, samples: int) -> None:
-    parser.add_argument('--samples', type=int, default=samples, help=f'Monte Carlo samples (default {samples})')
-    parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
-    parser.add_argument('--uncertainty', action='append', metavar='KEY=FRACTION', default=[],
-                        help='relative half-width of the uniform uncertainty of a parameter (repeatable); defaults: '
-                             'masses=0.1 spring_stiffness=0.1 spring_damping=0.2 armature_resistance=0.1; '
-                             'KEY=0 holds a parameter at its nominal value')
-
-
-def monte_carlo_setup(args):
-    """(params, uncertainty) from the common plant args and the Monte Carlo args."""
-    if getattr(args, 'plant', 'derived') == 'seed':
-        raise FlexcartError("--plant seed is the seed's fixed numeric G1: the Monte Carlo perturbs the physical "
-                            "parameters, use --plant derived")
-    if args.samples < 1 or args.samples > 1_000_000:
-        raise FlexcartError(f'--samples must be between 1 and 1000000, got {args.samples}')
-    plant = common.plant_from_args(args)
-    from flexcart_core.robust import parse_uncertainty
-    return plant, parse_uncertainty(args.uncertainty, plant.params)
 
 
 def register(sub) -> None:
@@ -32,8 +9,8 @@ def register(sub) -> None:
                        description='Sample the uncertain rig parameters (uniform, relative half-widths), rebuild G1 '
                                    'from the physics for each sample and report the fraction of samples that are '
                                    'stable and meet each requirement, and the worst case.')
-    add_controller_args(p)
-    add_monte_carlo_args(p, samples=1000)
+    common.add_controller_args(p)
+    common.add_monte_carlo_args(p, samples=1000)
     common.add_plant_args(p)
     from flexcart_core.cluster import add_backend_args
     add_backend_args(p)
@@ -41,8 +18,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    check_controller_args(args)
-    plant, uncertainty = monte_carlo_setup(args)
+    common.check_controller_args(args, tau_zero=True)
+    plant, uncertainty = common.monte_carlo_setup(args)
     from flexcart_core.cluster import TASK_ROWS, backend_from_args, progress_from_args, tile
     from flexcart_core.robust import robust_check
     with backend_from_args(args) as backend:

@@ -1,6 +1,7 @@
 """`flexcart run`: the plant, the PD controller and a recorder as separate processes."""
 from __future__ import annotations
 
+from . import common
 from flexcart_core.errors import FlexcartError
 
 
@@ -9,10 +10,7 @@ def register(subparsers) -> None:
                               description='Start the plant node, the PD controller node and a bag recorder '
                                           'as separate processes on an isolated ROS domain, wait for the run '
                                           'and stop them cleanly.')
-    p.add_argument('--kp', type=float, required=True, help='proportional gain (V/m)')
-    p.add_argument('--kd', type=float, required=True, help='derivative gain (V*s/m)')
-    p.add_argument('--tau', type=float, default=0.005, help='derivative filter time constant (s, default 0.005)')
-    p.add_argument('--pd-form', choices=['filtered-derivative', 'filtered-pd'], default='filtered-derivative')
+    common.add_controller_args(p)
     p.add_argument('--derivative-on', choices=['error', 'measurement'], default='error')
     p.add_argument('--setpoint', type=float, default=0.01, help='step of the last cart (m, default 0.01)')
     p.add_argument('--duration', type=float, default=10.0, help='simulated seconds (default 10)')
@@ -21,8 +19,7 @@ def register(subparsers) -> None:
     p.add_argument('--storage', choices=['mcap', 'sqlite3'], default='mcap',
                    help='rosbag2 storage of the bag (default mcap: opens in Foxglove/Lichtblick)')
     p.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID (default: a random free-ish one, printed)')
-    p.add_argument('--params', metavar='FILE', help='rig parameters YAML (default: the shipped rig.yaml)')
-    p.add_argument('--carts', type=int, metavar='N', help='number of carts (default: as in the file)')
+    common.add_params_args(p)
     p.add_argument('--plant-arg', action='append', default=[], metavar='NAME:=VALUE',
                    help='extra plant node parameter, e.g. encoder_noise:=0.5 (repeatable)')
     p.add_argument('--controller-arg', action='append', default=[], metavar='NAME:=VALUE',
@@ -35,17 +32,16 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from .common import print_json
     from ..graph.launcher import run_graph
-    if args.carts is not None and args.carts < 1:
-        raise FlexcartError(f'--carts must be >= 1, got {args.carts}')
+    common.check_controller_args(args)
+    common.check_carts(args)
     live = _start_live(args) if args.live is not None else None
     try:
         result = _run(args, run_graph, live)
     finally:
         if live is not None:
             live.stop()
-    return _report(args, result, print_json)
+    return _report(args, result)
 
 
 def _start_live(args):
@@ -53,10 +49,9 @@ def _start_live(args):
     import sys
     import tempfile
     from pathlib import Path
-    from .scope import check_scope_args
     from ..graph.launcher import pick_domain_id
     from ..scope.server import LiveScope
-    check_scope_args(args.live, '127.0.0.1', 10.0)
+    common.check_scope_args(args.live, '127.0.0.1', 10.0)
     if args.domain_id is None:
         args.domain_id = pick_domain_id()
     log = Path(tempfile.mkdtemp(prefix='flexcart-scope-')) / 'scope.log'
@@ -74,9 +69,9 @@ def _run(args, run_graph, live):
                        extra_readers=1 if live is not None else 0)
 
 
-def _report(args, result, print_json) -> int:
+def _report(args, result) -> int:
     if args.json:
-        print_json({'ok': result.ok, 'failed': result.failed, 'message': result.message,
+        common.print_json({'ok': result.ok, 'failed': result.failed, 'message': result.message,
                     'bag': str(result.bag_path) if result.bag_path else None, 'returncodes': result.returncodes,
                     'domain_id': result.domain_id, 'mode': result.mode, 'sim_time': result.sim_time,
                     'wall_time': result.wall_time, 'log_dir': str(result.log_dir)})

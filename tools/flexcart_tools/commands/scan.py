@@ -1,45 +1,12 @@
 """`flexcart scan`: the (Kp, Kd) gain plane, batched: stability, settling, overshoot, damping, SSE."""
 from __future__ import annotations
 
-import math
 import time
 
-import numpy as np
-
 from . import common
-from .closed_loop import add_controller_args, check_controller_args
 from flexcart_core.errors import FlexcartError
 
-DEFAULT_KP = (-200.0, 200.0, 401)
-DEFAULT_KD = (-10.0, 10.0, 201)
 MAX_POINTS = 20_000_000
-
-
-def add_grid_args(parser, kp=DEFAULT_KP, kd=DEFAULT_KD) -> None:
-    parser.add_argument('--kp', nargs=3, metavar=('MIN', 'MAX', 'N'), default=None,
-                        help=f'Kp grid, V/m (default {kp[0]:g} {kp[1]:g} {kp[2]})')
-    parser.add_argument('--kd', nargs=3, metavar=('MIN', 'MAX', 'N'), default=None,
-                        help=f'Kd grid, V*s/m (default {kd[0]:g} {kd[1]:g} {kd[2]})')
-
-
-def grid_from_args(value, default, name: str) -> np.ndarray:
-    if value is None:
-        lo, hi, n = default
-    else:
-        try:
-            lo, hi, n = float(value[0]), float(value[1]), value[2]
-            if float(n) != int(float(n)):
-                raise ValueError
-            n = int(float(n))
-        except ValueError:
-            raise FlexcartError(f'{name} expects MIN MAX N (numbers, N an integer), got {" ".join(value)}') from None
-    if not (math.isfinite(lo) and math.isfinite(hi)):
-        raise FlexcartError(f'{name}: MIN and MAX must be finite numbers')
-    if n < 1:
-        raise FlexcartError(f'{name}: N must be >= 1, got {n}')
-    if n > 1 and not hi > lo:
-        raise FlexcartError(f'{name}: MAX must be greater than MIN, got {lo:g} {hi:g}')
-    return np.linspace(lo, hi, n)
 
 
 def register(sub) -> None:
@@ -47,10 +14,10 @@ def register(sub) -> None:
                        description='Scan the gain plane for the PD loop: stability, exact 2 %% settling time, overshoot, '
                                    'damping ratio of the dominant poles and steady-state error on every grid point; '
                                    'writes scan.json, scan.npz and figures to --out.')
-    add_grid_args(p)
+    common.add_grid_args(p)
     p.add_argument('--out', metavar='DIR', default='flexcart-scan', help='output folder (default ./flexcart-scan)')
     p.add_argument('--no-figures', action='store_true', help='skip the PNG figures (json and npz only)')
-    add_controller_args(p, gains=False)
+    common.add_controller_args(p, gains=None)
     common.add_plant_args(p)
     from flexcart_core.cluster import add_backend_args
     add_backend_args(p)
@@ -58,9 +25,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    check_controller_args(args, gains=False)
-    kp = grid_from_args(args.kp, DEFAULT_KP, '--kp')
-    kd = grid_from_args(args.kd, DEFAULT_KD, '--kd')
+    common.check_controller_args(args, gains=False, tau_zero=True)
+    kp = common.grid_from_args(args.kp, common.DEFAULT_KP, '--kp')
+    kd = common.grid_from_args(args.kd, common.DEFAULT_KD, '--kd')
     if kp.size * kd.size > MAX_POINTS:
         raise FlexcartError(f'grid of {kp.size * kd.size} points is larger than {MAX_POINTS}')
     plant = common.plant_from_args(args)

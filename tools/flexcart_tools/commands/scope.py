@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 
+from . import common
 from flexcart_core.errors import FlexcartError
 
 
@@ -32,17 +33,6 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def check_scope_args(port: int, address: str, window: float) -> None:
-    from ..scope.server import WINDOW_RANGE, port_is_free
-    if not 1 <= port <= 65535:
-        raise FlexcartError(f'--port must be in 1..65535, got {port}')
-    lo, hi = WINDOW_RANGE
-    if not lo <= window <= hi:
-        raise FlexcartError(f'--window must be within [{lo:g}, {hi:g}] s, got {window:g}')
-    if not port_is_free(address, port):
-        raise FlexcartError(f'port {port} on {address} is in use (choose another with --port)')
-
-
 def run(args) -> int:
     from ..scope.server import run_scope
     domain_id = args.domain_id
@@ -54,7 +44,7 @@ def run(args) -> int:
             raise FlexcartError(f'ROS_DOMAIN_ID={env!r} is not an integer; give --domain-id') from None
     if not 0 <= domain_id <= 232:
         raise FlexcartError(f'--domain-id must be in 0..232, got {domain_id}')
-    check_scope_args(args.port, args.address, args.window)
+    common.check_scope_args(args.port, args.address, args.window)
     ns = args.namespace
     if ns and not ns.startswith('/'):
         ns = '/' + ns

@@ -2,59 +2,29 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
+from . import common
 from flexcart_core.errors import FlexcartError
 
 
-def add_controller_args(p, setpoint_default: float = 0.1) -> None:
-    """PD and reference-shaping options shared with `flexcart ladder`."""
-    p.add_argument('--kp', type=float, required=True, help='proportional gain (V/m)')
-    p.add_argument('--kd', type=float, required=True, help='derivative gain (V*s/m)')
-    p.add_argument('--tau', type=float, default=0.005, help='derivative filter time constant (s, default 0.005)')
-    p.add_argument('--pd-form', choices=['filtered-derivative', 'filtered-pd'], default='filtered-derivative',
-                   help="'filtered-derivative' Kp + Kd s/(tau s+1) (default) or 'filtered-pd' (Kp + Kd s)/(tau s+1)")
+def add_reference_args(p, setpoint_default: float = 0.1) -> None:
+    """The step and how the PD meets it (derivative on the error or the measurement, shaping)."""
     p.add_argument('--setpoint', type=float, default=setpoint_default,
                    help=f'step of the passive cart from its start position (m, default {setpoint_default})')
     p.add_argument('--derivative-on', choices=['error', 'measurement'], default='error',
                    help="what the derivative acts on: 'error' (default) or 'measurement' (no setpoint kick)")
     p.add_argument('--rate-limit', type=float, metavar='M_PER_S', help='reference rate limit (m/s)')
     p.add_argument('--prefilter-tau', type=float, metavar='S', help='reference prefilter time constant (s)')
-    p.add_argument('--plant-rate', type=float, default=1000.0, help='plant sample rate (Hz, default 1000)')
-    p.add_argument('--controller-rate', type=float, default=500.0, help='controller rate (Hz, default 500)')
-    p.add_argument('--params', metavar='FILE', help='rig parameters YAML (default: the shipped rig.yaml)')
-    p.add_argument('--carts', type=int, metavar='N', help='number of carts (default: as in the parameters file)')
-    p.add_argument('--json', action='store_true', help='print one JSON object on stdout')
 
 
-def check_controller_args(args) -> None:
-    for name in ('kp', 'kd', 'setpoint'):
-        v = getattr(args, name)
-        if not math.isfinite(v):
-            raise FlexcartError(f'--{name} must be a finite number, got {v}')
-    if not (math.isfinite(args.tau) and args.tau > 0):
-        raise FlexcartError(f'--tau must be > 0 s, got {args.tau}')
+def check_reference_args(args) -> None:
+    common.check_finite('--setpoint', args.setpoint)
     if args.setpoint == 0:
         raise FlexcartError('--setpoint must be non-zero (it is the step size)')
     for name in ('rate_limit', 'prefilter_tau'):
         v = getattr(args, name)
         if v is not None and not (math.isfinite(v) and v > 0):
             raise FlexcartError(f'--{name.replace("_", "-")} must be > 0, got {v}')
-    if args.carts is not None and args.carts < 1:
-        raise FlexcartError(f'--carts must be >= 1, got {args.carts}')
-    check_rates(args)
-
-
-def check_rates(args) -> None:
-    """--plant-rate and --controller-rate: positive, the plant rate a whole multiple (lockstep D)."""
-    for name in ('plant_rate', 'controller_rate'):
-        v = getattr(args, name)
-        if not (math.isfinite(v) and v > 0):
-            raise FlexcartError(f'--{name.replace("_", "-")} must be > 0 Hz, got {v}')
-    ratio = args.plant_rate / args.controller_rate
-    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-        raise FlexcartError(f'--plant-rate must be a whole multiple of --controller-rate, got '
-                            f'{args.plant_rate:g} and {args.controller_rate:g} Hz')
 
 
 def register(sub) -> None:
@@ -66,7 +36,11 @@ def register(sub) -> None:
                     "--fidelity linear is the continuous linear loop; --fidelity rig is the plant node's "
                     'discrete rig (exact ZOH, D/A and encoder quantization, saturation, end stops) with '
                     'the discrete PD in the node graph\'s lockstep timing.')
-    add_controller_args(p)
+    common.add_controller_args(p)
+    add_reference_args(p)
+    common.add_rate_args(p)
+    common.add_params_args(p)
+    common.add_json_arg(p)
     p.add_argument('--duration', type=float, default=10.0, help='simulated time (s, default 10)')
     p.add_argument('--fidelity', choices=['linear', 'rig'], default='linear', help="'linear' (default) or 'rig'")
     p.add_argument('--initial-position', type=float, default=0.0,
@@ -78,18 +52,19 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from flexcart_core.params import load_params
-    from .common import print_json
-    from flexcart_core.simulate import plot_result, simulate
+    from flexcart_core.simulate import simulate
+    from ..plots.signals import write_result_figure
 
-    check_controller_args(args)
+    common.check_controller_args(args)
+    check_reference_args(args)
+    common.check_rates(args)
     if not (math.isfinite(args.duration) and args.duration > 0):
         raise FlexcartError(f'--duration must be > 0 s, got {args.duration}')
     if args.duration * args.plant_rate > 5e7:
         raise FlexcartError('--duration x --plant-rate is over 5e7 samples; shorten the run')
     if not (math.isfinite(args.encoder_noise) and args.encoder_noise >= 0):
         raise FlexcartError(f'--encoder-noise must be >= 0 counts, got {args.encoder_noise}')
-    params = load_params(args.params, n_carts=args.carts)
+    params = common.params_from_args(args)
     half = 0.5 * params.travel
     if not (math.isfinite(args.initial_position) and abs(args.initial_position) <= half):
         raise FlexcartError(f'--initial-position must be within +-{half:g} m (the end stops)')
@@ -101,19 +76,13 @@ def run(args) -> int:
                       encoder_noise=args.encoder_noise, rng_seed=args.seed)
     summary = result.summary()
     if args.out:
-        out = Path(args.out)
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise FlexcartError(f'--out {out}: cannot create the folder ({exc.strerror})') from None
+        out = common.make_out_dir(args.out)
         fig = out / 'simulate.png'
-        plot_result(result, fig)
+        write_result_figure(result, fig)
         summary['figure'] = str(fig)
-        import json
-        from .common import to_jsonable
-        (out / 'simulate.json').write_text(json.dumps(to_jsonable(summary), indent=2))
+        common.write_json(out / 'simulate.json', summary)
     if args.json:
-        print_json(summary)
+        common.print_json(summary)
         return 0
     _print_human(summary)
     return 0

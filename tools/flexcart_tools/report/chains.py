@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..plots.ladder import ladder_png
 from . import figures
 from .context import ReportContext, SectionSkipped
 
@@ -73,7 +74,7 @@ LADDER_REMEDY = {'derivative_on': 'measurement', 'rate_limit': 0.2, 'prefilter_t
 
 def ladder_data(ctx: ReportContext) -> dict:
     """The same steps through the rungs of `flexcart ladder`; graph rungs as ctx.cache['ladder_graph']."""
-    from flexcart_core.ladder import run_ladder
+    from ..graph.ladder_graph import run_ladder
     kp, kd, how = ctx.chosen_gains()
     graph = ctx.cache.get('ladder_graph', 'none')
     rungs = run_ladder(ctx.params, kp, kd, setpoints=ctx.cache.get('ladder_steps', (0.01, 0.1)), duration=6.0,
@@ -92,8 +93,8 @@ def ladder_data(ctx: ReportContext) -> dict:
         if not runs:
             continue
         cap = f'Ladder overlay, {variant}: passive-cart position, motor voltage, current per rung'
-        figs.append(figures.Figure(cap, lambda runs=runs, v=variant: figures.ladder(runs, v, full=False)))
-        figs.append(figures.Figure(cap + ' (the whole run)', lambda runs=runs, v=variant: figures.ladder(runs, v, full=True),
+        figs.append(figures.Figure(cap, lambda runs=runs, v=variant: ladder_png(runs, v, full=False)))
+        figs.append(figures.Figure(cap + ' (the whole run)', lambda runs=runs, v=variant: ladder_png(runs, v, full=True),
                                    collapsed=f'the whole {rungs[0].result.t[-1]:g} s run, {variant}'))
     if not rows:
         raise SectionSkipped('no rung of the ladder ran')

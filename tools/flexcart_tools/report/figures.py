@@ -1,27 +1,19 @@
 """The report's figures (matplotlib, Agg), drawn from numbers and returned as PNG bytes.
 
-One palette for the whole page: a colour names a model (the analytic / linear loop is black, the
-rig simulation orange, ...) in every figure, the gain-plane regions keep their colours from map
-to map, and within a one-model signal figure every curve of that model takes its colour. Legends
-sit outside the axes (below or beside them), every axis carries its unit, and the time axes of
-a run show the transient with the full run beside it.
+The palette is plots.style's (a colour names a model in every figure); the gain-plane regions
+keep their colours from map to map. Legends sit outside the axes (below or beside them), every
+axis carries its unit. The signal and ladder figures are plots.signals' and plots.ladder's.
 """
 from __future__ import annotations
 
-import io
 import math
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-# A colour per model (fidelity), the same in every figure of the page.
-MODEL = {'analytic': 'black', 'linear': 'black', 'ode': '#17becf', 'sampled': '#1f77b4', 'rig': '#ff7f0e',
-         'end stops': '#2ca02c', 'lockstep': '#d62728', 'realtime': '#9467bd'}
-RUNG_MODEL = {1: 'linear', 2: 'sampled', 3: 'rig', 4: 'end stops', 5: 'lockstep', 6: 'realtime'}
-OTHER_CART = '#8c8c8c'        # the carts that are not controlled
-LIMIT = '#8b0000'             # supply and current limits (dashed)
-UNCLAMPED = '#bbbbbb'         # the PD output before the clamp
+from ..plots.style import MODEL, legend_below, png, pyplot
+
 POLE, ZERO = '#1f77b4', '#ff7f0e'
 # Gain-plane regions, the same in every map.
 REGION = {'unstable': '#d9d9d9', 'stable': '#74c476', 'slow': '#fdae6b', 'overshoot': '#9ecae1',
@@ -38,29 +30,9 @@ class Figure:
     collapsed: str | None = None        # summary text: the figure sits in a closed <details>
 
 
-def _plt():
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def png(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format='png', dpi=100, bbox_inches='tight')
-    _plt().close(fig)
-    return buf.getvalue()
-
-
-def legend_below(fig, handles, ncol: int = 3) -> None:
-    """One legend for the figure, under the axes (never over the data)."""
-    fig.legend(handles=handles, loc='upper center', ncol=ncol, fontsize=8, frameon=False,
-               bbox_to_anchor=(0.5, 0.0))
-
-
 def pole_zero(poles, zeros) -> bytes:
     """Pole-zero map: all of it on a symmetric log axis, and the part near the origin."""
-    plt = _plt()
+    plt = pyplot()
     poles, zeros = np.asarray(poles, complex), np.asarray(zeros, complex)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, zoom in zip(axes, (False, True)):
@@ -87,7 +59,7 @@ def pole_zero(poles, zeros) -> bytes:
 
 def velocity_step(t, analytic, simulated, rig, settling_time: float, final: float, window: float) -> bytes:
     """Q3: analytic vs simulated passive-cart velocity; left the transient, right the full run."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(11, 6), sharex='col', gridspec_kw={'height_ratios': [3, 1]})
     handles = []
     for col, t_max in enumerate((window, t[-1])):
@@ -141,7 +113,7 @@ def region_code(stable, feasible, settling_time, overshoot, regions) -> np.ndarr
 
 def gain_map(kp, kd, code, regions, title: str, marks=()) -> bytes:
     """A map of the gain plane coloured by region; marks: (kp, kd, style, label)."""
-    plt = _plt()
+    plt = pyplot()
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Patch
     fig, ax = plt.subplots(figsize=(8, 4.8))
@@ -166,7 +138,7 @@ def surface(kp, kd, values, stable, zlabel: str, title: str, clip: float, spec: 
     on the floor is where the value crosses the requirement `spec`. log: a logarithmic z axis
     (ticks in the value's unit), so the low valley where the requirement holds is not flattened
     by the walls near the stability boundary."""
-    plt = _plt()
+    plt = pyplot()
     KP, KD = np.meshgrid(kp, kd, indexing='ij')
     v = np.where(stable, np.minimum(values, clip), np.nan)
     if stable.any():
@@ -197,97 +169,9 @@ def surface(kp, kd, values, stable, zlabel: str, title: str, clip: float, spec: 
     return png(fig)
 
 
-def _signal_panels(axes, result, color: str) -> list:
-    t = result.t
-    n = result.position.shape[1]
-    handles = []
-    for i in range(n):
-        passive = i == n - 1
-        label = 'passive cart (controlled)' if passive else ('active cart' if i == 0 else f'cart {i}')
-        handles += axes[0].plot(t, result.position[:, i], color=color if passive else OTHER_CART,
-                                lw=1.6 if passive else 1.0, ls='-' if passive or i == 0 else '--', label=label)
-    handles.append(axes[0].axhline(result.target, color='k', ls=':', lw=0.8, label='target'))
-    style = dict(drawstyle='steps-pre') if result.fidelity == 'rig' else {}
-    if result.unsaturated_command is not None:
-        handles += axes[1].plot(t, result.unsaturated_command, color=UNCLAMPED, lw=0.8, drawstyle='steps-post',
-                                label='PD output before the clamp')
-    handles += axes[1].plot(t, result.voltage, color=color, label='motor voltage', **style)
-    for sign in (1, -1):
-        lim_v = axes[1].axhline(sign * result.voltage_limit, color=LIMIT, ls='--', lw=0.8,
-                                label=f'supply limit +-{result.voltage_limit:g} V')
-        lim_i = axes[2].axhline(sign * result.max_current, color=LIMIT, ls='-.', lw=0.8,
-                                label=f'recommended current +-{result.max_current:g} A')
-    handles += [lim_v, lim_i]
-    lim = min(max(1.2 * result.voltage_limit, 1.1 * result.peak_voltage), 3 * result.voltage_limit)
-    axes[1].set_ylim(-lim, lim)
-    axes[2].plot(t, result.current, color=color)
-    axes[3].plot(t, result.power, color=color)
-    for ax, label in zip(axes, ('position (m)', 'voltage (V)', 'current (A)', 'power (W)')):
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-    axes[3].set_xlabel('time (s)')
-    return handles
-
-
-def signals(result, title: str, color: str) -> bytes:
-    """Position, voltage, current, power of one run: left the transient (about three settling
-    times), right the whole run."""
-    plt = _plt()
-    fig, axes = plt.subplots(4, 2, figsize=(12, 10), sharex='col')
-    ts = result.stepinfo()['SettlingTime']
-    window = float(min(result.t[-1], max(1.0, 3.0 * ts))) if math.isfinite(ts) else float(result.t[-1])
-    for col in (0, 1):
-        handles = _signal_panels(axes[:, col], result, color)
-        axes[0, col].set_xlim(0, window if col == 0 else float(result.t[-1]))
-        axes[0, col].set_title(f'first {window:.3g} s (the transient)' if col == 0 else
-                               f'the whole run ({result.t[-1]:g} s)', fontsize=10)
-    fig.suptitle(title)
-    legend_below(fig, handles, ncol=3)
-    fig.tight_layout()
-    return png(fig)
-
-
-def ladder(runs: list[tuple[int, str, float, object]], variant: str, full: bool) -> bytes:
-    """Overlay of the rungs of one variant (runs: (number, name, step, SimResult)): passive-cart
-    position, motor voltage, current; one column per step. full=False: the transient (position
-    over 1.5 s, voltage and current over 0.3 s, where saturation acts); True: the whole run."""
-    plt = _plt()
-    steps = sorted({r[2] for r in runs}, key=abs)
-    fig, axes = plt.subplots(3, len(steps), figsize=(6.0 * len(steps), 8.5), squeeze=False)
-    widths = {1: 2.4, 2: 1.5, 3: 1.3, 4: 1.0, 5: 1.0, 6: 1.0}
-    dashes = {1: '-', 2: '-', 3: '-', 4: '--', 5: ':', 6: '-.'}
-    handles = {}
-    for j, step in enumerate(steps):
-        chosen = [r for r in runs if r[2] == step]
-        for number, name, _, res in chosen:
-            style = dict(color=MODEL[RUNG_MODEL[number]], lw=widths[number], ls=dashes[number],
-                         alpha=0.55 if number == 1 else 1.0)
-            handles[number] = axes[0, j].plot(res.t, res.position[:, -1], label=f'{number}. {name}', **style)[0]
-            axes[1, j].plot(res.t, res.voltage, **style)
-            axes[2, j].plot(res.t, res.current, **style)
-        res = chosen[0][3]
-        for sign in (1, -1):
-            axes[1, j].axhline(sign * res.voltage_limit, color=LIMIT, lw=0.7, ls='--')
-            axes[2, j].axhline(sign * res.max_current, color=LIMIT, lw=0.7, ls='-.')
-        vmax = max(float(np.max(np.abs(r[3].voltage))) for r in chosen)
-        top = min(1.1 * vmax, 6 * res.voltage_limit) + 0.2
-        axes[1, j].set_ylim(-top, top)
-        t_end = float(res.t[-1])
-        for i, (label, window) in enumerate((('passive-cart position (m)', 1.5), ('motor voltage (V)', 0.3),
-                                             ('motor current (A)', 0.3))):
-            axes[i, j].set_xlim(0, t_end if full else min(t_end, window))
-            axes[i, j].set_ylabel(label)
-            axes[i, j].set_xlabel('time (s)')
-            axes[i, j].grid(alpha=0.3)
-        axes[0, j].set_title(f'step {step:g} m ({variant})' + ('' if full else ': the transient'), fontsize=10)
-    legend_below(fig, [handles[k] for k in sorted(handles)], ncol=3)
-    fig.tight_layout()
-    return png(fig)
-
-
 def chain_regions(cases, first_stable, first_kp, first_kd, kp_window) -> bytes:
     """Q5: stable and feasible regions per chain length side by side (cases: (n, ScanResult, best))."""
-    plt = _plt()
+    plt = pyplot()
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Patch
     regions = ['unstable', 'slow', 'overshoot', 'feasible']
@@ -317,7 +201,7 @@ def chain_regions(cases, first_stable, first_kp, first_kd, kp_window) -> bytes:
 
 def chain_pole_zero(cases) -> bytes:
     """Q5: open-loop pole-zero maps per chain length (cases: (n, poles, zeros, armature pole))."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(cases), figsize=(4.2 * len(cases), 4.0), sharey=True, squeeze=False)
     for ax, (n, poles, zeros, armature) in zip(axes[0], cases):
         shown = np.array([p for p in poles if p.real > -100])

@@ -8,6 +8,8 @@ import math
 
 import numpy as np
 
+from ..plots.signals import transient_and_run_png
+from ..plots.style import MODEL
 from . import figures
 from .context import ReportContext, SectionSkipped
 
@@ -156,5 +158,5 @@ def signals_data(ctx: ReportContext) -> dict:
     for key, name in (('rig', 'Rig simulation'), ('linear', 'Linear loop')):
         title = f'{name}: Kp = {kp:g} V/m, Kd = {kd:g} V s/m, {ctx.step_size:g} m step'
         figs.append(figures.Figure(title, lambda res=sims[key], title=title, key=key:
-                                   figures.signals(res, title, figures.MODEL[key])))
+                                   transient_and_run_png(res, title, MODEL[key])))
     return {'voltage_limit': ctx.params.voltage_limit, 'rows': rows, 'figures': figs}
