@@ -80,7 +80,8 @@ def draw_panels(axes, s: Signals, color: str = COLOR) -> list:
     handles = []
     for i in range(n):
         passive = i == n - 1
-        label = ('passive cart (controlled)' if passive else ('active cart' if i == 0 else f'cart {i}')) + s.cart_note
+        label = ('passive cart' + (s.cart_note or ' (controlled)') if passive else
+                 ('active cart' if i == 0 else f'cart {i}') + s.cart_note)
         handles += axes[0].plot(s.t, s.position[:, i], color=color if passive else OTHER_CART,
                                 lw=1.6 if passive else 1.0, ls='-' if passive or i == 0 else '--', label=label)
     for c in s.overlays:
@@ -91,12 +92,13 @@ def draw_panels(axes, s: Signals, color: str = COLOR) -> list:
                                 label=s.demand.label)
     handles += axes[1].plot(s.t, s.voltage, color=color, label='motor voltage',
                             **(dict(drawstyle='steps-pre') if s.stepped else {}))
-    for sign in (1, -1):
+    for sign in (1, -1):      # one legend entry for the pair of limits
         lim_v = axes[1].axhline(sign * s.voltage_limit, color=LIMIT, ls='--', lw=0.8,
-                                label=f'supply limit +-{s.voltage_limit:g} V')
+                                label=f'supply limit +-{s.voltage_limit:g} V' if sign > 0 else '_nolegend_')
         lim_i = axes[2].axhline(sign * s.max_current, color=LIMIT, ls='-.', lw=0.8,
-                                label=f'recommended current +-{s.max_current:g} A')
-    handles += [lim_v, lim_i]
+                                label=f'recommended current +-{s.max_current:g} A' if sign > 0 else '_nolegend_')
+        if sign > 0:
+            handles += [lim_v, lim_i]
     # Show the controller's demand beyond the supply, but keep the +-limit band readable.
     peak = max(float(np.max(np.abs(s.voltage))),
                float(np.max(np.abs(s.demand.y))) if s.demand is not None and s.demand.y.size else 0.0)
