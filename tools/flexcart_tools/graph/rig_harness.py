@@ -283,20 +283,7 @@ class FlexcartRig:
 
         plant_params: PlantNode parameters (initial_position, masses, encoder_noise, rate,
         controller_rate, ...). Returns rig_run.RigRun; raises RigError (one line)."""
-        if self._broken:
-            raise RigError('the rig is unusable: a callback of an earlier run never returned')
-        try:
-            seconds = float(seconds)
-        except (TypeError, ValueError):
-            raise RigError(f'run length must be a number of seconds, got {seconds!r}') from None
-        if not (math.isfinite(seconds) and seconds > 0):
-            raise RigError(f'run length must be > 0 s, got {seconds!r}')
-        timeout = self.answer_timeout if answer_timeout is None else float(answer_timeout)
-        if not (math.isfinite(timeout) and timeout > 0):
-            raise RigError(f'answer_timeout must be > 0 s, got {answer_timeout!r}')
-        if not self.nodes:
-            raise RigError('no controller node: create one with context=flexcart_rig.context and add it with '
-                           'flexcart_rig.add_node(node) before run()')
+        seconds, timeout = self._checked_run_args(seconds, answer_timeout)
         self._check_writers('before the run')
         self.recorder.reset()
         plant = self._make_plant(seconds, plant_params)
@@ -311,82 +298,22 @@ class FlexcartRig:
         plant.finished.add_done_callback(lambda _f: done.done() or done.set_result(True))
         failure: list = []
         drained = threading.Event()
-
-        def spin():
-            # Every executor call of the run in this thread. The executor is the rig's (made at
-            # the first run, kept for the next ones), and it is spun with a finite timeout:
-            # rclpy 7.1.5's EventsExecutor.spin_until_future_complete(future) without one never
-            # runs a timer (here: the plant's start-up watchdog, so the plant never starts).
-            executor = self.executor
-            if executor is None:
-                executor = self.executor = _make_executor(self.executor_kind, self.context)
-            nodes = [n for n in [self.recorder] + self.nodes if n not in self._in_executor] + [plant]
-            try:
-                for node in nodes:
-                    executor.add_node(node)
-                    self._in_executor.append(node)
-                while not done.done():
-                    executor.spin_until_future_complete(done, timeout_sec=1.0)
-                if plant.finished.done():
-                    self._drain(executor, n_steps, D)
-                    drained.set()
-            except BaseException as exc:          # a user's callback raised: the run fails with it
-                failure.append(exc)
-            finally:
-                try:
-                    executor.remove_node(plant)
-                    self._in_executor.remove(plant)
-                except Exception:
-                    pass
-
-        thread = threading.Thread(target=spin, name='flexcart_rig executor', daemon=True)
+        thread = threading.Thread(target=self._spin, args=(plant, done, n_steps, D, failure, drained),
+                                  name='flexcart_rig executor', daemon=True)
         t0 = time.monotonic()
-        wall_first = wall_last = None
         thread.start()
-        error = None
         try:
-            while thread.is_alive():
-                thread.join(POLL)
-                now = time.monotonic()
-                if wall_last is None and plant.finished.done():
-                    wall_last = now
-                if wall_first is None:
-                    if watch.first_seen is None:
-                        if now - t0 > self.start_timeout:
-                            error = self._start_failure()
-                            break
-                        continue
-                    wall_first = watch.first_seen
-                k = watch.stalled(now, timeout)
-                if k is not None:
-                    last = watch.last_answered
-                    error = RigError(
-                        f'the controller did not answer sample {k} (t = {k / rate:.4f} s) within '
-                        f'{timeout:g} s wall: a MotorCommand with sample = {k} is what the plant waits for '
-                        f'(last answered: {"none" if last is None else last})')
-                    break
+            error, wall_first, wall_last = self._watch(thread, plant, watch, timeout, rate, t0)
         finally:
             self._stop.set()
             thread.join(JOIN_TIMEOUT)
             if thread.is_alive():
                 self._broken = True
         self._watch_box[0] = None
-        if failure and error is None:
-            exc = failure[0]
-            error = RigError(f'a callback raised during the run: {type(exc).__name__}: {exc}')
-            error.__cause__ = exc
-        if error is None and self._broken:
-            error = RigError('the executor did not stop: a callback never returned')
-        if error is None and not drained.is_set():
-            error = RigError('the run stopped before the plant finished')
+        error = error or self._run_failure(failure, drained)
         wall = (wall_last or time.monotonic()) - (wall_first if wall_first is not None else t0)
-        try:
-            if error is None:
-                self._check_writers('during the run')
-        except RigError as exc:
-            error = exc
         resolution = float(plant.get_parameter('encoder_resolution').value)
-        if error is None:   # the check above found one encoder publisher besides old plants': this plant
+        if error is None:   # the check found one encoder publisher besides old plants': this plant
             self._old_plant_gids |= {bytes(i.endpoint_gid) for i in self.recorder.get_publishers_info_by_topic('encoder')}
         if not self._broken:
             plant.destroy_node()
@@ -400,6 +327,92 @@ class FlexcartRig:
                             commands=self.recorder.commands, n_steps=n_steps, decimation=D, rate=rate,
                             encoder_resolution=resolution, wall_time=wall,
                             settings=settings)
+
+    def _checked_run_args(self, seconds, answer_timeout) -> tuple[float, float]:
+        """(run length, answer timeout) of run(), checked; and the rig able to run."""
+        if self._broken:
+            raise RigError('the rig is unusable: a callback of an earlier run never returned')
+        try:
+            seconds = float(seconds)
+        except (TypeError, ValueError):
+            raise RigError(f'run length must be a number of seconds, got {seconds!r}') from None
+        if not (math.isfinite(seconds) and seconds > 0):
+            raise RigError(f'run length must be > 0 s, got {seconds!r}')
+        timeout = self.answer_timeout if answer_timeout is None else float(answer_timeout)
+        if not (math.isfinite(timeout) and timeout > 0):
+            raise RigError(f'answer_timeout must be > 0 s, got {answer_timeout!r}')
+        if not self.nodes:
+            raise RigError('no controller node: create one with context=flexcart_rig.context and add it with '
+                           'flexcart_rig.add_node(node) before run()')
+        return seconds, timeout
+
+    def _spin(self, plant, done, n_steps: int, D: int, failure: list, drained) -> None:
+        """Every executor call of the run, in the executor thread. The executor is the rig's (made
+        at the first run, kept for the next ones), and it is spun with a finite timeout: rclpy
+        7.1.5's EventsExecutor.spin_until_future_complete(future) without one never runs a timer
+        (here: the plant's start-up watchdog, so the plant never starts)."""
+        executor = self.executor
+        if executor is None:
+            executor = self.executor = _make_executor(self.executor_kind, self.context)
+        nodes = [n for n in [self.recorder] + self.nodes if n not in self._in_executor] + [plant]
+        try:
+            for node in nodes:
+                executor.add_node(node)
+                self._in_executor.append(node)
+            while not done.done():
+                executor.spin_until_future_complete(done, timeout_sec=1.0)
+            if plant.finished.done():
+                self._drain(executor, n_steps, D)
+                drained.set()
+        except BaseException as exc:          # a user's callback raised: the run fails with it
+            failure.append(exc)
+        finally:
+            try:
+                executor.remove_node(plant)
+                self._in_executor.remove(plant)
+            except Exception:
+                pass
+
+    def _watch(self, thread, plant, watch, timeout: float, rate: float, t0: float):
+        """The watchdog, in the caller's thread, while the executor thread runs: (RigError or
+        None, wall time of the first answered sample, wall time the plant finished)."""
+        wall_first = wall_last = None
+        while thread.is_alive():
+            thread.join(POLL)
+            now = time.monotonic()
+            if wall_last is None and plant.finished.done():
+                wall_last = now
+            if wall_first is None:
+                if watch.first_seen is None:
+                    if now - t0 > self.start_timeout:
+                        return self._start_failure(), wall_first, wall_last
+                    continue
+                wall_first = watch.first_seen
+            k = watch.stalled(now, timeout)
+            if k is not None:
+                last = watch.last_answered
+                return RigError(
+                    f'the controller did not answer sample {k} (t = {k / rate:.4f} s) within '
+                    f'{timeout:g} s wall: a MotorCommand with sample = {k} is what the plant waits for '
+                    f'(last answered: {"none" if last is None else last})'), wall_first, wall_last
+        return None, wall_first, wall_last
+
+    def _run_failure(self, failure: list, drained) -> RigError | None:
+        """Why a run that the watchdog did not stop failed, or None."""
+        if failure:
+            exc = failure[0]
+            error = RigError(f'a callback raised during the run: {type(exc).__name__}: {exc}')
+            error.__cause__ = exc
+            return error
+        if self._broken:
+            return RigError('the executor did not stop: a callback never returned')
+        if not drained.is_set():
+            return RigError('the run stopped before the plant finished')
+        try:
+            self._check_writers('during the run')
+        except RigError as exc:
+            return exc
+        return None
 
     def _on_stop_timer(self) -> None:
         # In the executor thread: the watchdog (main thread) asked the run to stop.

@@ -74,180 +74,210 @@ def _fmt(v) -> str:
 
 def make_app(node, data: ScopeData, *, window: float = DEFAULT_WINDOW, title: str = 'flexcart scope'):
     """The Bokeh application function (one document per page) for `node` and `data`."""
-    from bokeh.layouts import column, row
-    from bokeh.models import (Button, ColumnDataSource, CustomJS, DataRange1d, Div, Range1d, Span, Spinner,
-                              TextInput)
-    from bokeh.plotting import figure
-
     def modify(doc):
-        state = {'cursor': {'positions': 0, 'electric': 0}, 'ticks': 0, 'resets': data.resets,
-                 'window': float(window)}
-        pos_cols = POSITION_COLUMNS + ('sent',)
-        pos_src = ColumnDataSource({k: [] for k in pos_cols}, name='positions')
-        el_src = ColumnDataSource({k: [] for k in ELECTRIC_COLUMNS}, name='electric')
-        pos_src.js_on_change('streaming', CustomJS(args={'source': pos_src}, code=_COUNT_JS))
-        x_range = DataRange1d(follow='end', follow_interval=state['window'], range_padding=0)
-        tools = 'pan,box_zoom,reset,save'
+        ScopePage(doc, node, data, window, title).show()
+    return modify
 
-        def fig(ylabel, height, **kw):
-            f = figure(height=height, sizing_mode='stretch_width', x_range=x_range, tools=tools,
-                       x_axis_label='run time (s)', y_axis_label=ylabel, output_backend='canvas', **kw)
-            f.toolbar.logo = None
-            return f
 
-        def legend(f):
-            # Beside the plot, not over the newest data (which is always at the right edge).
-            leg = f.legend[0]
-            leg.location = 'top_left'
-            leg.label_width = 20
-            leg.padding = 4
-            f.add_layout(leg, 'right')
+def _fig(x_range, ylabel: str, height: int, **kw):
+    from bokeh.plotting import figure
+    f = figure(height=height, sizing_mode='stretch_width', x_range=x_range, tools='pan,box_zoom,reset,save',
+               x_axis_label='run time (s)', y_axis_label=ylabel, output_backend='canvas', **kw)
+    f.toolbar.logo = None
+    return f
 
-        f_pos = fig('position (m, from start-up)', 260, title='cart positions (encoder)',
-                    y_range=DataRange1d(min_interval=0.004, range_padding=0.15))
-        f_pos.line('t', 'setpoint', source=pos_src, color='#888888', line_dash='dashed', line_width=2,
+
+def _legend_beside(f) -> None:
+    # Beside the plot, not over the newest data (which is always at the right edge).
+    leg = f.legend[0]
+    leg.location = 'top_left'
+    leg.label_width = 20
+    leg.padding = 4
+    f.add_layout(leg, 'right')
+
+
+def _limits(f, limit: float) -> None:
+    from bokeh.models import Span
+    for loc in (limit, -limit):
+        f.add_layout(Span(location=loc, dimension='width', line_color='#d62728', line_dash='dashed'))
+
+
+def _put(div, text) -> None:
+    if div.text != text:
+        div.text = text
+
+
+class ScopePage:
+    """One page (Bokeh document): the traces, the texts, the controls and their updates."""
+
+    def __init__(self, doc, node, data: ScopeData, window: float, title: str):
+        from bokeh.models import ColumnDataSource, CustomJS, DataRange1d
+        self.doc, self.node, self.data, self.title = doc, node, data, title
+        self.state = {'cursor': {'positions': 0, 'electric': 0}, 'ticks': 0, 'resets': data.resets,
+                      'window': float(window), 'refreshes': 0}
+        self.pos_cols = POSITION_COLUMNS + ('sent',)
+        self.pos_src = ColumnDataSource({k: [] for k in self.pos_cols}, name='positions')
+        self.el_src = ColumnDataSource({k: [] for k in ELECTRIC_COLUMNS}, name='electric')
+        self.pos_src.js_on_change('streaming', CustomJS(args={'source': self.pos_src}, code=_COUNT_JS))
+        self.x_range = DataRange1d(follow='end', follow_interval=self.state['window'], range_padding=0)
+
+    def show(self) -> None:
+        """The document's roots, its first contents and the periodic update."""
+        from bokeh.layouts import column
+        plots = self._plots()
+        texts = self._texts()
+        controls = [self._control('kp', 'Kp (V/m)', 'set Kp'), self._control('kd', 'Kd (V·s/m)', 'set Kd'),
+                    self._control('setpoint', 'setpoint (m, from start-up)', 'step')]
+        self.actual = {key: actual for key, (_, actual) in zip(('kp', 'kd', 'setpoint'), controls)}
+        doc = self.doc
+        # Three roots, placed by the page template: a Div that changes makes BokehJS lay its
+        # root out again, and the plots must not be part of that.
+        doc.add_root(column(texts['header'], texts['status'], name='top', sizing_mode='stretch_width'))
+        doc.add_root(column(*plots, name='plots', sizing_mode='stretch_width'))
+        doc.add_root(column(*(box for box, _ in controls), self._window_spinner(), texts['stepinfo'], texts['notes'],
+                            texts['params'], name='controls', width=360))
+        doc.template = _page_template()
+        doc.title = self.title
+        self.update()
+        self.refresh()
+        doc.add_periodic_callback(self.update, UPDATE_PERIOD_MS)
+
+    def _plots(self) -> list:
+        from bokeh.models import DataRange1d, Range1d
+        pos, el, limits = self.pos_src, self.el_src, self.data.limits
+        f_pos = _fig(self.x_range, 'position (m, from start-up)', 260, title='cart positions (encoder)',
+                     y_range=DataRange1d(min_interval=0.004, range_padding=0.15))
+        f_pos.line('t', 'setpoint', source=pos, color='#888888', line_dash='dashed', line_width=2,
                    legend_label='setpoint')
-        f_pos.line('t', 'active', source=pos_src, color='#1f77b4', line_width=2, legend_label='active cart')
-        f_pos.line('t', 'passive', source=pos_src, color='#d62728', line_width=2, legend_label='passive cart')
-        legend(f_pos)
-        vlim = data.limits.voltage_limit
-        f_v = fig('voltage (V)', 210, title=f'commanded and motor voltage (±{vlim:g} V limits)',
-                  y_range=Range1d(-1.15 * vlim, 1.15 * vlim))
-        f_v.line('t', 'commanded', source=el_src, color='#2ca02c', line_width=4, alpha=0.6, legend_label='commanded')
-        f_v.line('t', 'voltage', source=el_src, color='#9467bd', line_width=1.5, legend_label='motor')
-        for loc in (vlim, -vlim):
-            f_v.add_layout(Span(location=loc, dimension='width', line_color='#d62728', line_dash='dashed'))
-        legend(f_v)
-        ilim = data.limits.max_current
-        f_i = fig('current (A)', 190, title=f'motor current ({ilim:g} A recommended maximum)',
-                  y_range=DataRange1d(min_interval=2.4 * ilim, range_padding=0.1))
-        f_i.line('t', 'current', source=el_src, color='#ff7f0e', line_width=2, legend_label='current')
-        for loc in (ilim, -ilim):
-            f_i.add_layout(Span(location=loc, dimension='width', line_color='#d62728', line_dash='dashed'))
-        legend(f_i)
+        f_pos.line('t', 'active', source=pos, color='#1f77b4', line_width=2, legend_label='active cart')
+        f_pos.line('t', 'passive', source=pos, color='#d62728', line_width=2, legend_label='passive cart')
+        vlim = limits.voltage_limit
+        f_v = _fig(self.x_range, 'voltage (V)', 210, title=f'commanded and motor voltage (±{vlim:g} V limits)',
+                   y_range=Range1d(-1.15 * vlim, 1.15 * vlim))
+        f_v.line('t', 'commanded', source=el, color='#2ca02c', line_width=4, alpha=0.6, legend_label='commanded')
+        f_v.line('t', 'voltage', source=el, color='#9467bd', line_width=1.5, legend_label='motor')
+        _limits(f_v, vlim)
+        ilim = limits.max_current
+        f_i = _fig(self.x_range, 'current (A)', 190, title=f'motor current ({ilim:g} A recommended maximum)',
+                   y_range=DataRange1d(min_interval=2.4 * ilim, range_padding=0.1))
+        f_i.line('t', 'current', source=el, color='#ff7f0e', line_width=2, legend_label='current')
+        _limits(f_i, ilim)
+        for f in (f_pos, f_v, f_i):
+            _legend_beside(f)
+        return [f_pos, f_v, f_i]
 
-        header = Div(text=f'<b>{html.escape(title)}</b>', name='header')
+    def _texts(self) -> dict:
+        from bokeh.models import Div
         # Every text has a fixed size and is assigned only when it changed: a Div that changes
         # makes BokehJS lay its root out again (measured: with the texts in the plots' root,
         # rewritten 5 times a second, the page's lag went from ~60 ms to ~370 ms).
-        status = Div(text='waiting for the graph…', name='status', width=1000, height=20)
-        notes = Div(text='', name='notes', styles={'color': '#b00000', 'font-weight': 'bold'}, width=340,
-                    height=70)
-        stepinfo = Div(text='', name='stepinfo', width=340, height=150)
-        params_div = Div(text='', name='params', width=340, height=160)
+        self.texts = {
+            'header': Div(text=f'<b>{html.escape(self.title)}</b>', name='header'),
+            'status': Div(text='waiting for the graph…', name='status', width=1000, height=20),
+            'notes': Div(text='', name='notes', styles={'color': '#b00000', 'font-weight': 'bold'}, width=340,
+                         height=70),
+            'stepinfo': Div(text='', name='stepinfo', width=340, height=150),
+            'params': Div(text='', name='params', width=340, height=160)}
+        return self.texts
 
-        def control(name, label, button_label):
-            box = TextInput(title=label, name=f'{name}_input', css_classes=[f'fc-{name}-input'], width=150)
-            button = Button(label=button_label, name=f'{name}_button', css_classes=[f'fc-{name}-button'],
-                            width=110, button_type='primary')
-            actual = Div(text='', name=f'{name}_actual', css_classes=[f'fc-{name}-actual'], width=320, height=18)
-            answer = Div(text='', name=f'{name}_status', css_classes=[f'fc-{name}-status'], width=320, height=36)
+    def _control(self, name: str, label: str, button_label: str):
+        """A value the controller takes through its parameter service: box, button, what the
+        controller has, its answer. Returns (the control's layout, the 'controller has' Div)."""
+        from bokeh.layouts import column, row
+        from bokeh.models import Button, Div, TextInput
+        box = TextInput(title=label, name=f'{name}_input', css_classes=[f'fc-{name}-input'], width=150)
+        button = Button(label=button_label, name=f'{name}_button', css_classes=[f'fc-{name}-button'],
+                        width=110, button_type='primary')
+        actual = Div(text='', name=f'{name}_actual', css_classes=[f'fc-{name}-actual'], width=320, height=18)
+        answer = Div(text='', name=f'{name}_status', css_classes=[f'fc-{name}-status'], width=320, height=36)
+        button.on_click(lambda *_: self._apply(name, box, answer))
+        return column(row(box, button), actual, answer), actual
 
-            def apply(*_):
-                text = (box.value or '').strip()
-                try:
-                    value = float(text)
-                except ValueError:
-                    answer.text = f'<span style="color:#b00000">not a number: {html.escape(text)!s}</span>'
-                    return
-                answer.text = f'asking the controller: {name} = {_fmt(value)} …'
+    def _apply(self, name: str, box, answer) -> None:
+        doc = self.doc
+        text = (box.value or '').strip()
+        try:
+            value = float(text)
+        except ValueError:
+            answer.text = f'<span style="color:#b00000">not a number: {html.escape(text)!s}</span>'
+            return
+        answer.text = f'asking the controller: {name} = {_fmt(value)} …'
 
-                def done(ok, reason):
-                    msg = (f'<span style="color:#006000">accepted: {name} = {_fmt(value)}</span>' if ok else
-                           f'<span style="color:#b00000">refused by the controller: {html.escape(reason)}</span>')
-                    doc.add_next_tick_callback(lambda: put(answer, msg))
-                node.set_parameter(name, value, done)
-                asking = answer.text
+        def done(ok, reason):
+            msg = (f'<span style="color:#006000">accepted: {name} = {_fmt(value)}</span>' if ok else
+                   f'<span style="color:#b00000">refused by the controller: {html.escape(reason)}</span>')
+            doc.add_next_tick_callback(lambda: _put(answer, msg))
+        self.node.set_parameter(name, value, done)
+        asking = answer.text
 
-                def no_answer():
-                    if answer.text == asking:
-                        put(answer, '<span style="color:#b00000">no answer from the controller within '
-                                    f'{ANSWER_TIMEOUT_S:g} s</span>')
-                doc.add_timeout_callback(no_answer, int(ANSWER_TIMEOUT_S * 1000))
-            button.on_click(apply)
-            return column(row(box, button), actual, answer), actual
+        def no_answer():
+            if answer.text == asking:
+                _put(answer, '<span style="color:#b00000">no answer from the controller within '
+                             f'{ANSWER_TIMEOUT_S:g} s</span>')
+        doc.add_timeout_callback(no_answer, int(ANSWER_TIMEOUT_S * 1000))
 
-        kp_box, kp_actual = control('kp', 'Kp (V/m)', 'set Kp')
-        kd_box, kd_actual = control('kd', 'Kd (V·s/m)', 'set Kd')
-        sp_box, sp_actual = control('setpoint', 'setpoint (m, from start-up)', 'step')
+    def _window_spinner(self):
+        from bokeh.models import Spinner
         win = Spinner(title='window (s)', low=WINDOW_RANGE[0], high=WINDOW_RANGE[1], step=1,
-                      value=state['window'], name='window', width=100)
+                      value=self.state['window'], name='window', width=100)
 
         def on_window(attr, old, new):
             if new is None:
                 return
             w = min(max(float(new), WINDOW_RANGE[0]), WINDOW_RANGE[1])
-            state['window'] = w
-            x_range.follow_interval = w
-            data.window = w
+            self.state['window'] = w
+            self.x_range.follow_interval = w
+            self.data.window = w
         win.on_change('value', on_window)
+        return win
 
-        def rollover() -> int:
-            return int(state['window'] / POINT_PERIOD * 1.1) + 10
+    def update(self) -> None:
+        # One websocket message per update: the streams (and the 5 Hz text) combined.
+        self.doc.hold('combine')
+        try:
+            self._stream()
+        finally:
+            self.doc.unhold()
 
-        def update():
-            # One websocket message per update: the streams (and the 5 Hz text) combined.
-            doc.hold('combine')
-            try:
-                _update()
-            finally:
-                doc.unhold()
+    def _stream(self) -> None:
+        data, state = self.data, self.state
+        if data.resets != state['resets']:        # a new plant run: start the traces again
+            state['resets'] = data.resets
+            self.pos_src.data = {k: [] for k in self.pos_cols}
+            self.el_src.data = {k: [] for k in ELECTRIC_COLUMNS}
+        rollover = int(state['window'] / POINT_PERIOD * 1.1) + 10
+        for kind, src in (('positions', self.pos_src), ('electric', self.el_src)):
+            cols, state['cursor'][kind] = data.points_since(kind, state['cursor'][kind])
+            if cols['t']:
+                if kind == 'positions':     # when the server sent it (the page's lag split)
+                    cols['sent'] = [time.time()] * len(cols['t'])
+                src.stream(cols, rollover=rollover)
+        state['ticks'] += 1
+        if state['ticks'] % INFO_EVERY == 1:
+            self.refresh()
 
-        def _update():
-            if data.resets != state['resets']:        # a new plant run: start the traces again
-                state['resets'] = data.resets
-                pos_src.data = {k: [] for k in pos_cols}
-                el_src.data = {k: [] for k in ELECTRIC_COLUMNS}
-            for kind, src in (('positions', pos_src), ('electric', el_src)):
-                cols, state['cursor'][kind] = data.points_since(kind, state['cursor'][kind])
-                if cols['t']:
-                    if kind == 'positions':     # when the server sent it (the page's lag split)
-                        cols['sent'] = [time.time()] * len(cols['t'])
-                    src.stream(cols, rollover=rollover())
-            state['ticks'] += 1
-            if state['ticks'] % INFO_EVERY == 1:
-                refresh()
-
-        def put(div, text):
-            if div.text != text:
-                div.text = text
-
-        def refresh():
-            info = data.step_info()
-            rows = ''.join(f'<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>'
-                           for k, v in format_step_info(info))
-            put(stepinfo, f'<b>latest step (passive cart)</b><table>{rows}</table>')
-            put(notes, '<br>'.join(html.escape(n) for n in data.notes()))
-            ctl, seen, plant = node.snapshot()
-            age = time.monotonic() - seen if seen is not None else None
-            lag = time.time() - data.latest_wall if math.isfinite(data.latest_wall) else math.nan
-            state['refreshes'] = state.get('refreshes', 0) + 1
-            text = (f'controller {node.controller_name}: '
-                           + ('not found' if age is None else ('up' if age < 3.0 else f'silent for {age:.0f} s'))
-                           + f' · plant: {plant.get("mode", "?")}, {_fmt(plant.get("rate"))} Hz'
-                           + f' · run time {max(data.latest_t, 0.0):.2f} s'
-                           + (f' · newest sample {1000 * lag:.0f} ms old' if 0 <= lag < 10 else '')
-                           + f' · page updates {1000 // UPDATE_PERIOD_MS}/s')
-            if state['refreshes'] % STATUS_EVERY == 1:
-                put(status, text)
-            for actual, key in ((kp_actual, 'kp'), (kd_actual, 'kd'), (sp_actual, 'setpoint')):
-                put(actual, f'controller has: {key} = <b>{_fmt(ctl.get(key))}</b>')
-            fixed = ('tau', 'pd_form', 'derivative_on', 'prefilter_tau', 'rate_limit', 'rate', 'voltage_limit', 'mode')
-            put(params_div, '<b>fixed at the controller\'s start-up</b> (read back)<br>'
-                               + '<br>'.join(f'{k} = {_fmt(ctl.get(k))}' for k in fixed))
-
-        # Three roots, placed by the page template: a Div that changes makes BokehJS lay its
-        # root out again, and the plots must not be part of that.
-        doc.add_root(column(header, status, name='top', sizing_mode='stretch_width'))
-        doc.add_root(column(f_pos, f_v, f_i, name='plots', sizing_mode='stretch_width'))
-        doc.add_root(column(kp_box, kd_box, sp_box, win, stepinfo, notes, params_div, name='controls', width=360))
-        doc.template = _page_template()
-        doc.title = title
-        update()
-        refresh()
-        doc.add_periodic_callback(update, UPDATE_PERIOD_MS)
-
-    return modify
+    def refresh(self) -> None:
+        data, texts = self.data, self.texts
+        rows = ''.join(f'<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>'
+                       for k, v in format_step_info(data.step_info()))
+        _put(texts['stepinfo'], f'<b>latest step (passive cart)</b><table>{rows}</table>')
+        _put(texts['notes'], '<br>'.join(html.escape(n) for n in data.notes()))
+        ctl, seen, plant = self.node.snapshot()
+        age = time.monotonic() - seen if seen is not None else None
+        lag = time.time() - data.latest_wall if math.isfinite(data.latest_wall) else math.nan
+        self.state['refreshes'] += 1
+        if self.state['refreshes'] % STATUS_EVERY == 1:
+            _put(texts['status'], f'controller {self.node.controller_name}: '
+                 + ('not found' if age is None else ('up' if age < 3.0 else f'silent for {age:.0f} s'))
+                 + f' · plant: {plant.get("mode", "?")}, {_fmt(plant.get("rate"))} Hz'
+                 + f' · run time {max(data.latest_t, 0.0):.2f} s'
+                 + (f' · newest sample {1000 * lag:.0f} ms old' if 0 <= lag < 10 else '')
+                 + f' · page updates {1000 // UPDATE_PERIOD_MS}/s')
+        for key, actual in self.actual.items():
+            _put(actual, f'controller has: {key} = <b>{_fmt(ctl.get(key))}</b>')
+        fixed = ('tau', 'pd_form', 'derivative_on', 'prefilter_tau', 'rate_limit', 'rate', 'voltage_limit', 'mode')
+        _put(texts['params'], '<b>fixed at the controller\'s start-up</b> (read back)<br>'
+             + '<br>'.join(f'{k} = {_fmt(ctl.get(k))}' for k in fixed))
 
 
 def serve(node, data: ScopeData, *, port: int = DEFAULT_PORT, address: str = '127.0.0.1',
