@@ -62,11 +62,6 @@ class RigRun:
     def duration(self) -> float:
         return float(self.t[-1])
 
-    @property
-    def tick_t(self) -> np.ndarray:
-        """Time (s) of each controller tick."""
-        return self.tick_samples / self.rate
-
     def displacement(self, source: str = 'truth') -> np.ndarray:
         """The passive cart's displacement from its start (m): ground truth or encoder counts."""
         if source not in SOURCES:
