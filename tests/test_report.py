@@ -35,6 +35,17 @@ def page(tmp_path_factory):
     return path.read_text(encoding='utf-8')
 
 
+@pytest.fixture(scope='module')
+def ctx():
+    """The inputs of the page above (what `flexcart report` builds from those arguments)."""
+    return report.ReportContext(load_params(), kp=30.0, kd=2.0, scan_kp=(-200.0, 200.0, 11),
+                                scan_kd=(-10.0, 10.0, 11), chain_kp=(-200.0, 200.0, 21), chain_kd=(-10.0, 10.0, 11))
+
+
+def section(ctx, key: str) -> dict:
+    return report.section_data(ctx, {s.key: s for s in report.SECTIONS}[key])
+
+
 def test_page_is_self_contained(page):
     assert page.startswith('<!DOCTYPE html>')
     sources = re.findall(r'src="([^"]*)"', page)
@@ -44,17 +55,26 @@ def test_page_is_self_contained(page):
     assert '<link' not in page and '<script' not in page
 
 
-def test_page_shows_g1_poles_and_zero_computed_independently(page):
+def test_poles_section_holds_g1_poles_and_zero_computed_independently(ctx):
     num, den = hand_g1()
-    poles = np.roots(den[:-1])
-    for p in poles:
-        assert f'{p.real:.7g}' in page, p
-        if p.imag:
-            assert f'{abs(p.imag):.7g}j' in page, p
-    assert f'{-KF / BF:.7g}' in page          # the zero -Kf/Bf = -64.54545
+    d = section(ctx, 'p1-poles')
+    shown = {(f'{r["pole"].real:.7g}', f'{abs(r["pole"].imag):.7g}') for r in d['poles']}
+    for p in np.roots(den[:-1]):
+        assert (f'{p.real:.7g}', f'{abs(p.imag):.7g}') in shown, p
+    assert [f'{z.real:.7g}' for z in d['zeros']] == [f'{-KF / BF:.7g}']     # the zero -Kf/Bf = -64.54545
 
 
-def test_page_shows_velocity_step_metrics(page):
+def test_page_shows_the_sections_numbers(ctx, page):
+    # The renderer writes what the sections computed (the numbers themselves are tested on the data).
+    for row in section(ctx, 'p1-poles')['poles']:
+        assert f'{row["pole"].real:.7g}' in page
+    stable = section(ctx, 'p2-stability')['stable_count']
+    assert f'<b><span class="count" data-key="stable_count">{stable}</span> of 121 points are stable</b>' in page
+    ts = section(ctx, 'p1-stepinfo')['stepinfo']['SettlingTime']
+    assert float(re.search(r'<td>SettlingTime</td><td>([0-9.]+)</td>', page).group(1)) == pytest.approx(ts, rel=1e-4)
+
+
+def test_stepinfo_section_holds_the_velocity_step_metrics(ctx):
     from scipy import signal
     num, den = hand_g1()
     t = np.linspace(0, 3, 300001)
@@ -63,11 +83,10 @@ def test_page_shows_velocity_step_metrics(page):
     outside = np.flatnonzero(np.abs(y - final) > 0.02 * final)
     settling = t[outside[-1] + 1]
     overshoot = 100 * (y.max() - final) / final
-    # Settling time and overshoot as printed (5 significant digits) agree with the dense simulation.
-    ts_printed = float(re.search(r'<td>SettlingTime</td><td>([0-9.]+)</td>', page).group(1))
-    os_printed = float(re.search(r'<td>Overshoot</td><td>([0-9.]+)</td>', page).group(1))
-    assert ts_printed == pytest.approx(settling, abs=2e-5)
-    assert os_printed == pytest.approx(overshoot, rel=1e-4)
+    # Settling time and overshoot agree with the dense simulation.
+    info = section(ctx, 'p1-stepinfo')['stepinfo']
+    assert info['SettlingTime'] == pytest.approx(settling, abs=2e-5)
+    assert info['Overshoot'] == pytest.approx(overshoot, rel=1e-4)
 
 
 def test_page_answers_every_question(page):
@@ -87,7 +106,7 @@ def test_page_answers_every_question(page):
     assert '<b>e<sub>ss</sub> = 0</b>' in page
 
 
-def test_page_stability_count_matches_routh_hurwitz(page):
+def test_stability_count_matches_routh_hurwitz(ctx):
     # Count the stable points of the 11 x 11 grid with an independent criterion: the closed-loop
     # characteristic polynomial's roots via numpy, built here from the hand G1.
     num, den = hand_g1()
@@ -97,7 +116,7 @@ def test_page_stability_count_matches_routh_hurwitz(page):
         for kd in np.linspace(-10, 10, 11):
             char = np.polyadd(np.polymul([tau, 1.0], den), np.polymul([kp * tau + kd, kp], num))
             stable += bool(np.all(np.roots(char).real < 0))
-    assert f'<b><span class="count" data-key="stable_count">{stable}</span> of 121 points are stable</b>' in page
+    assert section(ctx, 'p2-stability')['stable_count'] == stable
 
 
 def chain_g1(n):
@@ -132,8 +151,8 @@ def q5_section(page):
     return page[start:page.index('</section>', start)]
 
 
-def test_q5_table_carries_independent_counts_orders_and_crossover(page):
-    sec = q5_section(page)
+def test_q5_section_holds_independent_counts_orders_and_crossover(ctx, page):
+    cases = section(ctx, 'q5-chains')['cases']
     tau = 0.005
     counts = []
     for n in (2, 3, 4):
@@ -149,13 +168,14 @@ def test_q5_table_carries_independent_counts_orders_and_crossover(page):
         g = np.polyval(num, 1j * w) / np.polyval(den, 1j * w)
         k = np.flatnonzero(np.diff(np.sign(g.imag)) != 0)
         k = k[g.real[k] < 0][0]
-        assert f'{1 / abs(g[k]):.4g}' in sec, n
-    row = re.search(r'<td>stable points</td>((?:<td>[^<]*</td>){3})', sec).group(1)
-    assert re.findall(r'<td>(\d+) \(', row) == [str(c) for c in counts]
-    assert re.search(r'<td>G1 order \(denominator degree\)</td><td>5</td><td>7</td><td>9</td>', sec)
-    assert re.search(r'<td>numerator degree</td><td>1</td><td>2</td><td>3</td>', sec)
-    assert re.search(r'<td>poles at s = 0 \(system type\)</td><td>1</td><td>1</td><td>1</td>', sec)
-    assert f'{-KF / BF:.7g} (&times;3)' in sec
+        assert f'{cases[n - 2]["p_gain_limit"]:.4g}' == f'{1 / abs(g[k]):.4g}', n
+    assert [c['n_carts'] for c in cases] == [2, 3, 4]
+    assert [c['stable_count'] for c in cases] == counts
+    assert [c['order'] for c in cases] == [5, 7, 9]
+    assert [c['numerator_degree'] for c in cases] == [1, 2, 3]
+    assert [c['integrators'] for c in cases] == [1, 1, 1]
+    assert [(f'{v:.7g}', k) for v, k in cases[-1]['zeros']] == [(f'{-KF / BF:.7g}', 3)]
+    sec = q5_section(page)
     assert 'What stays the same' in sec and 'What changes' in sec
 
 
@@ -271,11 +291,14 @@ def test_closed_loop_section_numbers_are_the_hand_polynomials():
     assert sorted(p['pole'].real for p in d['poles']) == pytest.approx(sorted(np.roots(char).real), rel=1e-7)
 
 
-def test_ladder_table_leaves_out_rungs_not_run_and_says_so_once(page):
+def test_ladder_table_leaves_out_rungs_not_run_and_says_so_once(ctx, page):
+    d = section(ctx, 'ladder')
+    rungs = [r['rung'] for r in d['rows']]
+    assert sorted(set(rungs)) == [1, 2, 3, 4] and len(rungs) == 16   # 2 variants x 2 steps x rungs 1-4
+    assert all(r['status'] == 'ok' for r in d['rows'])
+    assert [n for n, _ in d['not_run']] == [5, 6]
     start = page.index('<section id="ladder">')
     sec = page[start:page.index('</section>', start)]
     assert 'not run' not in sec.split('<table')[1]          # no row of a rung that did not run
     assert 'NaN</td><td>NaN' not in sec
     assert sec.count('are not run for this page') == 1
-    rows = re.findall(r'<td>(\d)\. [^<]*</td>', sec)
-    assert sorted(set(rows)) == ['1', '2', '3', '4'] and len(rows) == 16   # 2 variants x 2 steps x rungs 1-4
