@@ -69,6 +69,22 @@ def check_controller_args(args, gains: bool = True, tau_zero: bool = False) -> N
         raise FlexcartError(f'--tau must be > 0 s, got {args.tau}')
 
 
+def add_reference_args(parser, setpoint_default: float) -> None:
+    """The step of a run and what the derivative acts on."""
+    parser.add_argument('--setpoint', type=float, default=setpoint_default,
+                        help=f'step of the passive cart from its start position (m, default {setpoint_default})')
+    parser.add_argument('--derivative-on', choices=['error', 'measurement'], default='error',
+                        help="what the derivative acts on: 'error' (default) or 'measurement' (no setpoint kick)")
+
+
+def check_reference_args(args, step: bool = True) -> None:
+    """A finite setpoint; non-zero where it is the step that is analysed (`step`); a run of the
+    node graph may hold the carts where they are."""
+    check_finite('--setpoint', args.setpoint)
+    if step and args.setpoint == 0:
+        raise FlexcartError('--setpoint must be non-zero (it is the step size)')
+
+
 # ------------------------------------------------------------------------------ the plant
 
 def add_params_args(parser, carts: bool = True) -> None:

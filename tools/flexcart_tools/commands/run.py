@@ -11,8 +11,7 @@ def register(subparsers) -> None:
                                           'as separate processes on an isolated ROS domain, wait for the run '
                                           'and stop them cleanly.')
     common.add_controller_args(p)
-    p.add_argument('--derivative-on', choices=['error', 'measurement'], default='error')
-    p.add_argument('--setpoint', type=float, default=0.01, help='step of the last cart (m, default 0.01)')
+    common.add_reference_args(p, setpoint_default=0.01)
     p.add_argument('--duration', type=float, default=10.0, help='simulated seconds (default 10)')
     p.add_argument('--mode', choices=['lockstep', 'realtime'], default='lockstep')
     p.add_argument('--bag', metavar='DIR', help='record a rosbag2 bag into DIR (must not exist)')
@@ -34,6 +33,7 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from ..graph.launcher import run_graph
     common.check_controller_args(args)
+    common.check_reference_args(args, step=False)
     common.check_carts(args)
     live = _start_live(args) if args.live is not None else None
     try:

@@ -7,26 +7,6 @@ from . import common
 from flexcart_core.errors import FlexcartError
 
 
-def add_reference_args(p, setpoint_default: float = 0.1) -> None:
-    """The step and how the PD meets it (derivative on the error or the measurement, shaping)."""
-    p.add_argument('--setpoint', type=float, default=setpoint_default,
-                   help=f'step of the passive cart from its start position (m, default {setpoint_default})')
-    p.add_argument('--derivative-on', choices=['error', 'measurement'], default='error',
-                   help="what the derivative acts on: 'error' (default) or 'measurement' (no setpoint kick)")
-    p.add_argument('--rate-limit', type=float, metavar='M_PER_S', help='reference rate limit (m/s)')
-    p.add_argument('--prefilter-tau', type=float, metavar='S', help='reference prefilter time constant (s)')
-
-
-def check_reference_args(args) -> None:
-    common.check_finite('--setpoint', args.setpoint)
-    if args.setpoint == 0:
-        raise FlexcartError('--setpoint must be non-zero (it is the step size)')
-    for name in ('rate_limit', 'prefilter_tau'):
-        v = getattr(args, name)
-        if v is not None and not (math.isfinite(v) and v > 0):
-            raise FlexcartError(f'--{name.replace("_", "-")} must be > 0, got {v}')
-
-
 def register(sub) -> None:
     p = sub.add_parser(
         'simulate', help='closed-loop step simulation (linear loop or the rig)',
@@ -37,7 +17,9 @@ def register(sub) -> None:
                     'discrete rig (exact ZOH, D/A and encoder quantization, saturation, end stops) with '
                     'the discrete PD in the node graph\'s lockstep timing.')
     common.add_controller_args(p)
-    add_reference_args(p)
+    common.add_reference_args(p, setpoint_default=0.1)
+    p.add_argument('--rate-limit', type=float, metavar='M_PER_S', help='reference rate limit (m/s)')
+    p.add_argument('--prefilter-tau', type=float, metavar='S', help='reference prefilter time constant (s)')
     common.add_rate_args(p)
     common.add_params_args(p)
     common.add_json_arg(p)
@@ -56,7 +38,11 @@ def run(args) -> int:
     from ..plots.signals import write_result_figure
 
     common.check_controller_args(args)
-    check_reference_args(args)
+    common.check_reference_args(args)
+    for name in ('rate_limit', 'prefilter_tau'):
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise FlexcartError(f'--{name.replace("_", "-")} must be > 0, got {v}')
     common.check_rates(args)
     if not (math.isfinite(args.duration) and args.duration > 0):
         raise FlexcartError(f'--duration must be > 0 s, got {args.duration}')
