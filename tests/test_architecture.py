@@ -122,10 +122,8 @@ def test_the_runtime_imports_nothing_of_ours_but_itself():
 def test_node_packages_do_not_import_or_depend_on_each_other(node_package, others):
     for module, path in modules(node_package).items():
         assert not top_levels(imports_of(module, path)) & others, module
-    text = (SRC / node_package / 'bin').read_text() if (SRC / node_package / 'bin').is_file() else ''
-    for exe in (SRC / node_package / 'bin').glob('*'):
-        text += exe.read_text()
-    assert not any(re.search(rf'\b{o}\b', text) for o in others)
+    for exe in (SRC / node_package / 'bin').glob('*'):     # the executables, docstrings included
+        assert not any(re.search(rf'\b{o}\b', exe.read_text()) for o in others), exe
     assert not depends(node_package) & others
 
 

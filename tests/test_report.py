@@ -231,11 +231,11 @@ def scan_json(plant, tmp_path, capsys):
 @pytest.mark.parametrize('plant', ['derived', 'seed'])
 def test_gain_plane_sections_equal_flexcart_scan_json(plant, tmp_path, capsys):
     from flexcart_core import model
-    from flexcart_core.scan import grid as grid_defaults
+    from flexcart_core.scan.grid import DEFAULT_KD, DEFAULT_KP
     ctx = report.ReportContext(load_params(), plant=plant)
     # The report's grid is the assignment's, the one `flexcart scan` uses by default.
-    assert ctx.scan_kp == grid_defaults.DEFAULT_KP == (-200.0, 200.0, 401)
-    assert ctx.scan_kd == grid_defaults.DEFAULT_KD == (-10.0, 10.0, 201)
+    assert ctx.scan_kp == DEFAULT_KP == (-200.0, 200.0, 401)
+    assert ctx.scan_kd == DEFAULT_KD == (-10.0, 10.0, 201)
     sections = {s.key: s for s in report.SECTIONS}
     stab = report.section_data(ctx, sections['p2-stability'])
     feas = report.section_data(ctx, sections['p2-feasible'])
