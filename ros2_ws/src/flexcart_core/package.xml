@@ -12,6 +12,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-sympy</exec_depend>
   <exec_depend>python3-dask-distributed</exec_depend>
+  <exec_depend>python3-control</exec_depend>
   <test_depend>python3-pytest</test_depend>
 
   <export>
