@@ -223,6 +223,8 @@ def closed_loop_matrices(params: RigParams, kp: float, kd: float, tau: float = D
     p = r_f - y and q = p ('error') or -y ('measurement'), so that
         Kd s/(tau s + 1) q = (Kd/tau)(q - z2),   1/(tau s + 1) p = z1.
     r_f = r, or the prefiltered reference (tau_pf r_f' = r - r_f) when prefilter_tau is given.
+    This is a state-space realization of pd.controller_coefficients' C(s) (with derivative_on
+    'measurement' a two-input law that no single C(s) describes).
     Returns (Acl, Bcl, Cu, Du): u = Cu X + Du r is the PD output.
     """
     A, B = plant_matrices(params)
