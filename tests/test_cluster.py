@@ -68,6 +68,73 @@ def test_tiles_cover_every_row_once_within_the_bound():
         assert np.all(seen == 1)
 
 
+SCAN_FIELDS = ('stable', 'settling_time', 'overshoot', 'damping_ratio', 'sse', 'feasible')
+
+
+def test_a_compact_scan_is_the_full_maps_of_the_same_tasks(monkeypatch):
+    """The scan's tasks build their gain pairs from the axes and send back compact results; the
+    maps must be, bit for bit, those of scan_block on meshgrid's points of the same strided
+    blocks. The grid crosses the stability boundary (a candidate row that is not stable) and has
+    tau = 0 and a normal tau."""
+    from flexcart_tools.scan import scan_block
+    monkeypatch.setattr(cluster, 'TASK_ROWS', 200)
+    unstable_candidates = 0
+    for kp, kd, tau in [(np.linspace(38.9, 39.1, 31), np.linspace(-6.81, -6.79, 23), 0.005),
+                        (np.linspace(-50, 150, 57), np.linspace(-8, 10, 41), 0.0)]:
+        res = scan_gain_plane(SEED_NUM, SEED_DEN, kp, kd, tau=tau)
+        KP, KD = [g.ravel() for g in np.meshgrid(kp, kd, indexing='ij')]
+        ref = {k: np.full(KP.size, np.nan) for k in ('settling_time', 'overshoot', 'damping_ratio', 'sse')}
+        ref.update(stable=np.zeros(KP.size, bool), feasible=np.zeros(KP.size, bool))
+        index = cluster.scan_tasks(KP.size, cluster.TASK_ROWS)
+        assert len(index) == cluster.scan_stride(KP.size, cluster.TASK_ROWS) > 1
+        for ix in index:
+            part = scan_block(SEED_NUM, SEED_DEN, KP[ix], KD[ix], tau, 'filtered-derivative')
+            ref.setdefault('roots', np.full((KP.size, part['roots'].shape[1]), np.nan + 0j))
+            for k in ref:
+                ref[k][ix] = part[k]
+        shape = (kp.size, kd.size)
+        for k in SCAN_FIELDS:
+            assert same(getattr(res, k), ref[k].reshape(shape)), k
+        assert same(res.poles, ref['roots'].reshape(shape + (-1,)))
+        candidates = np.isfinite(res.poles.real).all(axis=-1)
+        assert res.stable.any() and not candidates.all()
+        unstable_candidates += int((candidates & ~res.stable).sum())
+    assert unstable_candidates >= 1        # poles sent for a point without metrics
+
+
+def test_pack_scan_is_lossless_whatever_the_values():
+    """pack_scan keeps every bit, also values that the core does not produce today (a NaN with a
+    payload or a sign at an unstable point, poles NaN + 1j, a feasible flag without stability)."""
+    rng = np.random.default_rng(1)
+    m, n = 200, 6
+    out = {k: np.where(rng.random(m) < 0.5, rng.normal(size=m), np.nan)
+           for k in ('settling_time', 'overshoot', 'damping_ratio', 'sse')}
+    for k in out:
+        out[k][3:6] = np.nan           # rows 3-5: only the odd value below differs from the fill
+    out['sse'][3] = -np.nan
+    out['overshoot'][4] = np.frombuffer(np.uint64(0x7ff8000000000123).tobytes(), float)[0]
+    out['damping_ratio'][5] = -0.0
+    roots = np.full((m, n), np.nan + 0j)
+    rows = rng.random(m) < 0.3
+    roots[rows] = rng.normal(size=(rows.sum(), n)) + 1j * rng.normal(size=(rows.sum(), n))
+    roots[7] = np.nan + 0j
+    roots[7, 2] = complex(np.nan, 1.0)
+    out.update(roots=roots, stable=rng.random(m) < 0.4, feasible=rng.random(m) < 0.2, fallback_count=0,
+               eig_rows=int(rows.sum()), timings={})
+    packed = cluster.pack_scan(out)
+    assert packed['code'].dtype == np.uint8 and packed['data'].dtype == np.float64
+    back = cluster.unpack_scan([packed], m)
+    for k in ('settling_time', 'overshoot', 'damping_ratio', 'sse', 'roots', 'stable', 'feasible'):
+        assert same(back[k], out[k]), k
+    # and interleaved: 3 tasks holding the points b::3
+    parts = [cluster.pack_scan(dict(out, **{k: out[k][b::3] for k in ('settling_time', 'overshoot', 'damping_ratio',
+                                                                       'sse', 'roots', 'stable', 'feasible')}))
+             for b in range(3)]
+    back = cluster.unpack_scan(parts, m)
+    for k in ('settling_time', 'overshoot', 'damping_ratio', 'sse', 'roots', 'stable', 'feasible'):
+        assert same(back[k], out[k]), k
+
+
 def test_scan_on_two_workers_is_bit_identical_to_serial(dask2, small_tasks):
     kp = np.linspace(-50, 150, 81)
     kd = np.linspace(-8, 10, 61)

@@ -10,15 +10,18 @@ Memory bound: a task holds at most TASK_ROWS = 20,000 loops; the core's work arr
 about 6 kB per loop for the rig's 6th-order loop (companion matrices, complex residue and
 exponential terms, the march's compacted copies), so one task needs < 150 MB (measured peak
 ~70 MB, bench/bench_robust.py). Workers run one thread each (one task at a time), so a worker
-needs its interpreter (~120 MB) plus one task. Results come back per task: full maps for a scan
-(~100 B per point), per-sample arrays for `robust` (one gain pair), and for the design only per
-gain-pair counts over the task's samples (the client never holds samples x gains arrays).
+needs its interpreter (~120 MB) plus one task. Results come back per task: for a scan, a compact
+lossless form of its maps (pack_scan: one code byte per point, the metrics of the stable points and
+the poles of the Routh candidates; ~30 B per point on the seed plant's grid instead of ~130 B),
+per-sample arrays for `robust` (one gain pair), and for the design only per gain-pair counts over
+the task's samples, in 1-byte integers (the client never holds samples x gains arrays).
 
 Backends:
     SerialBackend()                 tasks one after the other in this process
     DaskBackend.local(n)            a LocalCluster of n worker processes (1 thread each); the
                                     scheduler, workers, nannies and their HTTP endpoints all
-                                    listen on 127.0.0.1 (random ports)
+                                    listen on 127.0.0.1 (random ports); results gathered straight
+                                    from the workers; LOCAL_CLUSTER_CONFIG
     DaskBackend.connect(address)    an existing cluster (`dask scheduler` + `dask worker`);
                                     its workers must import flexcart_tools (the flexcart env)
 A worker lost mid-run (killed, out of memory) is the engine's business: the scheduler
@@ -36,6 +39,22 @@ import numpy as np
 TASK_ROWS = 20_000
 SCATTER_BYTES = 32_768       # task arguments at least this large are shipped once, not per task
 CONNECT_TIMEOUT_S = 10.0
+
+# The local cluster's settings (its scheduler and nannies run in this process, beside the client):
+LOCAL_CLUSTER_CONFIG = {
+    # distributed's default MALLOC_TRIM_THRESHOLD_=65536 for workers switches glibc's dynamic
+    # mmap threshold off: every numpy temporary > 128 kB is then a fresh mmap (page faults),
+    # which cost the core ~50 % more CPU per task than in-process. Keep glibc's default.
+    'distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_': None,
+    # Housekeeping at a slower pace: idle, the defaults cost this process 4 % of a core and each
+    # worker 3 % (the workers' statistical profiler samples every 10 ms, the event-loop tick runs
+    # every 20 ms, the memory monitors every 100 ms, the system monitors every 500 ms), on the
+    # same cores as the tasks; with these, 1 % and 0.4 %.
+    'distributed.worker.profile.enabled': False,
+    'distributed.admin.tick.interval': '500ms',
+    'distributed.admin.system-monitor.interval': '2s',
+    'distributed.worker.memory.monitor-interval': '500ms',
+}
 
 
 def blocks(n: int, size: int) -> list[tuple[int, int]]:
@@ -71,6 +90,82 @@ def tile(samples: int, gains: int, rows: int = TASK_ROWS) -> list:
 def scan_tasks(points: int, rows: int = TASK_ROWS) -> list:
     """Strided index blocks of at most `rows` grid points covering range(points)."""
     return strided(points, rows)
+
+
+def scan_stride(points: int, rows: int = TASK_ROWS) -> int:
+    """The number of scan tasks nb: task b holds the flat grid points b, b + nb, b + 2 nb, ...
+    (scan_tasks(points, rows)[b], as a slice)."""
+    return max(1, -(-int(points) // max(1, int(rows))))
+
+
+# ------------------------------------------------------------------------------------------
+# Scan tasks: the worker builds its own gain pairs from the grid axes and returns only what the
+# maps need, compactly; the client assembles the maps with one strided copy per field and task.
+# ------------------------------------------------------------------------------------------
+
+SCAN_METRICS = ('settling_time', 'overshoot', 'damping_ratio', 'sse')
+_NAN_BITS = np.array(np.nan).view(np.uint64)          # the maps' fill value: np.full(..., np.nan)
+HAS_METRICS, HAS_ROOTS, STABLE, FEASIBLE = 1, 2, 4, 8  # bits of a scan task's per-point code
+
+
+def scan_task(plant_num, plant_den, kp_values, kd_values, start: int, stride: int, tau: float, form: str,
+              settling_band: float = 0.02) -> dict:
+    """One task of a scan: the flat grid points start, start + stride, ... (point i * Nkd + j is
+    (kp_values[i], kd_values[j]), as meshgrid(indexing='ij').ravel()), packed by pack_scan.
+
+    The gain pairs are built here from the two axes (a few kB), not sent (16 B per point)."""
+    from .scan import scan_block
+    nkd = kd_values.size
+    ix = np.arange(start, kp_values.size * nkd, stride)
+    return pack_scan(scan_block(plant_num, plant_den, kp_values[ix // nkd], kd_values[ix % nkd], tau, form,
+                                settling_band))
+
+
+def pack_scan(out: dict) -> dict:
+    """scan_block's full per-point arrays, losslessly compacted (~30 B per point instead of ~130 B
+    on the seed plant's default grid: the poles and metrics only where they are not the fill value).
+
+    code (m,) uint8: HAS_METRICS | HAS_ROOTS | STABLE | FEASIBLE bits per point;
+    data: one contiguous float64 array, the 4 SCAN_METRICS of the HAS_METRICS points (row-major),
+    then the (re, im) of the order poles of the HAS_ROOTS points. A point without HAS_METRICS has
+    the fill value (NaN, bit for bit) in all four maps; one without HAS_ROOTS has NaN + 0j poles
+    (the rows that the Routh test rules out). Exact: unpack_scan gives back the very bits."""
+    metrics = np.stack([np.asarray(out[k], float) for k in SCAN_METRICS], axis=1)
+    has_m = np.any(metrics.view(np.uint64) != _NAN_BITS, axis=1)
+    roots = np.asarray(out['roots'], complex)
+    rbits = roots.view(np.float64).view(np.uint64)
+    has_r = np.any(rbits[:, 0::2] != _NAN_BITS, axis=1) | np.any(rbits[:, 1::2] != 0, axis=1)
+    code = (has_m * HAS_METRICS | has_r * HAS_ROOTS | out['stable'] * STABLE
+            | out['feasible'] * FEASIBLE).astype(np.uint8)
+    data = np.concatenate([metrics[has_m].ravel(), roots[has_r].view(np.float64).ravel()])
+    return {'code': code, 'data': data, 'order': int(roots.shape[1]), 'fallback_count': out['fallback_count'],
+            'eig_rows': out['eig_rows'], 'timings': out['timings']}
+
+
+def unpack_scan(parts: list, points: int) -> dict:
+    """The flat maps (points,) and poles (points, order) from the packed tasks (task b holds the
+    points b::len(parts)): fill value first, then each task's values in place."""
+    stride = len(parts)
+    order = parts[0]['order']
+    maps = {k: np.full(points, np.nan) for k in SCAN_METRICS}
+    roots = np.full((points, order), np.nan + 0j)
+    stable = np.zeros(points, bool)
+    feasible = np.zeros(points, bool)
+    for b, part in enumerate(parts):
+        code, data = part['code'], part['data']
+        sl = slice(b, points, stride)
+        stable[sl] = (code & STABLE) != 0
+        feasible[sl] = (code & FEASIBLE) != 0
+        has_m = (code & HAS_METRICS) != 0
+        has_r = (code & HAS_ROOTS) != 0
+        k = int(has_m.sum())
+        if k:
+            vals = data[:4 * k].reshape(k, 4)
+            for c, name in enumerate(SCAN_METRICS):
+                maps[name][sl][has_m] = vals[:, c]
+        if has_r.any():
+            roots[sl][has_r] = data[4 * k:].view(complex).reshape(-1, order)
+    return dict(maps, roots=roots, stable=stable, feasible=feasible)
 
 
 class Progress:
@@ -167,13 +262,12 @@ class DaskBackend:
                   scheduler_port=0, dashboard_address='127.0.0.1:0', silence_logs=logging.ERROR)
         kw.update(cluster_kwargs)
         import dask
-        # distributed's default MALLOC_TRIM_THRESHOLD_=65536 for workers switches glibc's dynamic
-        # mmap threshold off: every numpy temporary > 128 kB is then a fresh mmap (page faults),
-        # which cost the core ~50 % more CPU per task than in-process. Keep glibc's default.
-        with dask.config.set({'distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_': None}):
+        with dask.config.set(LOCAL_CLUSTER_CONFIG):
             cluster = LocalCluster(**kw)
         try:
-            client = Client(cluster, set_as_default=False)
+            # Results come straight from the worker that holds them, not relayed by the scheduler
+            # (which runs in this process: a relay would handle every byte three times here).
+            client = Client(cluster, set_as_default=False, direct_to_workers=True)
         except Exception:
             cluster.close()
             raise

@@ -114,10 +114,15 @@ def robust_block(num, den, kp, kd, tau: float, form: str, reduce: bool) -> dict:
     """One task of the Monte Carlo: samples (num, den) x gain pairs (kp, kd).
 
     reduce=False: the (Sb, Pb) metric arrays; reduce=True: per gain pair, the counts of samples
-    stable / meeting each requirement / all (SPEC_KEYS), int64 (Pb,)."""
+    stable / meeting each requirement / all (SPEC_KEYS), (Pb,) of the smallest unsigned integer
+    type that holds Sb (uint8 up to 255 samples: 1 B per count to send back, not 8; exact)."""
     timings: dict = {}
     m = _block_metrics(num, den, kp, kd, tau, form, timings)
-    out = spec_counts(m) if reduce else {k: m[k] for k in METRIC_KEYS}
+    if reduce:
+        small = np.min_scalar_type(num.shape[0])
+        out = {k: v.astype(small) for k, v in spec_counts(m).items()}
+    else:
+        out = {k: m[k] for k in METRIC_KEYS}
     out['fallback_count'] = m['fallback_count']
     out['timings'] = timings
     return out

@@ -636,23 +636,18 @@ def scan_gain_plane(plant_num, plant_den, kp_values, kd_values, tau: float = DEF
     kd_values = np.asarray(kd_values, dtype=float).ravel()
     backend = backend if backend is not None else cluster.SerialBackend()
     t_all = time.perf_counter()
-    KP, KD = np.meshgrid(kp_values, kd_values, indexing='ij')
-    KP, KD = KP.ravel(), KD.ravel()
     pn = np.asarray(plant_num, dtype=float)
     pd = np.asarray(plant_den, dtype=float)
-    index = cluster.scan_tasks(KP.size, cluster.TASK_ROWS)
-    tasks = [(pn, pd, KP[ix], KD[ix], float(tau), form, settling_band) for ix in index]
-    parts = backend.map(scan_block, tasks, progress=progress)
+    points = kp_values.size * kd_values.size
+    stride = cluster.scan_stride(points, cluster.TASK_ROWS)
+    # Task b: the flat points b::stride of meshgrid(kp, kd, indexing='ij'), built on the worker.
+    tasks = [(pn, pd, kp_values, kd_values, b, stride, float(tau), form, settling_band) for b in range(stride)]
+    parts = backend.map(cluster.scan_task, tasks, progress=progress)
     timings: dict = {}
     for part in parts:
         for k, v in part['timings'].items():
             timings[k] = timings.get(k, 0.0) + v
-    out = {}
-    for k in ('roots', 'stable', 'settling_time', 'overshoot', 'damping_ratio', 'sse', 'feasible'):
-        first = parts[0][k]
-        out[k] = np.empty((KP.size,) + first.shape[1:], dtype=first.dtype)
-        for ix, part in zip(index, parts):
-            out[k][ix] = part[k]
+    out = cluster.unpack_scan(parts, points)
     timings['total'] = time.perf_counter() - t_all
     shape = (kp_values.size, kd_values.size)
     return ScanResult(kp_values=kp_values, kd_values=kd_values, tau=float(tau), form=form,
