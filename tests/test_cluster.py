@@ -239,7 +239,8 @@ def test_cli_scan_on_workers_matches_serial_and_json_is_quiet(tmp_path):
     r2, _ = run_cli('scan', '--plant', 'seed', *grid, '--out', str(tmp_path / 'd'), '--no-figures', '--workers', '2',
                     '--json', env_extra=env)
     assert r1.returncode == 0 and r2.returncode == 0, r1.stderr + r2.stderr
-    assert '2/2 tasks' in r1.stderr                 # the bar, on stderr
+    n = cluster.scan_stride(201 * 121, cluster.TASK_ROWS)
+    assert n > 1 and f'{n}/{n} tasks' in r1.stderr  # the bar, on stderr
     assert 'tasks' not in r2.stderr and r2.stderr.strip() == ''   # quiet under --json
     summary = json.loads(r2.stdout)
     assert summary['backend'] == 'dask' and summary['workers'] == 2

@@ -88,14 +88,20 @@ def tile(samples: int, gains: int, rows: int = TASK_ROWS) -> list:
 
 
 def scan_tasks(points: int, rows: int = TASK_ROWS) -> list:
-    """Strided index blocks of at most `rows` grid points covering range(points)."""
-    return strided(points, rows)
+    """The scan's tasks as index arrays: task b holds b, b + nb, ... (nb = scan_stride)."""
+    nb = scan_stride(points, rows)
+    return [np.arange(b, points, nb) for b in range(nb)]
 
 
 def scan_stride(points: int, rows: int = TASK_ROWS) -> int:
     """The number of scan tasks nb: task b holds the flat grid points b, b + nb, b + 2 nb, ...
-    (scan_tasks(points, rows)[b], as a slice)."""
-    return max(1, -(-int(points) // max(1, int(rows))))
+    (scan_tasks(points, rows)[b], as a slice).
+
+    Tasks of at most `rows` points, and when there is more than one, a multiple of 4 of them:
+    the strided tasks cost about the same each, so 2 or 4 workers then get equal shares (41
+    tasks on 2 workers would leave one worker idle for the last task's time, ~2.5 %)."""
+    nb = -(-int(points) // max(1, int(rows)))
+    return 1 if nb <= 1 else 4 * -(-nb // 4)
 
 
 # ------------------------------------------------------------------------------------------
@@ -142,30 +148,43 @@ def pack_scan(out: dict) -> dict:
             'eig_rows': out['eig_rows'], 'timings': out['timings']}
 
 
-def unpack_scan(parts: list, points: int) -> dict:
-    """The flat maps (points,) and poles (points, order) from the packed tasks (task b holds the
-    points b::len(parts)): fill value first, then each task's values in place."""
-    stride = len(parts)
-    order = parts[0]['order']
-    maps = {k: np.full(points, np.nan) for k in SCAN_METRICS}
-    roots = np.full((points, order), np.nan + 0j)
-    stable = np.zeros(points, bool)
-    feasible = np.zeros(points, bool)
-    for b, part in enumerate(parts):
+class ScanMaps:
+    """The flat maps (points,) and poles (points, order) assembled from the packed tasks as they
+    arrive (add(b, part) for task b, which holds the points b::stride): the fill value first,
+    then each task's values in place, one strided copy per field."""
+
+    def __init__(self, points: int, stride: int):
+        self.points, self.stride = int(points), int(stride)
+        self.maps = None
+
+    def add(self, b: int, part: dict) -> None:
+        if self.maps is None:
+            m = {k: np.full(self.points, np.nan) for k in SCAN_METRICS}
+            m.update(roots=np.full((self.points, part['order']), np.nan + 0j),
+                     stable=np.zeros(self.points, bool), feasible=np.zeros(self.points, bool))
+            self.maps = m
+        m = self.maps
         code, data = part['code'], part['data']
-        sl = slice(b, points, stride)
-        stable[sl] = (code & STABLE) != 0
-        feasible[sl] = (code & FEASIBLE) != 0
+        sl = slice(b, self.points, self.stride)
+        m['stable'][sl] = (code & STABLE) != 0
+        m['feasible'][sl] = (code & FEASIBLE) != 0
         has_m = (code & HAS_METRICS) != 0
         has_r = (code & HAS_ROOTS) != 0
-        k = int(has_m.sum())
+        k = int(np.count_nonzero(has_m))
         if k:
             vals = data[:4 * k].reshape(k, 4)
             for c, name in enumerate(SCAN_METRICS):
-                maps[name][sl][has_m] = vals[:, c]
+                m[name][sl][has_m] = vals[:, c]
         if has_r.any():
-            roots[sl][has_r] = data[4 * k:].view(complex).reshape(-1, order)
-    return dict(maps, roots=roots, stable=stable, feasible=feasible)
+            m['roots'][sl][has_r] = data[4 * k:].view(complex).reshape(-1, part['order'])
+
+
+def unpack_scan(parts: list, points: int) -> dict:
+    """The flat maps from all the packed tasks at once (see ScanMaps)."""
+    maps = ScanMaps(points, len(parts))
+    for b, part in enumerate(parts):
+        maps.add(b, part)
+    return maps.maps
 
 
 class Progress:
@@ -228,7 +247,7 @@ class SerialBackend:
             if progress is not None:
                 progress.update()
             if on_result is not None:
-                on_result(i)
+                on_result(i, out[i])
         return out
 
     def close(self) -> None:
@@ -335,7 +354,7 @@ class DaskBackend:
                 if progress is not None:
                     progress.update()
                 if on_result is not None:
-                    on_result(i)
+                    on_result(i, out[i])
         finally:
             for f in futures:
                 f.release()

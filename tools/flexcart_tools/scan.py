@@ -642,12 +642,13 @@ def scan_gain_plane(plant_num, plant_den, kp_values, kd_values, tau: float = DEF
     stride = cluster.scan_stride(points, cluster.TASK_ROWS)
     # Task b: the flat points b::stride of meshgrid(kp, kd, indexing='ij'), built on the worker.
     tasks = [(pn, pd, kp_values, kd_values, b, stride, float(tau), form, settling_band) for b in range(stride)]
-    parts = backend.map(cluster.scan_task, tasks, progress=progress)
+    maps = cluster.ScanMaps(points, stride)       # filled as the tasks' results come in
+    parts = backend.map(cluster.scan_task, tasks, progress=progress, on_result=maps.add)
     timings: dict = {}
     for part in parts:
         for k, v in part['timings'].items():
             timings[k] = timings.get(k, 0.0) + v
-    out = cluster.unpack_scan(parts, points)
+    out = maps.maps
     timings['total'] = time.perf_counter() - t_all
     shape = (kp_values.size, kd_values.size)
     return ScanResult(kp_values=kp_values, kd_values=kd_values, tau=float(tau), form=form,
