@@ -10,6 +10,12 @@ Run (in the flexcart environment, preferably on a quiet machine):
 Both: the same tasks in both runs (bit-identical results, checked), wall-clock seconds, median
 of --repeats runs (serial and distributed alternated, so both see the same drift of the load), speed-up = serial / distributed, efficiency = speed-up / N, the cluster's
 start-up time apart, peak RSS of every worker, and the peak traced memory of one task.
+CPU (the machine is shared, so wall ratios are partly the load): the CPU seconds of the serial
+process, of each worker and of the client process (which for a local cluster also runs the
+scheduler and the nannies); speed-up from CPU = serial CPU / (all CPU of the distributed run / N),
+what N dedicated cores would give with perfect balance, and serial CPU / busiest worker CPU.
+--profile: one more distributed run of each under cProfile on the client side (main thread and
+event-loop thread, by thread CPU time).
 (C) a paper projection to 64 workers from the measured per-task cost c (serial wall / tasks)
     and the measured per-task overhead o (N * distributed wall - serial wall) / tasks:
     T(64) = ceil(tasks / 64) * (c + o) + fixed, fixed = the round trip of one empty task.
@@ -108,21 +114,68 @@ def same(a, b) -> bool:
 
 def report(name, tasks, serial, dist, workers, worker_rss, task_peak_mb, identical):
     speedup = serial[0] / dist[0]
-    cpu_bound = serial[3] / max(dist[4]) if dist[4] else math.nan
+    busiest = serial[3] / max(dist[4]) if dist[4] else math.nan
+    total = sum(dist[4]) + dist[3]                  # all the CPU of the distributed run
+    on_cores = serial[3] / (total / workers) if total > 0 else math.nan
     c = serial[0] / tasks
     o = max(0.0, (workers * dist[0] - serial[0]) / tasks)
-    print(f'{name}: {tasks} tasks')
+    o_cpu = (total - serial[3]) / tasks
+    print(f'{name}: {tasks} tasks (load average now {_load()})')
     print(f'  serial      median {serial[0]:8.2f} s  (runs: {", ".join(f"{w:.2f}" for w in serial[1])})')
     print(f'  {workers} workers   median {dist[0]:8.2f} s  (runs: {", ".join(f"{w:.2f}" for w in dist[1])})')
-    print(f'  speed-up {speedup:.2f}x, efficiency {100 * speedup / workers:.0f} % '
+    print(f'  speed-up (wall) {speedup:.2f}x, efficiency {100 * speedup / workers:.0f} % '
           f'(target >= 1.8x on 2 cores: {"met" if speedup >= 1.8 else "NOT met"}); bit-identical: {identical}')
     print(f'  CPU: serial {serial[3]:.2f} s (wall/CPU {serial[0] / serial[3]:.2f}: the share of a core this process got); '
           f'workers ' + ', '.join(f'{c:.2f} s' for c in dist[4]) + f', client {dist[3]:.2f} s; '
-          f'speed-up if every worker had its own core (serial CPU / busiest worker CPU): {cpu_bound:.2f}x')
-    print(f'  per task: cost c = {1e3 * c:.1f} ms, overhead o = {1e3 * o:.1f} ms; '
+          f'all {total:.2f} s = {100 * total / serial[3]:.0f} % of serial')
+    print(f'  speed-up from CPU: serial CPU / (all CPU of the run / {workers} cores) {on_cores:.2f}x '
+          f'(what {workers} dedicated cores would give with perfect balance); serial CPU / busiest worker CPU '
+          f'{busiest:.2f}x (ignores the client, and on a loaded machine the worker that gets more CPU takes more tasks)')
+    print(f'  per task: cost c = {1e3 * c:.1f} ms wall ({1e3 * serial[3] / tasks:.1f} ms CPU), overhead o = '
+          f'{1e3 * o:.1f} ms wall, {1e3 * o_cpu:.1f} ms CPU (workers + client beyond serial); '
           f'peak traced memory of one task {task_peak_mb:.1f} MB; worker peak RSS '
           + ', '.join(f'{r:.0f} MB' for r in worker_rss))
     return c, o, speedup
+
+
+def _load() -> str:
+    return ', '.join(f'{x:.1f}' for x in os.getloadavg())
+
+
+def profile_client(fn, client, label, top=10):
+    """cProfile of one distributed run on the client side: the main thread and the event-loop
+    thread (distributed's client, and for a local cluster its scheduler and nannies, run there),
+    both timed by the thread's CPU time (not wall: the machine is shared)."""
+    import cProfile
+    import io
+    import pstats
+    import threading
+    main, loop = cProfile.Profile(time.thread_time), cProfile.Profile(time.thread_time)
+    done = threading.Event()
+
+    def switch(on):
+        loop.enable() if on else loop.disable()
+        done.set()
+    client.loop.add_callback(switch, True)
+    done.wait()
+    done.clear()
+    main.enable()
+    try:
+        fn()
+    finally:
+        main.disable()
+        client.loop.add_callback(switch, False)
+        done.wait()
+    for name, prof in (('main thread', main), ('event-loop thread', loop)):
+        buf = io.StringIO()
+        stats = pstats.Stats(prof, stream=buf)
+        stats.sort_stats('tottime').print_stats(top)
+        print(f'  client profile, {label}, {name}: {stats.total_tt:.2f} s thread CPU; top {top} by own time:')
+        rows = buf.getvalue().splitlines()
+        head = next((i for i, r in enumerate(rows) if r.strip().startswith('ncalls')), None)
+        for r in rows[head:] if head is not None else []:
+            if r.strip():
+                print('    ' + r.replace(str(ROOT) + '/', '').replace(sys.prefix + '/lib/', '')[:150])
 
 
 def project(name, tasks_full, c, o, fixed, workers=64):
@@ -142,6 +195,8 @@ def main() -> int:
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--skip-mc', action='store_true')
     ap.add_argument('--skip-scan', action='store_true')
+    ap.add_argument('--profile', action='store_true',
+                    help='one more distributed run of each, under cProfile on the client side (thread CPU)')
     args = ap.parse_args()
     print(f'machine: {os.cpu_count()} CPUs, load average {", ".join(f"{x:.1f}" for x in os.getloadavg())} '
           f'(other processes share the cores: the figures are what this run got)')
@@ -187,28 +242,35 @@ def main() -> int:
             print(f'  1000 samples x the full grid from the measured per-loop cost: serial ~{serial[0] * 1000 / plants.count:.0f} s, '
                   f'{args.workers} workers ~{dist[0] * 1000 / plants.count:.0f} s')
             project('(A) at 1000 samples', full_tasks, c, o, fixed)
+            if args.profile:
+                profile_client(lambda: robust_shares(plants, KP, KD, backend=backend), backend.client, '(A)')
         if not args.skip_scan:
             num, den = np.array(model.SEED_G1_NUM, float), np.array(model.SEED_G1_DEN, float)
             fkp, fkd = np.linspace(-200, 200, 1268), np.linspace(-10, 10, 636)
-            n_tasks = len(cluster.scan_tasks(fkp.size * fkd.size, cluster.TASK_ROWS))
-            FK, FD = [g.ravel() for g in np.meshgrid(fkp, fkd, indexing='ij')]
-            ix = cluster.scan_tasks(FK.size, cluster.TASK_ROWS)[n_tasks // 2]
-            from flexcart_tools.scan import scan_block
+            n_tasks = cluster.scan_stride(fkp.size * fkd.size, cluster.TASK_ROWS)
             tracemalloc.start()
-            scan_block(num, den, FK[ix], FD[ix], 0.005, 'filtered-derivative')
+            part = cluster.scan_task(num, den, fkp, fkd, n_tasks // 2, n_tasks, 0.005, 'filtered-derivative')
             task_peak = tracemalloc.get_traced_memory()[1] / 2 ** 20
             tracemalloc.stop()
+            sent = part['code'].nbytes + part['data'].nbytes
             serial, dist = interleaved(lambda: scan_gain_plane(num, den, fkp, fkd, backend=serial_backend),
                                        lambda: scan_gain_plane(num, den, fkp, fkd, backend=backend), args.repeats,
                                        backend.client)
             identical = all(same(getattr(serial[2], k), getattr(dist[2], k))
-                            for k in ('stable', 'settling_time', 'overshoot', 'damping_ratio', 'sse', 'poles'))
+                            for k in ('stable', 'settling_time', 'overshoot', 'damping_ratio', 'sse', 'feasible',
+                                      'poles'))
             rss = sorted(backend.client.run(_peak_rss_mb).values())
-            print(f'(B) scan 1268 x 636 = {fkp.size * fkd.size} points (seed plant)')
+            points = fkp.size * fkd.size
+            print(f'(B) scan 1268 x 636 = {points} points (seed plant); one task sends back {sent / 1e3:.0f} kB '
+                  f'({sent * n_tasks / points:.1f} B per point; the full maps hold '
+                  f'{sum(getattr(serial[2], k).nbytes for k in ("stable", "settling_time", "overshoot", "damping_ratio", "sse", "feasible", "poles")) / points:.0f} B per point)')
             c, o, _ = report('(B)', n_tasks, serial, dist, args.workers, rss, task_peak, identical)
             project('(B)', n_tasks, c, o, fixed)
+            if args.profile:
+                profile_client(lambda: scan_gain_plane(num, den, fkp, fkd, backend=backend), backend.client, '(B)')
     finally:
         backend.close()
+    print(f'load average at the end: {_load()}')
     return 0
 
 
