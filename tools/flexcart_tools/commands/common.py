@@ -14,6 +14,7 @@ import numpy as np
 
 from flexcart_core.pd import DEFAULT_TAU, PD_FORMS, controller_divisor
 from flexcart_core.scan.grid import DEFAULT_KD, DEFAULT_KP, grid
+from flexcart_core import cluster
 from flexcart_core.errors import FlexcartError
 
 
@@ -269,3 +270,45 @@ def make_out_dir(path, flag: str = '--out'):
     except OSError as exc:
         raise FlexcartError(f'cannot create {flag} {out}: {exc.strerror}') from None
     return out
+
+
+# ------------------------------------------------------------------------------ distributed runs
+
+def add_backend_args(parser) -> None:
+    g = parser.add_argument_group('distributed run (Dask)')
+    g.add_argument('--workers', type=int, metavar='N', default=None,
+                   help='run the tasks on a local cluster of N worker processes (bound to 127.0.0.1); '
+                        'default: serial in this process')
+    g.add_argument('--scheduler', metavar='ADDRESS', default=None,
+                   help='run on an existing Dask cluster, e.g. tcp://10.0.0.5:8786 (its workers need the flexcart env)')
+    g.add_argument('--no-progress', action='store_true', help='no progress bar on stderr (also quiet under --json)')
+
+
+def backend_from_args(args):
+    """SerialBackend, or a DaskBackend from --workers N / --scheduler ADDRESS."""
+    workers = getattr(args, 'workers', None)
+    scheduler = getattr(args, 'scheduler', None)
+    if workers is not None and scheduler:
+        raise FlexcartError('--workers (a local cluster) and --scheduler (an existing one) exclude each other')
+    if scheduler:
+        return cluster.DaskBackend.connect(scheduler)
+    if workers is None or workers == 0:
+        return cluster.SerialBackend()
+    if workers < 0 or workers > 512:
+        raise FlexcartError(f'--workers must be between 0 (serial) and 512, got {workers}')
+    try:
+        return cluster.DaskBackend.local(workers)
+    except Exception as exc:
+        raise FlexcartError(f'--workers {workers}: cannot start a local Dask cluster: {exc}') from None
+
+
+def progress_from_args(args, total: int, label: str) -> cluster.Progress:
+    """The bar on stderr, quiet under --json / --no-progress. FLEXCART_PROGRESS_DELAY (s, default
+    1) is how long a run must last before the bar shows."""
+    import os
+    try:
+        delay = float(os.environ.get('FLEXCART_PROGRESS_DELAY', '1'))
+    except ValueError:
+        delay = 1.0
+    return cluster.Progress(total, label, enabled=not (getattr(args, 'json', False) or getattr(args, 'no_progress', False)),
+                            delay=delay)

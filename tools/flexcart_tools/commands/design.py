@@ -16,8 +16,7 @@ def register(sub) -> None:
     common.add_monte_carlo_args(p, samples=200)
     common.add_controller_args(p, gains=None)
     common.add_plant_args(p)
-    from flexcart_core.cluster import add_backend_args
-    add_backend_args(p)
+    common.add_backend_args(p)
     p.set_defaults(func=run)
 
 
@@ -26,13 +25,12 @@ def run(args) -> int:
     kp = common.grid_from_args(args.kp, DESIGN_KP, '--kp')
     kd = common.grid_from_args(args.kd, DESIGN_KD, '--kd')
     plant, uncertainty = common.monte_carlo_setup(args)
-    from flexcart_core.cluster import backend_from_args, progress_from_args
     from flexcart_core.robust import design_gains
     from ..plots.design import design_figure
-    with backend_from_args(args) as backend:
+    with common.backend_from_args(args) as backend:
         result = design_gains(plant.num, plant.den, plant.params, kp, kd, samples=args.samples, seed=args.seed,
                               uncertainty=uncertainty, tau=args.tau, form=args.pd_form, backend=backend,
-                              progress_factory=lambda total, label: progress_from_args(args, total, label))
+                              progress_factory=lambda total, label: common.progress_from_args(args, total, label))
     out = common.make_out_dir(args.out)
     summary = result.summary()
     summary['tau'] = args.tau

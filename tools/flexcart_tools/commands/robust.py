@@ -12,20 +12,19 @@ def register(sub) -> None:
     common.add_controller_args(p)
     common.add_monte_carlo_args(p, samples=1000)
     common.add_plant_args(p)
-    from flexcart_core.cluster import add_backend_args
-    add_backend_args(p)
+    common.add_backend_args(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     common.check_controller_args(args, tau_zero=True)
     plant, uncertainty = common.monte_carlo_setup(args)
-    from flexcart_core.cluster import TASK_ROWS, backend_from_args, progress_from_args, tile
+    from flexcart_core.cluster import TASK_ROWS, tile
     from flexcart_core.robust import robust_check
-    with backend_from_args(args) as backend:
+    with common.backend_from_args(args) as backend:
         rep = robust_check(plant.params, args.kp, args.kd, samples=args.samples, seed=args.seed,
                            uncertainty=uncertainty, tau=args.tau, form=args.pd_form, backend=backend,
-                           progress=progress_from_args(args, len(tile(args.samples, 1, TASK_ROWS)), 'monte carlo'))
+                           progress=common.progress_from_args(args, len(tile(args.samples, 1, TASK_ROWS)), 'monte carlo'))
     if args.json:
         common.print_json(rep)
         return 0

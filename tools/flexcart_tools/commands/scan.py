@@ -22,8 +22,7 @@ def register(sub) -> None:
     p.add_argument('--no-figures', action='store_true', help='skip the PNG figures (json and npz only)')
     common.add_controller_args(p, gains=None)
     common.add_plant_args(p)
-    from flexcart_core.cluster import add_backend_args
-    add_backend_args(p)
+    common.add_backend_args(p)
     p.set_defaults(func=run)
 
 
@@ -34,13 +33,13 @@ def run(args) -> int:
     if kp.size * kd.size > MAX_POINTS:
         raise FlexcartError(f'grid of {kp.size * kd.size} points is larger than {MAX_POINTS}')
     plant = common.plant_from_args(args)
-    from flexcart_core.cluster import TASK_ROWS, backend_from_args, progress_from_args, scan_tasks
+    from flexcart_core.cluster import TASK_ROWS, scan_tasks
     from flexcart_core.scan import scan_gain_plane
-    with backend_from_args(args) as backend:
+    with common.backend_from_args(args) as backend:
         cpu0 = time.process_time()
         wall0 = time.perf_counter()
         result = scan_gain_plane(plant.num, plant.den, kp, kd, args.tau, args.pd_form, backend=backend,
-                                 progress=progress_from_args(args, len(scan_tasks(kp.size * kd.size, TASK_ROWS)), 'scan'))
+                                 progress=common.progress_from_args(args, len(scan_tasks(kp.size * kd.size, TASK_ROWS)), 'scan'))
         cpu = time.process_time() - cpu0
         wall = time.perf_counter() - wall0
         workers = backend.workers
