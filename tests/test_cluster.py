@@ -76,7 +76,7 @@ def test_a_compact_scan_is_the_full_maps_of_the_same_tasks(monkeypatch):
     maps must be, bit for bit, those of scan_block on meshgrid's points of the same strided
     blocks. The grid crosses the stability boundary (a candidate row that is not stable) and has
     tau = 0 and a normal tau."""
-    from flexcart_tools.scan import scan_block
+    from flexcart_core.scan import scan_block
     monkeypatch.setattr(cluster, 'TASK_ROWS', 200)
     unstable_candidates = 0
     for kp, kd, tau in [(np.linspace(38.9, 39.1, 31), np.linspace(-6.81, -6.79, 23), 0.005),
