@@ -23,7 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'tools'))
 
 from flexcart_tools import bags  # noqa: E402
 from flexcart_tools.commands.analyze import analyze_run  # noqa: E402
-from flexcart_recorder.recorder import BagWriter, typestore  # noqa: E402
+from flexcart_recorder.bag import BagWriter  # noqa: E402
+from flexcart_recorder.msgdefs import typestore  # noqa: E402
 
 
 def _put(mat, off, values, dtype):

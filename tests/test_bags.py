@@ -11,7 +11,7 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from flexcart_tools.bags import BagError, load_run
-from flexcart_recorder.recorder import typestore
+from flexcart_recorder.msgdefs import typestore
 
 ROOT = Path(__file__).resolve().parents[1]
 ENC, CMD, ST = ('flexcart_msgs/msg/EncoderCounts', 'flexcart_msgs/msg/MotorCommand',

@@ -159,9 +159,10 @@ def test_row8_stamp_sec_minus_2_31_is_refused_and_the_bag_stays_sane(h, tmp_path
     assert all(s.commanded_voltage == 1.0 for s in states if not s.command_timed_out)
     # The recorder writes such a message with the last sane bag time: start/end stay the run's.
     from rclpy.serialization import serialize_message
-    from flexcart_recorder.recorder import BagWriter, _Orderer
+    from flexcart_recorder.bag import BagWriter
+    from flexcart_recorder.ordering import Orderer
     writer = BagWriter(tmp_path / 'bag')
-    rec = _Orderer(writer, lambda topic, timeout: {})      # the recorder's path: ordering, then the writer
+    rec = Orderer(writer, lambda topic, timeout: {})      # the recorder's path: ordering, then the writer
     rec.msgtypes['/motor_command'] = 'flexcart_msgs/msg/MotorCommand'
     t0 = time.time_ns()
     for m in (cmd(0.5, t_ns=t0), bad, cmd(0.5, t_ns=t0 + 10**6), future, cmd(0.5, t_ns=t0 + 2 * 10**6)):
@@ -277,7 +278,7 @@ def test_row9_encoder_counts_2_31_are_refused_by_the_controller(h):
 def _write_bag(path, counts_passive, meta):
     """A small recorder-like bag: 1 kHz plant_state/encoder, commands every 2nd sample."""
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from flexcart_recorder.recorder import typestore
+    from flexcart_recorder.msgdefs import typestore
     ts = typestore()
     E, C, S = (ts.types[f'flexcart_msgs/msg/{n}'] for n in ('EncoderCounts', 'MotorCommand', 'PlantState'))
     Time, Header = ts.types['builtin_interfaces/msg/Time'], ts.types['std_msgs/msg/Header']

@@ -9,6 +9,8 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/EncoderCounts.msg"
   "msg/MotorCommand.msg"
   "msg/PlantState.msg"
+  "msg/PlantProgress.msg"
+  "msg/RecorderStatus.msg"
   DEPENDENCIES std_msgs
 )
 

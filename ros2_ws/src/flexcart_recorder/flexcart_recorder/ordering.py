@@ -1,0 +1,108 @@
+"""The ordering stage between the recorder's takes and the bag: messages in stamp order, each once.
+
+Bag timestamps are the messages' header stamps (/clock: its time), not arrival times, so two
+identical lockstep runs record identical bags. The recorder takes in batches, topic by topic, so
+arrivals are not in stamp order; the stage holds messages back until every active topic has
+passed their stamp (at most `HOLD` s) and writes them sorted.
+"""
+from __future__ import annotations
+
+import math
+
+from .msgdefs import stamp_ns
+
+HOLD = 0.2              # s a message may wait for the other topics before it is written anyway
+HARD_HOLD = 1.0         # s a message waits at most when the recorder is behind its queues
+DEDUP_WINDOW = 2.0      # s the keys of written messages are remembered (duplicate copies)
+
+
+class Orderer:
+    """Holds taken messages back until every active topic has passed their stamp (at most HOLD s),
+    writes each message once (a reliable writer's arrive on both subscriptions), sorted by stamp.
+
+    A subscription is active while it received something in the last HOLD s; the watermark is
+    the least of the active subscriptions' latest stamps. A message taken at least HOLD before
+    the start of the last complete pass over the queues is written anyway (a stalled topic holds
+    nothing up for longer; HARD_HOLD bounds the wait in any case). A message of a reliable writer taken on both subscriptions
+    of a topic is written once (the second copy is dropped).
+    """
+
+    def __init__(self, writer, publishers):
+        self.writer = writer
+        self.publishers = publishers        # topic name -> {gid: qos dict} of the publishers now
+        self.pending = []                   # (stamp, n, topic name, raw, key, arrival)
+        self.n = 0
+        self.latest = {}                    # subscription -> (latest stamp, arrival time)
+        self.seen: dict[tuple, float] = {}  # keys of messages written -> when
+        self.last_written = None
+        self.late = 0                       # written with a stamp before one already written
+        self.duplicates = 0
+        self.msgtypes = {}
+        self.caught_up = 0.0                # start of the last completed take of every queue
+        self.dedup_topics: set[str] = set()  # topics subscribed twice (a best-effort writer)
+
+    _last_time = 0
+    SANE_AHEAD_NS = 60 * 10**9
+
+    def _bag_time(self, t: int) -> int:
+        """The bag timestamp for a header stamp: the stamp, unless it is negative or more than a
+        minute ahead of the last one (a forged or broken stamp, issue 13): then the last bag time,
+        so the bag's start and end stay those of the run. The payload is kept as sent."""
+        if t < 0 or (self._last_time and t > self._last_time + self.SANE_AHEAD_NS):
+            return self._last_time
+        self._last_time = max(self._last_time, t)
+        return t
+
+    def add(self, sub: int, topic: str, raw: bytes, info: dict, now: float) -> None:
+        stamp = self._bag_time(stamp_ns(raw))
+        key = ((topic, info.get('source_timestamp'), info.get('publication_sequence_number'), raw)
+               if topic in self.dedup_topics else None)
+        self.pending.append((stamp, self.n, topic, raw, key, now))
+        self.n += 1
+        prev = self.latest.get(sub)
+        self.latest[sub] = (max(stamp, prev[0]) if prev else stamp, now)
+
+    def release(self, now: float, final: bool = False) -> int:
+        if not self.pending:
+            return 0
+        self.pending.sort(key=lambda p: (p[0], p[1]))
+        if final:
+            cut = len(self.pending)
+        else:
+            active = [s for s, t in self.latest.values() if now - t < HOLD]
+            watermark = min(active) if active else math.inf
+            # Waited HOLD since it was taken, and the queues have been emptied since: the other
+            # topics have nothing older on the way (a recorder behind its queues waits).
+            horizon = max(min(now, self.caught_up) - HOLD, now - HARD_HOLD)
+            old = [p[0] for p in self.pending if p[5] <= horizon]
+            limit = max([watermark] + old) if old else watermark
+            cut = 0
+            while cut < len(self.pending) and self.pending[cut][0] <= limit:
+                cut += 1
+        out, self.pending = self.pending[:cut], self.pending[cut:]
+        w = self.writer
+        batch = []
+        topics = w.topics
+        last = self.last_written
+        for stamp, _, topic, raw, key, _ in out:
+            if key is not None:
+                if key in self.seen:
+                    self.duplicates += 1
+                    continue
+                self.seen[key] = now
+            t = topics.get(topic)
+            if t is None:
+                t = w.topic(topic, self.msgtypes[topic], self.publishers(topic, 0.5))
+            if last is not None and stamp < last:
+                self.late += 1
+            else:
+                last = stamp
+            batch.append((t, stamp, raw))
+        self.last_written = last
+        w.write_many(batch)
+        written = len(batch)
+        if self.seen and not final:
+            horizon = now - DEDUP_WINDOW
+            if next(iter(self.seen.values())) < horizon:
+                self.seen = {k: v for k, v in self.seen.items() if v >= horizon}
+        return written
