@@ -23,7 +23,8 @@ from flexcart_msgs.msg import MotorCommand, PlantState
 
 from flexcart_tools.bags import load_run
 from flexcart_tools.commands.analyze import analyze_run
-from flexcart_tools.graph.launcher import (CONTROLLER_EXE, PLANT_EXE, fastdds_profiles_file, pick_domain_id, popen_holding_stop_signals, run_graph)
+from flexcart_tools.graph.launcher import CONTROLLER_EXE, PLANT_EXE, fastdds_profiles_file, pick_domain_id, run_graph
+from flexcart_tools.graph.processes import popen_holding_stop_signals
 
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 TRAVEL_HALF = 0.814 / 2

@@ -4,7 +4,7 @@ printed a KeyboardInterrupt traceback; a SIGTERM then killed the node with no cl
 
 Two ways a node is started:
 - by the launcher (`flexcart run`), which holds SIGINT/SIGTERM blocked until the node has its
-  handlers (launcher.popen_holding_stop_signals): every moment from the Popen on is covered;
+  handlers (processes.popen_holding_stop_signals): every moment from the Popen on is covered;
 - by hand or `ros2 run` (nothing held): every moment from the node's own first line on is
   covered (the test waits for node_entry's handlers, then signals during the imports); before
   it, the interpreter's start-up is Python's.
@@ -16,7 +16,8 @@ import time
 
 import pytest
 
-from flexcart_tools.graph.launcher import (CONTROLLER_EXE, PLANT_EXE, pick_domain_id, popen_holding_stop_signals)
+from flexcart_tools.graph.launcher import CONTROLLER_EXE, PLANT_EXE, pick_domain_id
+from flexcart_tools.graph.processes import popen_holding_stop_signals
 
 DOMAIN = str(pick_domain_id())
 NODES = {'plant': PLANT_EXE, 'controller': CONTROLLER_EXE}

@@ -51,10 +51,10 @@ from rclpy.clock import Clock as RclpyClock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 
-from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
+from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantProgress, PlantState
 from rosgraph_msgs.msg import Clock
 
 from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
@@ -68,6 +68,8 @@ from flexcart_core.rig import Rig, event_root_finder
 # (the recorder's reader is keep-all, so what reached it stays until it is taken).
 DATA_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 COMMAND_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+# The latest progress of the run, also for a reader that comes late (the launcher's watcher).
+PROGRESS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # s wall the plant waits at the end, per publisher, for subscribers to acknowledge every sample.
 # Fast DDS acknowledges on its heartbeat period (one of the publishers typically takes the whole
 # bound), so this is a bound, not the usual wait; completeness of the bag is checked by
@@ -75,7 +77,7 @@ COMMAND_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, hist
 ACK_TIMEOUT = 0.5
 MAX_CATCH_UP = 50       # realtime: most plant steps made up in one timer callback
 STARTUP_TIMEOUT = 60.0   # s wall the plant waits for the answer to sample 0 in lockstep
-PROGRESS_PERIOD = 0.5    # s wall between progress lines on stdout (parameter progress)
+PROGRESS_PERIOD = 0.5    # s wall between PlantProgress messages (parameter progress)
 DIRECT_SLICE = 0.02      # s wall of lockstep hand-offs outside the executor per command callback
 
 MODES = ('lockstep', 'realtime')
@@ -130,6 +132,8 @@ class PlantNode(Node):
         self.pub_state = self.create_publisher(PlantState, 'plant_state', DATA_QOS)
         self.pub_clock = (self.create_publisher(Clock, '/clock', DATA_QOS)
                           if self.mode == 'lockstep' else None)
+        self.pub_progress = (self.create_publisher(PlantProgress, 'plant_progress', PROGRESS_QOS)
+                             if self.progress else None)
         self.sub_command = self.create_subscription(MotorCommand, 'motor_command', self._on_command,
                                                     COMMAND_QOS)
         self.direct_command = DirectWait(self, self.sub_command)
@@ -260,7 +264,7 @@ class PlantNode(Node):
         self.lockstep_timeout = self._declare(
             'lockstep_timeout', 5.0, 'lockstep: wall time without an answer before the controller is '
             'taken as lost and the tick runs at 0 V (s)', floats=(1e-3, 3600.0))
-        self.progress = self._declare('progress', False, 'print "progress <sim s>" lines on stdout')
+        self.progress = self._declare('progress', False, 'publish the run\'s progress on plant_progress (the launcher follows it)')
         self.owner_timeout = self._declare(
             'owner_timeout', 0.5, 'the source owning the motor is released after this long without '
             'a command from it; the next source heard then owns it (s)', floats=(1e-3, 3600.0))
@@ -373,8 +377,8 @@ class PlantNode(Node):
         self.command_stamp_ns = stamp_ns
         self.command_sample = int(msg.sample)
         self.timed_out = False
-        if msg.sample == 0 and self.progress:
-            print('progress 0.000', flush=True)   # the run proper starts: the loop is closed
+        if msg.sample == 0:
+            self._publish_progress()   # the run proper starts: the loop is closed
         if self.controller_lost:
             self.get_logger().info(f'controller answers again at sample {msg.sample}')
             self.controller_lost = False
@@ -467,19 +471,21 @@ class PlantNode(Node):
     def _publish_sample(self, *, controller_tick: bool) -> None:
         self._publish([self._sample_messages(controller_tick=controller_tick)])
 
-    def _report_progress(self) -> None:
-        if not self.progress:
+    def _publish_progress(self, finished: bool = False) -> None:
+        if self.pub_progress is None:
             return
-        now = time.monotonic()
-        if now - self._progress_wall >= PROGRESS_PERIOD:
-            self._progress_wall = now
-            print(f'progress {self.rig.time:.3f}', flush=True)
+        self._progress_wall = time.monotonic()
+        self.pub_progress.publish(PlantProgress(sample=int(self.rig.sample), time=float(self.rig.time),
+                                                finished=finished))
+
+    def _report_progress(self) -> None:
+        if self.pub_progress is not None and time.monotonic() - self._progress_wall >= PROGRESS_PERIOD:
+            self._publish_progress()
 
     def _finish(self) -> None:
-        if self.progress:
-            print(f'progress {self.rig.time:.3f}', flush=True)
-        # Make sure subscribers (the recorder) have every sample before this process goes away.
-        for pub in (self.pub_encoder, self.pub_state, self.pub_clock):
+        self._publish_progress(finished=True)
+        # Make sure subscribers (the recorder, the launcher) have every sample before this process goes away.
+        for pub in (self.pub_encoder, self.pub_state, self.pub_clock, self.pub_progress):
             if pub is not None:
                 pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
         self.get_logger().info(f'plant done: {self.rig.sample} samples ({self.rig.time:.3f} s), '
@@ -565,8 +571,8 @@ class PlantNode(Node):
             return
         now = time.monotonic()
         if not self.started:
-            if self._start(now) and self.progress:
-                print('progress 0.000', flush=True)
+            if self._start(now):
+                self._publish_progress()
             return
         self._step_due(now)
         if self.finished.done() or not alone_in_executor(self):

@@ -1,0 +1,83 @@
+"""What the launcher starts each node with: `--ros-args -p name:=value ...` for the plant and the
+controller, the command line of the recorder (with the run's description for the bag)."""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+from flexcart_core.errors import FlexcartError
+
+
+def format_param(name: str, value) -> str:
+    """`name:=value` for --ros-args -p, keeping floats floats (1.0, not 1) and lists as YAML."""
+    if isinstance(value, bool):
+        text = 'true' if value else 'false'
+    elif isinstance(value, float):
+        text = repr(float(value)) if math.isfinite(value) else ('.nan' if math.isnan(value) else
+                                                              ('.inf' if value > 0 else '-.inf'))
+    elif isinstance(value, (list, tuple)):
+        text = '[' + ', '.join(format_param('x', v).split(':=', 1)[1] for v in value) + ']'
+    else:
+        text = str(value)
+    return f'{name}:={text}'
+
+
+def parse_plant_arg(item: str) -> tuple[str, str]:
+    name, sep, value = item.partition(':=')
+    if not sep or not name:
+        raise FlexcartError(f'--plant-arg expects name:=value, got {item!r}')
+    return name, value
+
+
+def param_items(items) -> list[str]:
+    """Extra node parameters, a dict or 'name:=value' strings, as 'name:=value' strings."""
+    if isinstance(items, dict):
+        return [format_param(k, v) for k, v in items.items()]
+    return [f'{n}:={v}' for n, v in map(parse_plant_arg, items)]
+
+
+def ros_args(values: dict, more: list[str], namespace: str = '') -> list[str]:
+    out = ['--ros-args']
+    for k, v in values.items():
+        out += ['-p', format_param(k, v)]
+    for item in more:
+        out += ['-p', item]
+    if namespace:
+        out += ['-r', f'__ns:={namespace}']
+    return out
+
+
+def plant_parameters(params, mode: str, duration: float, plant_rate: float, controller_rate: float,
+                     readers: int, params_file) -> dict:
+    """readers: subscribers of `encoder` the plant waits for before its first sample (of
+    plant_state and /clock one fewer: the controller reads only the encoder)."""
+    out = dict(mode=mode, rate=float(plant_rate), controller_rate=float(controller_rate),
+               duration=float(duration), wait_subscribers=readers, progress=True, n_carts=params.n_carts)
+    if params_file is not None:
+        out['params_file'] = str(Path(params_file).resolve())
+    return out
+
+
+def controller_parameters(params, mode: str, kp: float, kd: float, tau: float, pd_form: str,
+                          derivative_on: str, setpoint: float, plant_rate: float, controller_rate: float,
+                          readers: int) -> dict:
+    """readers: subscribers of motor_command the controller holds its lockstep commands for."""
+    return dict(mode=mode, kp=float(kp), kd=float(kd), tau=float(tau), pd_form=pd_form,
+                derivative_on=derivative_on, setpoint=float(setpoint), rate=float(controller_rate),
+                plant_rate=float(plant_rate), voltage_limit=float(params.voltage_limit),
+                encoder_resolution=float(params.encoder_resolution), n_carts=params.n_carts,
+                wait_subscribers=readers, use_sim_time=(mode == 'lockstep'))
+
+
+def recorder_argv(bag_path: Path, storage: str, meta: dict, namespace: str = '') -> list[str]:
+    """`python -m flexcart_recorder.recorder ...` (the module the installed `recorder` executable
+    runs), with the run's description as --meta (the bag's custom_data). -X faulthandler: a crash
+    of the recorder leaves its Python stack in recorder.log."""
+    argv = [sys.executable, '-X', 'faulthandler', '-m', 'flexcart_recorder.recorder', '--bag', str(bag_path),
+            '--storage', storage]
+    for k, v in meta.items():
+        argv += ['--meta', f'{k}={v!r}' if isinstance(v, float) else f'{k}={v}']
+    if namespace:
+        argv += ['--namespace', namespace]
+    return argv

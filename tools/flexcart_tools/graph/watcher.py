@@ -1,0 +1,160 @@
+"""How the launcher follows a run: from the ROS graph, not from the nodes' log lines.
+
+The watcher is a small ROS node of the launcher's, `python -m flexcart_tools.graph.watcher`,
+started beside the plant (with the plant's wrapper and environment: same domain, Fast DDS
+profile, discovery range and static peers, the same network namespace or host), so it sees the
+graph the plant sees, also when the launcher's own process is elsewhere (test_multihost: the
+nodes in network namespaces the launcher's loopback does not reach). It keeps ROS out of the
+launcher's process too (several run_graph calls in threads of one process, each on its domain).
+
+What it follows, each reported once as a JSON line on its stdout (its logs go to stderr):
+- the rig's nodes appearing in the graph ({"event": "node", "name": "plant"});
+- the plant's `plant_progress` (flexcart_msgs/PlantProgress, transient local): the match of
+  that writer with the watcher's reader ({"event": "following"}), then every message
+  ({"event": "progress", "sample", "time", "finished"});
+- the recorder's `recorder_status` (flexcart_msgs/RecorderStatus, transient local): the topics
+  it subscribed to and those with a writer matched ({"event": "recorder", "topics", "matched"}).
+The recorder's own matches are what open the start gate: whether the recorder's reader of
+motor_command has matched the controller's writer is something only the recorder knows (the
+graph lists both endpoints as soon as either side announced them).
+
+It ends on SIGINT/SIGTERM or when its stdin closes (the launcher went away).
+`Watch` is the launcher's side: it reads those lines and keeps the state with arrival times.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+
+NODE_NAMES = {'flexcart_plant': 'plant', 'flexcart_pd_controller': 'controller',
+              'flexcart_recorder': 'recorder'}
+GRAPH_PERIOD = 0.02    # s between looks at the graph until every node is in it
+
+
+class Watch:
+    """The launcher's view of a run, from the watcher's lines (on_line, from the pump thread).
+
+    events: 'node: event' -> time.monotonic() of its first report (the start-up breakdown);
+    first_progress / last_progress: arrival of the plant's first / latest progress message."""
+
+    def __init__(self):
+        self.events: dict[str, float] = {}
+        self.following = threading.Event()     # the plant's progress writer reaches the watcher
+        self.finished = threading.Event()      # the plant's last sample is out
+        self.sample = 0
+        self.time = 0.0                        # simulated s of the plant's latest progress
+        self.first_progress = None
+        self.last_progress = None
+        self.recorder_topics = None            # None until the recorder reported
+        self.recorder_matched: set[str] = set()
+        self.other_lines: list[str] = []       # anything not an event (kept for the log)
+
+    def on_line(self, line: str) -> None:
+        now = time.monotonic()
+        try:
+            event = json.loads(line)
+            kind = event['event']
+        except (ValueError, KeyError, TypeError):
+            self.other_lines.append(line)
+            return
+        if kind == 'node':
+            self.events.setdefault(f'{event["name"]}: in the graph', now)
+        elif kind == 'following':
+            self.events.setdefault('watcher: following the plant', now)
+            self.following.set()
+        elif kind == 'recorder':
+            self.events.setdefault('recorder: subscribed', now)
+            for topic in event['matched']:
+                self.events.setdefault(f'recorder: matched {topic}', now)
+            self.recorder_matched.update(event['matched'])
+            self.recorder_topics = list(event['topics'])
+        elif kind == 'progress':
+            if self.first_progress is None:
+                self.first_progress = now
+            self.last_progress = now
+            self.sample, self.time = int(event['sample']), float(event['time'])
+            if event['finished']:
+                self.finished.set()
+
+    @property
+    def started(self) -> bool:
+        """The plant's first sample is out (in lockstep: answered)."""
+        return self.first_progress is not None
+
+
+def watcher_argv(python: str, namespace: str) -> list[str]:
+    return [python, '-X', 'faulthandler', '-m', 'flexcart_tools.graph.watcher', '--namespace', namespace]
+
+
+# ------------------------------------------------------------------------------ the watcher node
+
+def _say(**event) -> None:
+    sys.stdout.write(json.dumps(event) + '\n')
+    sys.stdout.flush()
+
+
+def _watch_stdin(stop: list) -> None:
+    sys.stdin.buffer.read()        # returns at end of file: the launcher is gone
+    stop.append('stdin closed')
+
+
+def follow(stop: list, namespace: str) -> None:
+    """Create the watcher node and report what it sees until `stop` is not empty."""
+    import rclpy
+    from flexcart_msgs.msg import PlantProgress, RecorderStatus
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node('flexcart_launcher_watcher', namespace=namespace or None)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        progress = node.create_subscription(PlantProgress, 'plant_progress', lambda m: _say(
+            event='progress', sample=int(m.sample), time=float(m.time), finished=bool(m.finished)), qos)
+        node.create_subscription(RecorderStatus, 'recorder_status', lambda m: _say(
+            event='recorder', topics=list(m.topics), matched=list(m.matched)), qos)
+        own_namespace = node.get_namespace()
+        unseen = dict(NODE_NAMES)
+        following = False
+        last_look = 0.0
+        while not stop:
+            executor.spin_once(timeout_sec=GRAPH_PERIOD if unseen or not following else 0.1)
+            if not following and progress.get_publisher_count() > 0:
+                following = True
+                _say(event='following')
+            if unseen and time.monotonic() - last_look >= GRAPH_PERIOD:
+                last_look = time.monotonic()
+                for name, ns in node.get_node_names_and_namespaces():
+                    if ns == own_namespace and name in unseen:
+                        _say(event='node', name=unseen.pop(name))
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def main(argv=None) -> int:
+    stop: list = []
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda s, f: stop.append(s))
+    # The launcher starts the watcher with both blocked (processes.popen_holding_stop_signals):
+    # a stop during the imports waits until here, then ends it cleanly.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT, signal.SIGTERM))
+    parser = argparse.ArgumentParser(prog='python -m flexcart_tools.graph.watcher', description=__doc__.splitlines()[0])
+    parser.add_argument('--namespace', default='', help='namespace of the rig')
+    args = parser.parse_args(argv)
+    threading.Thread(target=_watch_stdin, args=(stop,), daemon=True).start()
+    follow(stop, args.namespace)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
