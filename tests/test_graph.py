@@ -53,6 +53,24 @@ def test_lockstep_graph_records_complete_bag_that_meets_the_spec(lockstep_bag):
     assert summary['peaks']['voltage'] <= 5.0
 
 
+def test_the_launcher_follows_the_run_through_the_graph_not_the_node_logs(lockstep_bag):
+    """Issue 16 item 5: readiness and progress come from the ROS graph (the watcher's reports of
+    the nodes, recorder_status and plant_progress); the nodes' output only goes to their logs."""
+    events = lockstep_bag.startup_events
+    for key in ('plant: in the graph', 'controller: in the graph', 'recorder: in the graph',
+                'recorder: subscribed', 'recorder: matched /motor_command', 'watcher: following the plant'):
+        assert key in events, sorted(events)
+    # The gate opens once the recorder matched the controller's commands and the watcher follows
+    # the plant; the first sample comes after it.
+    gate = events['plant: start gate opened']
+    assert events['recorder: matched /motor_command'] <= gate
+    assert events['watcher: following the plant'] <= gate <= events['plant: first sample']
+    assert lockstep_bag.sim_time == DURATION
+    assert 0 < lockstep_bag.sim_wall_time < lockstep_bag.wall_time
+    plant_log = (lockstep_bag.log_dir / 'plant.log').read_text()
+    assert 'plant up' in plant_log and 'progress ' not in plant_log
+
+
 # One rerun: this test failed now and then in full-suite runs for a cause not found yet (issue 17 is
 # open for it; the closing note of the stop that added this line lists what was seen). A failure
 # twice in a row still fails the suite.
