@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import select
 import signal
 import sys
 import threading
@@ -97,9 +99,14 @@ def _say(**event) -> None:
     sys.stdout.flush()
 
 
-def _watch_stdin(stop: list) -> None:
-    sys.stdin.buffer.read()        # returns at end of file: the launcher is gone
-    stop.append('stdin closed')
+def _stdin_closed() -> bool:
+    """The launcher never writes to the watcher's stdin: readable means end of file, it is gone.
+    (Polled, not read in a thread: a thread blocked in a read of stdin aborts the interpreter's exit.)"""
+    try:
+        readable, _, _ = select.select([sys.stdin], [], [], 0)
+        return bool(readable) and os.read(sys.stdin.fileno(), 1) == b''
+    except (OSError, ValueError):   # no stdin at all
+        return False
 
 
 def follow(stop: list, namespace: str) -> None:
@@ -125,7 +132,7 @@ def follow(stop: list, namespace: str) -> None:
         unseen = dict(NODE_NAMES)
         following = False
         last_look = 0.0
-        while not stop:
+        while not stop and not _stdin_closed():
             executor.spin_once(timeout_sec=GRAPH_PERIOD if unseen or not following else 0.1)
             if not following and progress.get_publisher_count() > 0:
                 following = True
@@ -151,7 +158,6 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='python -m flexcart_tools.graph.watcher', description=__doc__.splitlines()[0])
     parser.add_argument('--namespace', default='', help='namespace of the rig')
     args = parser.parse_args(argv)
-    threading.Thread(target=_watch_stdin, args=(stop,), daemon=True).start()
     follow(stop, args.namespace)
     return 0
 
