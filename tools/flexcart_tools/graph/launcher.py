@@ -311,12 +311,14 @@ class _GraphRun:
                 # The plant's last sample is out (its final progress message comes after its
                 # last publish; publishing is synchronous): the controller has nothing left to
                 # answer, and the recorder drains until nothing has arrived for a while, so
-                # both start stopping now, beside the plant's own wait for acknowledgements.
+                # both start stopping now, beside the plant's own wait for acknowledgements (the
+                # watcher has acknowledged this message: it reported it).
                 ending = True
                 for name in ('controller', 'recorder'):
                     if name in self.procs:
                         self.procs[name].sample_cpu()
                         self.procs[name].interrupt()
+                self.watcher.interrupt()     # it reported all there is to follow
             for name in ('controller', 'recorder'):
                 if not ending and name in self.procs and self.procs[name].poll() is not None:
                     self._abort(name, safe_stop(self.procs, watch.started, name, self.mode,
