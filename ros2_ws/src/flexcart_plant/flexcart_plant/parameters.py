@@ -116,7 +116,7 @@ def declare_plant_parameters(node) -> None:
     node.lockstep_timeout = _declare(node, 
         'lockstep_timeout', 5.0, 'lockstep: wall time without an answer before the controller is '
         'taken as lost and the tick runs at 0 V (s)', floats=(1e-3, 3600.0))
-    node.progress = _declare(node, 'progress', False, 'print "progress <sim s>" lines on stdout')
+    node.progress = _declare(node, 'progress', False, 'publish the run\'s progress on plant_progress (the launcher follows it)')
     node.owner_timeout = _declare(node, 
         'owner_timeout', 0.5, 'the source owning the motor is released after this long without '
         'a command from it; the next source heard then owns it (s)', floats=(1e-3, 3600.0))
