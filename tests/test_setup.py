@@ -25,10 +25,14 @@ def test_node_executables_are_where_ros2_run_looks():
         assert path.read_text().startswith('#!/usr/bin/env python3\n'), path
 
 
-def test_parameters_file_is_installed_in_share():
-    installed = INSTALL / 'flexcart_plant' / 'share' / 'flexcart_plant' / 'config' / 'rig.yaml'
-    source = ROOT / 'ros2_ws' / 'src' / 'flexcart_plant' / 'config' / 'rig.yaml'
-    assert installed.read_text() == source.read_text()
+def test_parameters_file_is_installed_with_the_core():
+    # rig.yaml is package data of flexcart_core (since the core holds the parameters): the core
+    # imported from the workspace finds the source's file beside its modules.
+    from flexcart_core import params
+    assert Path(params.__file__).is_relative_to(ROOT / 'ros2_ws')
+    assert not Path(params.__file__).is_relative_to(ROOT / 'ros2_ws' / 'src')
+    source = ROOT / 'ros2_ws' / 'src' / 'flexcart_core' / 'flexcart_core' / 'config' / 'rig.yaml'
+    assert params.default_params_path().read_text() == source.read_text()
 
 
 def test_discovery_is_confined_to_loopback_in_tests():
