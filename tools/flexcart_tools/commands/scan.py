@@ -1,7 +1,6 @@
 """`flexcart scan`: the (Kp, Kd) gain plane, batched: stability, settling, overshoot, damping, SSE."""
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -80,10 +79,10 @@ def write_scan_outputs(result, out_dir, extra: dict | None = None, figures: bool
     out.mkdir(parents=True, exist_ok=True)
     summary = result.summary()
     summary.update(extra or {})
-    (out / 'scan.json').write_text(json.dumps(common.to_jsonable(summary), indent=2, allow_nan=False) + '\n')
+    common.write_json(out / 'scan.json', summary)
     result.save_npz(out / 'scan.npz')
     files = {'json': str(out / 'scan.json'), 'npz': str(out / 'scan.npz')}
     if figures:
-        from flexcart_tools.plots.scan import scan_figures
+        from ..plots.scan import scan_figures
         files.update(scan_figures(result, out))
     return summary, files

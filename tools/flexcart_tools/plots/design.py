@@ -6,14 +6,13 @@ import numpy as np
 
 from flexcart_core.robust import DesignResult
 
+from .style import pyplot, save
 
 
 def design_figure(result: DesignResult, path) -> str:
     """Nominal feasible region beside the share of samples meeting the spec (robust region outlined)."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
+    plt = pyplot()
 
     extent = [result.kp_values[0], result.kp_values[-1], result.kd_values[0], result.kd_values[-1]]
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), sharey=True)
@@ -38,6 +37,5 @@ def design_figure(result: DesignResult, path) -> str:
         fig.suptitle(f'Robust design: Kp = {result.kp:g}, Kd = {result.kd:g} '
                      f'({100 * result.best_share:.1f} % of samples meet Ts < 5 s, OS < 10 %, |SSE| < 5 %)')
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
     return str(path)

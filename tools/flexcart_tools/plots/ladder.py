@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .style import LIMIT, MODEL, RUNG_MODEL, legend_below, png, pyplot
+from .style import LIMIT, MODEL, RUNG_MODEL, legend_below, png, pyplot, save
 
 
 def ladder_figure(runs: list[tuple[int, str, float, object]], variant: str, full: bool):
@@ -53,6 +53,4 @@ def write_ladder_figure(rungs, path, variant: str) -> None:
     """`flexcart ladder`'s figure of the rungs (ladder.Rung) of one variant: the transient."""
     runs = [(g.number, g.name, g.setpoint, g.result) for g in rungs if g.variant == variant and g.result is not None]
     if runs:
-        fig = ladder_figure(runs, variant, full=False)
-        fig.savefig(path, dpi=110, bbox_inches='tight')
-        pyplot().close(fig)
+        save(ladder_figure(runs, variant, full=False), path, tight=True)

@@ -7,13 +7,12 @@ import numpy as np
 
 from flexcart_core.scan import ScanResult
 
+from .style import pyplot, save
+
 
 def scan_figures(result: ScanResult, out: Path) -> dict:
     """The PNG figures of a scan in the folder out: {name: path}."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     KP, KD = np.meshgrid(result.kp_values, result.kd_values, indexing='ij')
     extent = [result.kp_values[0], result.kp_values[-1], result.kd_values[0], result.kd_values[-1]]
     files = {}
@@ -26,8 +25,7 @@ def scan_figures(result: ScanResult, out: Path) -> dict:
     ax.set_title(f'Closed-loop stability (green: stable, {result.stable_count} of {result.stable.size} points)')
     fig.tight_layout()
     files['stability'] = str(out / 'stability_map.png')
-    fig.savefig(files['stability'], dpi=110)
-    plt.close(fig)
+    save(fig, files['stability'])
 
     # The 3-D surfaces show the stable region's bounding box (the rest is NaN).
     if result.stable.any():
@@ -53,8 +51,7 @@ def scan_figures(result: ScanResult, out: Path) -> dict:
         ax.set_title(title)
         fig.tight_layout()
         path = str(out / f'{name}.png')
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        save(fig, path)
         return path
 
     files['settling_surface'] = surface(result.settling_time, 'settling_time_surface', 'settling time (s)',
@@ -79,6 +76,5 @@ def scan_figures(result: ScanResult, out: Path) -> dict:
                  'blue: stable but failing a requirement, grey: unstable', fontsize=9)
     fig.tight_layout()
     files['feasible'] = str(out / 'feasible_region.png')
-    fig.savefig(files['feasible'], dpi=110)
-    plt.close(fig)
+    save(fig, files['feasible'])
     return files

@@ -31,9 +31,10 @@ def png(fig) -> bytes:
     return buf.getvalue()
 
 
-def save(fig, path, dpi: int = 110) -> None:
-    """The figure written to path (closed)."""
-    fig.savefig(path, dpi=dpi)
+def save(fig, path, dpi: int = 110, tight: bool = False) -> None:
+    """The figure written to path (closed); `tight`: cropped to what is drawn (a legend below
+    the axes included)."""
+    fig.savefig(path, dpi=dpi, **({'bbox_inches': 'tight'} if tight else {}))
     pyplot().close(fig)
 
 
