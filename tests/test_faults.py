@@ -204,6 +204,67 @@ def test_controller_keeps_commanding_zero_volts_at_its_rate_through_repeated_pla
     assert out.count('no encoder sample for 0.1 s: commanding 0 V') >= 4
 
 
+def _bag_commands(bag):
+    """(header stamp s, voltage) of every MotorCommand in the recorder's MCAP bag."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    out = []
+    with open(next(Path(bag).glob('*.mcap')), 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, channel, _, m in reader.iter_decoded_messages(log_time_order=False):
+            if channel.topic == '/motor_command':
+                out.append((m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec, m.voltage))
+    return out
+
+
+def test_commands_a_stalled_recorder_lacks_when_the_controller_stops_still_reach_its_bag(probe, tmp_path):
+    """A recorder that is behind when the controller stops still gets every command in its bag.
+
+    Issue 17: in a lockstep run at load ~13 the bag lacked the controller's last 109 commands
+    although the controller had sent all 1501 (and the plant had received them): the recorder was
+    behind, and the controller deleted its writer at once on SIGINT, before the writer had
+    repaired what the recorder still lacked. Here the recorder is stopped (SIGSTOP, as a starved
+    process is) for 1 s while the 500 Hz controller publishes: more datagrams than its socket
+    buffer holds, so it needs repairs. The controller gets SIGINT while the recorder still stands
+    still, the recorder goes on 0.3 s later; every command the probe (which kept up) received must
+    be in the bag. The controller waits (bounded) for its readers' acknowledgements before its
+    writer goes, so it is still there to repair.
+    """
+    bag = tmp_path / 'bag'
+    recorder = subprocess.Popen([sys.executable, '-m', 'flexcart_tools.recorder', '--bag', str(bag),
+                                 '--topics', 'motor_command'], env=_env(), stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+    controller = None
+    try:
+        assert recorder.stdout.readline().strip() == 'recorder: ready'
+        # Realtime without a plant: 0 V ("no encoder sample") at its 500 Hz rate.
+        controller = _start(CONTROLLER_EXE, 'mode:=realtime', 'encoder_timeout:=0.1')
+        assert recorder.stdout.readline().strip() == 'recorder: matched /motor_command'
+        assert probe.wait_for(lambda: len(probe.commands) > 100, 30), 'no commands'
+        time.sleep(0.5)
+        recorder.send_signal(signal.SIGSTOP)
+        time.sleep(1.0)
+        controller.send_signal(signal.SIGINT)
+        time.sleep(0.3)
+        recorder.send_signal(signal.SIGCONT)
+        controller.wait(10)
+        assert controller.returncode == 0, controller.stdout.read()
+    finally:
+        recorder.send_signal(signal.SIGCONT)
+        if controller is not None:
+            _stop(controller)
+        out = _stop(recorder)
+    assert recorder.returncode == 0, out
+    recorded = {t for t, _ in _bag_commands(bag)}
+    # From the recorder's first command on: the controller's writer may match the recorder's
+    # reader a moment after the reader matched it (discovery runs both ways), and what it sent
+    # before that was never meant for the recorder (volatile).
+    sent = {_stamp(m) for _, m in probe.commands if _stamp(m) >= min(recorded)}
+    missing = sorted(sent - recorded)
+    assert not missing, (f'{len(missing)} of {len(sent)} commands missing from the bag, '
+                         f'{missing[0]:.3f} .. {missing[-1]:.3f} (last sent {max(sent):.3f})')
+
+
 def test_lockstep_run_with_10_percent_encoder_drops_still_meets_the_spec(tmp_path):
     result = run_graph(20.0, 1.0, 0.01, 6.0, bag=tmp_path / 'drops',
                        plant_args=['drop_probability:=0.1', 'rng_seed:=3'], progress=False)

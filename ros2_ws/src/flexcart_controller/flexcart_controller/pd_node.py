@@ -32,6 +32,7 @@ import uuid
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -56,6 +57,7 @@ PHASE_TARGET = 0.5               # realtime: tick phase on the sample grid (plan
 PHASE_WINDOW = 250               # realtime: ticks per phase check (0.5 s at 500 Hz)
 PHASE_TOLERANCE = 0.2            # realtime: phase error (plant periods) that moves the tick grid
 DIRECT_SLICE = 0.02              # s wall of lockstep samples taken outside the executor per callback
+ACK_TIMEOUT = 2.0                # s at most the node waits at its end for its commands to be acknowledged
 SETPOINT_MARGIN = 0.02           # m kept free before the end stops: |setpoint| <= travel / 2 - this
 JUMP_MARGIN = 50                 # counts allowed beyond max_speed between two samples (noise, quantization)
 DOUBLE_PARAMETERS = ('kp', 'kd', 'tau', 'setpoint', 'rate', 'voltage_limit', 'encoder_timeout',
@@ -145,6 +147,12 @@ class PDControllerNode(Node):
             + (f' (D = {self.decimation})' if self.mode == 'lockstep' else ''))
 
     def destroy_node(self):
+        # Every command published reaches its reliable readers (the plant, a recorder) before the
+        # writer goes, as the plant does for its samples (_finish): a reader that is behind (a
+        # recorder starved on a loaded machine; a datagram lost) gets the rest only through this
+        # writer's repairs, and a writer deleted first loses them for good (issue 17: the last
+        # 109 commands of a lockstep run missing from its bag, although all 1501 were sent).
+        self.pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
         self.direct_encoder.destroy()
         super().destroy_node()
 
