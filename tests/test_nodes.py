@@ -304,6 +304,27 @@ def test_plant_lockstep_applies_each_command_for_two_steps_and_waits_for_it(h):
     assert states[3].commanded_voltage == -1.0
 
 
+def test_plant_lockstep_run_ends_when_its_last_sample_is_answered(h):
+    """The last sample (4 of a 4 ms run, a controller tick) waits for its answer like every other.
+
+    Issue 17: the plant ended at that sample's publish, so its final progress line (on which the
+    launcher stops the controller) could come before the controller had answered it, and the bag
+    then lacked that answer now and then."""
+    node = h.add(PlantNode(context=h.ctx, parameter_overrides=[P('mode', 'lockstep'), P('duration', 0.004)]))
+    encoders = h.listen(EncoderCounts, 'encoder')
+    pub = h.publisher(MotorCommand, 'motor_command')
+    h.start()
+    for k in (0, 2):
+        assert h.wait_for(lambda: any(e.sample == k for e in encoders))
+        pub.publish(command_msg(1.0, k))
+    assert h.wait_for(lambda: any(e.sample == 4 for e in encoders))
+    time.sleep(0.1)
+    assert not node.finished.done()                          # waits for the answer to sample 4
+    pub.publish(command_msg(1.0, 4))
+    assert h.wait_for(lambda: node.finished.done())
+    assert node.rig.sample == 4 and node.finished.result() == 0
+
+
 @pytest.mark.parametrize('arg,name', [('masses:=[0.96, -1.0]', 'masses'), ('rate:=-5.0', 'rate'),
                                       ('mode:=fast', 'mode'), ('controller_rate:=300.0', 'controller_rate'),
                                       ('armature_inductance:=0.0', 'armature_inductance')])

@@ -171,6 +171,7 @@ class PlantNode(Node):
         self.pending_republished = 0.0
         self.controller_lost = False
         self.republished = 0
+        self.final_pending = False         # the pending sample is the run's last (lockstep)
 
         self.declared_subscriber_wait = self.wait_subscribers
         if self.mode == 'realtime':
@@ -468,7 +469,9 @@ class PlantNode(Node):
         self._publish([self._sample_messages(controller_tick=controller_tick)])
 
     def _report_progress(self) -> None:
-        if not self.progress:
+        # No periodic line while the last sample waits for its answer: the final line (_finish)
+        # says the run is over, and a line at the full duration before it would say so too early.
+        if not self.progress or self.final_pending:
             return
         now = time.monotonic()
         if now - self._progress_wall >= PROGRESS_PERIOD:
@@ -545,13 +548,28 @@ class PlantNode(Node):
             self._applied_stamp_ns, self._applied_sample = None, -1
         else:
             self._applied_stamp_ns, self._applied_sample = self.command_stamp_ns, self.command_sample
+        if self.final_pending:
+            # The answer to the last sample (or its timeout): the loop's last exchange is done.
+            self.pending = None
+            self._finish()
+            return
         batch = []
         for j in range(self.decimation):
             self.rig.step(u)
             last = self.n_steps_total and self.rig.sample >= self.n_steps_total
-            batch.append(self._sample_messages(controller_tick=(j == self.decimation - 1) and not last))
+            tick = j == self.decimation - 1
+            batch.append(self._sample_messages(controller_tick=tick))
             if last:
                 self._publish(batch)
+                if tick:
+                    # The last sample is a controller tick: the controller answers it like every
+                    # other (the bag holds that answer, the offline loop computes it), so the run
+                    # ends when the answer is here. Ending at the publish instead let the launcher
+                    # stop the controller before it had answered (its SIGINT follows the final
+                    # progress line).
+                    self.final_pending = True
+                    self._await(self.rig.sample, time.monotonic())
+                    return
                 self.pending = None
                 self._finish()
                 return
