@@ -11,7 +11,10 @@ waits until its topics have the expected subscribers (`wait_subscribers`), the c
 recorder the plant also waits at its start gate until the recorder has matched the controller's
 motor_command (node_main.wait_start_gate).
 The plant ends the run itself after `duration` (lockstep and realtime); at its last sample the
-controller and the recorder get SIGINT (then SIGTERM, then SIGKILL if they do not go).
+controller gets SIGINT, and the recorder once the plant and the controller are gone (each then
+SIGTERM, then SIGKILL if it does not go). Writers before their reader: the plant and the
+controller wait at their end until their readers acknowledged what they sent, and a recorder
+that is behind (a loaded machine) gets what it still lacks only from writers that still exist.
 """
 from __future__ import annotations
 
@@ -482,15 +485,14 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
             if code is not None:
                 break
             if not ending and plant.progress >= duration - 0.5 / plant_rate:
-                # The plant's last sample is out (its final progress line comes after its last
-                # publish; publishing is synchronous): the controller has nothing left to answer,
-                # and the recorder drains until nothing has arrived for a while, so both start
-                # stopping now, beside the plant's own wait for acknowledgements.
+                # The run is over (the final progress line comes after the last sample's publish,
+                # and in lockstep after the controller's answer to it): the controller has nothing
+                # left to answer, so it starts stopping now, beside the plant's own wait for
+                # acknowledgements. Not the recorder: it records until the writers are gone.
                 ending = True
-                for name in ('controller', 'recorder'):
-                    if name in procs:
-                        procs[name].sample_cpu()
-                        procs[name].interrupt()
+                if 'controller' in procs:
+                    procs['controller'].sample_cpu()
+                    procs['controller'].interrupt()
             for name in ('controller', 'recorder'):
                 if not ending and name in procs and procs[name].poll() is not None:
                     failed = name
@@ -522,28 +524,18 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     finally:
         if printed and tty:
             print(file=sys.stderr)
-        # Plant first (it may still run on an abort; it sends the run's last messages and waits
-        # for their acknowledgement), then the controller and the recorder together: nothing the
-        # recorder must have comes after the plant's last sample (in realtime the controller goes
-        # on commanding 0 V into the void), and the recorder drains what it was sent before it
-        # closes the bag.
+        # Writers first, their reader last: the plant (it may still run on an abort; it sends the
+        # run's last messages and waits for their acknowledgement), then the controller (it
+        # waits for its commands' acknowledgement too), then the recorder, which drains what it
+        # was sent and closes the bag. Stopped together, a recorder that was behind (a loaded
+        # machine) lost the tail of what the controller had sent: the controller's writer was
+        # gone before it had repaired it (issue 17).
         gone = {}
-        if 'plant' in procs:
-            procs['plant'].sample_cpu()
-            codes['plant'] = procs['plant'].stop()
-            gone['plant'] = time.monotonic()
-        rest = [name for name in ('controller', 'recorder') if name in procs]
-        for name in rest:
-            procs[name].sample_cpu()
-
-        def stop_one(name):
-            codes[name] = procs[name].stop()
-            gone[name] = time.monotonic()
-        stoppers = [threading.Thread(target=stop_one, args=(name,)) for name in rest]
-        for t in stoppers:
-            t.start()
-        for t in stoppers:
-            t.join()
+        for name in ('plant', 'controller', 'recorder'):
+            if name in procs:
+                procs[name].sample_cpu()
+                codes[name] = procs[name].stop()
+                gone[name] = time.monotonic()
     t_gone = time.monotonic()
     if failed is None:
         for name in ('controller', 'recorder'):
