@@ -102,3 +102,17 @@ def test_flexcart_run_cli_reports_failed_node_in_one_line_and_exits_2(tmp_path):
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith('flexcart:')]
     assert len(lines) == 1 and 'controller failed' in lines[0] and 'tau' in lines[0]
     assert 'Traceback' not in proc.stderr
+
+
+def test_a_node_that_exits_is_reported_with_its_last_error_line_even_after_much_output(tmp_path):
+    """The launcher's report of a node that ended: its exit status and its last error line.
+
+    Issue 17: `flexcart run` reported "recorder: recorder: matched /clock" for a recorder whose
+    log went on to "recorder: closed ...": the launcher read the log the moment it saw the exit,
+    before its pump thread had written the last lines the process printed. Here the "recorder"
+    (a stand-in via node_wrappers) prints 50,000 lines and then its error and exits 3 at once."""
+    script = 'yes "recorder: busy" | head -n 50000; echo "recorder: error: the disk is on fire"; exit 3'
+    result = run_graph(KP, KD, STEP, 1.0, mode='lockstep', bag=tmp_path / 'run', progress=False,
+                       log_dir=tmp_path / 'logs', node_wrappers={'recorder': ['sh', '-c', script, 'sh']})
+    assert not result.ok and result.failed == 'recorder'
+    assert result.message.startswith('exited with status 3: recorder: error: the disk is on fire'), result.message

@@ -244,6 +244,11 @@ class _Proc:
 
     def last_line(self) -> str:
         """The last error line of the log ('' when there is none: never an unrelated INFO line)."""
+        if self.popen.poll() is not None and self.thread.is_alive():
+            # Exited: let the pump write what the process printed last (it ends at the pipe's
+            # end). Read at once, the log could lack its last lines: issue 17's report "recorder
+            # failed: recorder: matched /clock" of a recorder whose log went on to "closed".
+            self.thread.join(timeout=2.0)
         try:
             lines = [ln.strip() for ln in self.log_path.read_text().splitlines() if ln.strip()]
         except OSError:
