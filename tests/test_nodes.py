@@ -193,9 +193,10 @@ def test_controller_commands_zero_volts_after_encoder_timeout(h):
         time.sleep(0.005)
     n_fed = len(commands)
     assert any(c.voltage == pytest.approx(0.2) for c in commands[:n_fed])   # 20 * 0.01
-    time.sleep(0.3)
-    late = commands[n_fed + 15:]     # > 0.05 s after the last sample at 200 Hz
-    assert len(late) > 10
+    # Commands from 15 ticks (> 0.05 s at 200 Hz) after the last sample on: waited for, not
+    # timed (at load ~15 the executor thread of this process got < 25 ticks in 0.3 s).
+    assert h.wait_for(lambda: len(commands) > n_fed + 25, timeout=30)
+    late = commands[n_fed + 15:]
     assert all(c.voltage == 0.0 for c in late)
     assert node.encoder_lost
 

@@ -75,8 +75,12 @@ def feed(pub, make, seconds, period=0.005):
 def test_row1_second_pd_controller_is_refused_counted_and_never_reaches_the_dac(h):
     """Two PD controllers on one plant (setpoints +0.01 and -0.02): the first source owns the
     motor; the second's commands are refused, counted in PlantState and never applied."""
+    # owner_timeout 30 s: the hand-over after the owner's silence is another test's; at load ~15
+    # this process's one executor thread left the owner silent for 0.54 s, and the plant rightly
+    # handed the motor over at the default 0.5 s, which failed this test.
     plant = h.add(PlantNode(context=h.ctx, parameter_overrides=[P('mode', 'realtime'), P('rate', 500.0),
-                                                                P('wait_subscribers', 2)]))
+                                                                P('wait_subscribers', 2),
+                                                                P('owner_timeout', 30.0)]))
     ctl = [h.add(PDControllerNode(context=h.ctx, parameter_overrides=[
         P('mode', 'realtime'), P('rate', 250.0), P('kp', 20.0), P('kd', 1.0), P('setpoint', sp)]))
         for sp in (0.01, -0.02)]
