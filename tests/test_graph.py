@@ -30,10 +30,6 @@ def lockstep_bag(tmp_path_factory):
     return result
 
 
-# One rerun: this test failed now and then in full-suite runs for a cause not found yet (issue 17 is
-# open for it; the closing note of the stop that added this line lists what was seen). A failure
-# twice in a row still fails the suite.
-@pytest.mark.flaky(reruns=1)
 def test_lockstep_graph_records_complete_bag_that_meets_the_spec(lockstep_bag):
     assert lockstep_bag.returncodes == {'recorder': 0, 'controller': 0, 'plant': 0}
     data = load_run(lockstep_bag.bag_path)
@@ -53,10 +49,6 @@ def test_lockstep_graph_records_complete_bag_that_meets_the_spec(lockstep_bag):
     assert summary['peaks']['voltage'] <= 5.0
 
 
-# One rerun: this test failed now and then in full-suite runs for a cause not found yet (issue 17 is
-# open for it; the closing note of the stop that added this line lists what was seen). A failure
-# twice in a row still fails the suite.
-@pytest.mark.flaky(reruns=1)
 def test_lockstep_graph_equals_offline_rig_simulation_sample_for_sample(lockstep_bag):
     data = load_run(lockstep_bag.bag_path)
     sim = simulate(load_params(), KP, KD, setpoint=STEP, duration=DURATION, fidelity='rig')
