@@ -344,7 +344,20 @@ def test_realtime_nodes_stop_cleanly_on_sigint_mid_run():
         plant = popen_holding_stop_signals([str(PLANT_EXE), '--ros-args', '-p', 'mode:=realtime', '-p',
                                             'wait_subscribers:=1'], env=env, stdout=subprocess.PIPE,
                                            stderr=subprocess.STDOUT, text=True)
-        time.sleep(1.0 + 0.1 * round_)
+        # Mid-run: both nodes up (at load ~14 a fixed 1 s after the start landed in the imports,
+        # where node_entry ends a node at once, so the stop under test was not exercised), then
+        # moments from 0 to 0.5 s into the run. Their output is read meanwhile (a full pipe
+        # would block a node's log write).
+        lines, readers = {}, {}
+        for name, proc in (('plant', plant), ('controller', controller)):
+            lines[name] = []
+            readers[name] = threading.Thread(target=lambda p=proc, out=lines[name]: out.extend(p.stdout), daemon=True)
+            readers[name].start()
+        up = {'plant': 'plant up', 'controller': 'PD up'}
+        t0 = time.monotonic()
+        while not all(any(up[n] in ln for ln in list(lines[n])) for n in up) and time.monotonic() - t0 < 60:
+            time.sleep(0.01)
+        time.sleep(0.1 * round_)
         for proc in (plant, controller):
             proc.send_signal(signal.SIGINT)
         for name, proc in (('plant', plant), ('controller', controller)):
@@ -359,5 +372,7 @@ def test_realtime_nodes_stop_cleanly_on_sigint_mid_run():
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait(5)
-            out = proc.stdout.read()
-            assert proc.returncode == 0 and 'Traceback' not in out, f'{name}, round {round_}:\n{out[-2000:]}'
+            readers[name].join(10)          # to the end of its output
+            out = ''.join(lines[name])
+            assert any(up[name] in ln for ln in lines[name]), f'{name}, round {round_}: never up:\n{out[-2000:]}'
+            assert proc.returncode == 0 and 'Traceback' not in out, f'{name}, round {round_}:\n{out[-4000:]}'
