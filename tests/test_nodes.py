@@ -221,26 +221,39 @@ def feed(pub, voltage, seconds, period=0.005):
         time.sleep(period)
 
 
+def _stamp(msg):
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+
 def test_plant_applies_dac_quantization_and_saturates_at_5_volts(h):
+    # Waited for in the states published from each feed on, not read from the last one at its end:
+    # at load ~19 the probe's states lagged the feed (the last was still the previous command).
     node, pub, states = realtime_plant(h, command_timeout=0.2)
-    feed(pub, 3.0, 0.2)
+
+    def applied(voltage, seconds, expect):
+        n0 = len(states)
+        feed(pub, voltage, seconds)
+        return h.wait_for(lambda: any(expect(s) for s in states[n0:]), timeout=30)
     # 3.0 V / 4.8828125 mV = 614.4 -> code 614 -> 2.998046875 V
-    assert states[-1].voltage == 614 * LSB == 2.998046875
-    feed(pub, 9.0, 0.2)     # within the D/A range (+-10 V; beyond it a command is refused)
-    assert states[-1].voltage == 5.0 and states[-1].commanded_voltage == 9.0
-    feed(pub, -7.0, 0.2)
-    assert states[-1].voltage == -5.0
+    assert 614 * LSB == 2.998046875
+    assert applied(3.0, 0.2, lambda s: s.voltage == 2.998046875)
+    # 9 V is within the D/A range (+-10 V; beyond it a command is refused): saturated at 5 V.
+    assert applied(9.0, 0.2, lambda s: s.voltage == 5.0 and s.commanded_voltage == 9.0)
+    assert applied(-7.0, 0.2, lambda s: s.voltage == -5.0)
 
 
 def test_plant_drives_zero_volts_when_commands_stop_for_command_timeout(h):
     node, pub, states = realtime_plant(h, command_timeout=0.05)
+    n0 = len(states)
     feed(pub, 3.0, 0.3)
-    assert states[-1].voltage == 2.998046875 and not states[-1].command_timed_out
-    n = len(states)
-    time.sleep(0.3)
-    late = states[n + 15:]          # > 0.05 s after the last command at 200 Hz
-    assert len(late) > 10
-    assert all(s.voltage == 0.0 and s.command_timed_out for s in late)
+    t_last = time.time()             # system clock, like the plant's stamps
+    assert h.wait_for(lambda: any(s.voltage == 2.998046875 and not s.command_timed_out for s in states[n0:]))
+    # States stamped from 0.1 s after the last command on (> command_timeout + one period),
+    # waited for by their stamps, not counted from the probe's arrivals (which lag under load).
+    def late():
+        return [s for s in states if _stamp(s) > t_last + 0.1]
+    assert h.wait_for(lambda: len(late()) > 10, timeout=30)
+    assert all(s.voltage == 0.0 and s.command_timed_out for s in late())
 
 
 def test_plant_rejects_nan_and_inf_commands_without_integrating_them(h):
