@@ -152,7 +152,8 @@ class PDControllerNode(Node):
         # recorder starved on a loaded machine; a datagram lost) gets the rest only through this
         # writer's repairs, and a writer deleted first loses them for good (issue 17: the last
         # 109 commands of a lockstep run missing from its bag, although all 1501 were sent).
-        self.pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
+        if self.context.ok():       # (a context shut down first has no writer left to wait for)
+            self.pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
         self.direct_encoder.destroy()
         super().destroy_node()
 
