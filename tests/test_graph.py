@@ -30,10 +30,6 @@ def lockstep_bag(tmp_path_factory):
     return result
 
 
-# One rerun: this test failed now and then in full-suite runs for a cause not found yet (issue 17 is
-# open for it; the closing note of the stop that added this line lists what was seen). A failure
-# twice in a row still fails the suite.
-@pytest.mark.flaky(reruns=1)
 def test_lockstep_graph_records_complete_bag_that_meets_the_spec(lockstep_bag):
     assert lockstep_bag.returncodes == {'recorder': 0, 'controller': 0, 'plant': 0}
     data = load_run(lockstep_bag.bag_path)
@@ -71,10 +67,6 @@ def test_the_launcher_follows_the_run_through_the_graph_not_the_node_logs(lockst
     assert 'plant up' in plant_log and 'progress ' not in plant_log
 
 
-# One rerun: this test failed now and then in full-suite runs for a cause not found yet (issue 17 is
-# open for it; the closing note of the stop that added this line lists what was seen). A failure
-# twice in a row still fails the suite.
-@pytest.mark.flaky(reruns=1)
 def test_lockstep_graph_equals_offline_rig_simulation_sample_for_sample(lockstep_bag):
     data = load_run(lockstep_bag.bag_path)
     sim = simulate(load_params(), KP, KD, setpoint=STEP, duration=DURATION, fidelity='rig')
@@ -120,3 +112,17 @@ def test_flexcart_run_cli_reports_failed_node_in_one_line_and_exits_2(tmp_path):
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith('flexcart:')]
     assert len(lines) == 1 and 'controller failed' in lines[0] and 'tau' in lines[0]
     assert 'Traceback' not in proc.stderr
+
+
+def test_a_node_that_exits_is_reported_with_its_last_error_line_even_after_much_output(tmp_path):
+    """The launcher's report of a node that ended: its exit status and its last error line.
+
+    Issue 17: `flexcart run` reported "recorder: recorder: matched /clock" for a recorder whose
+    log went on to "recorder: closed ...": the launcher read the log the moment it saw the exit,
+    before its pump thread had written the last lines the process printed. Here the "recorder"
+    (a stand-in via node_wrappers) prints 50,000 lines and then its error and exits 3 at once."""
+    script = 'yes "recorder: busy" | head -n 50000; echo "recorder: error: the disk is on fire"; exit 3'
+    result = run_graph(KP, KD, STEP, 1.0, mode='lockstep', bag=tmp_path / 'run', progress=False,
+                       log_dir=tmp_path / 'logs', node_wrappers={'recorder': ['sh', '-c', script, 'sh']})
+    assert not result.ok and result.failed == 'recorder'
+    assert result.message.startswith('exited with status 3: recorder: error: the disk is on fire'), result.message

@@ -193,9 +193,10 @@ def test_controller_commands_zero_volts_after_encoder_timeout(h):
         time.sleep(0.005)
     n_fed = len(commands)
     assert any(c.voltage == pytest.approx(0.2) for c in commands[:n_fed])   # 20 * 0.01
-    time.sleep(0.3)
-    late = commands[n_fed + 15:]     # > 0.05 s after the last sample at 200 Hz
-    assert len(late) > 10
+    # Commands from 15 ticks (> 0.05 s at 200 Hz) after the last sample on: waited for, not
+    # timed (at load ~15 the executor thread of this process got < 25 ticks in 0.3 s).
+    assert h.wait_for(lambda: len(commands) > n_fed + 25, timeout=30)
+    late = commands[n_fed + 15:]
     assert all(c.voltage == 0.0 for c in late)
     assert node.encoder_lost
 
@@ -220,26 +221,39 @@ def feed(pub, voltage, seconds, period=0.005):
         time.sleep(period)
 
 
+def _stamp(msg):
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+
 def test_plant_applies_dac_quantization_and_saturates_at_5_volts(h):
+    # Waited for in the states published from each feed on, not read from the last one at its end:
+    # at load ~19 the probe's states lagged the feed (the last was still the previous command).
     node, pub, states = realtime_plant(h, command_timeout=0.2)
-    feed(pub, 3.0, 0.2)
+
+    def applied(voltage, seconds, expect):
+        n0 = len(states)
+        feed(pub, voltage, seconds)
+        return h.wait_for(lambda: any(expect(s) for s in states[n0:]), timeout=30)
     # 3.0 V / 4.8828125 mV = 614.4 -> code 614 -> 2.998046875 V
-    assert states[-1].voltage == 614 * LSB == 2.998046875
-    feed(pub, 9.0, 0.2)     # within the D/A range (+-10 V; beyond it a command is refused)
-    assert states[-1].voltage == 5.0 and states[-1].commanded_voltage == 9.0
-    feed(pub, -7.0, 0.2)
-    assert states[-1].voltage == -5.0
+    assert 614 * LSB == 2.998046875
+    assert applied(3.0, 0.2, lambda s: s.voltage == 2.998046875)
+    # 9 V is within the D/A range (+-10 V; beyond it a command is refused): saturated at 5 V.
+    assert applied(9.0, 0.2, lambda s: s.voltage == 5.0 and s.commanded_voltage == 9.0)
+    assert applied(-7.0, 0.2, lambda s: s.voltage == -5.0)
 
 
 def test_plant_drives_zero_volts_when_commands_stop_for_command_timeout(h):
     node, pub, states = realtime_plant(h, command_timeout=0.05)
+    n0 = len(states)
     feed(pub, 3.0, 0.3)
-    assert states[-1].voltage == 2.998046875 and not states[-1].command_timed_out
-    n = len(states)
-    time.sleep(0.3)
-    late = states[n + 15:]          # > 0.05 s after the last command at 200 Hz
-    assert len(late) > 10
-    assert all(s.voltage == 0.0 and s.command_timed_out for s in late)
+    t_last = time.time()             # system clock, like the plant's stamps
+    assert h.wait_for(lambda: any(s.voltage == 2.998046875 and not s.command_timed_out for s in states[n0:]))
+    # States stamped from 0.1 s after the last command on (> command_timeout + one period),
+    # waited for by their stamps, not counted from the probe's arrivals (which lag under load).
+    def late():
+        return [s for s in states if _stamp(s) > t_last + 0.1]
+    assert h.wait_for(lambda: len(late()) > 10, timeout=30)
+    assert all(s.voltage == 0.0 and s.command_timed_out for s in late())
 
 
 def test_plant_rejects_nan_and_inf_commands_without_integrating_them(h):
@@ -302,6 +316,27 @@ def test_plant_lockstep_applies_each_command_for_two_steps_and_waits_for_it(h):
     pub.publish(command_msg(-1.0, 2))
     assert h.wait_for(lambda: len(states) == 5)
     assert states[3].commanded_voltage == -1.0
+
+
+def test_plant_lockstep_run_ends_when_its_last_sample_is_answered(h):
+    """The last sample (4 of a 4 ms run, a controller tick) waits for its answer like every other.
+
+    Issue 17: the plant ended at that sample's publish, so its final progress line (on which the
+    launcher stops the controller) could come before the controller had answered it, and the bag
+    then lacked that answer now and then."""
+    node = h.add(PlantNode(context=h.ctx, parameter_overrides=[P('mode', 'lockstep'), P('duration', 0.004)]))
+    encoders = h.listen(EncoderCounts, 'encoder')
+    pub = h.publisher(MotorCommand, 'motor_command')
+    h.start()
+    for k in (0, 2):
+        assert h.wait_for(lambda: any(e.sample == k for e in encoders))
+        pub.publish(command_msg(1.0, k))
+    assert h.wait_for(lambda: any(e.sample == 4 for e in encoders))
+    time.sleep(0.1)
+    assert not node.finished.done()                          # waits for the answer to sample 4
+    pub.publish(command_msg(1.0, 4))
+    assert h.wait_for(lambda: node.finished.done())
+    assert node.rig.sample == 4 and node.finished.result() == 0
 
 
 @pytest.mark.parametrize('arg,name', [('masses:=[0.96, -1.0]', 'masses'), ('rate:=-5.0', 'rate'),

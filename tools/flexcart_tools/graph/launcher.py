@@ -16,8 +16,12 @@ follows the plant's progress and, with a recorder, the recorder reported that it
 controller's motor_command (which the plant cannot see; discovery can take seconds on a loaded
 machine, and a realtime run would otherwise miss its first commands in the bag).
 The plant ends the run itself after `duration` (lockstep and realtime); at its last sample
-(PlantProgress.finished) the controller and the recorder get SIGINT (then SIGTERM, then SIGKILL
-if they do not go). A node that dies mid-run: safe_stop.py.
+(PlantProgress.finished, in lockstep after the controller's answer to it) the controller gets
+SIGINT, and the recorder once the plant and the controller are gone (each then SIGTERM, then
+SIGKILL if it does not go). Writers before their reader: the plant and the controller wait at
+their end until their readers acknowledged what they sent, and a recorder that is behind (a
+loaded machine) gets what it still lacks only from writers that still exist (issue 17).
+A node that dies mid-run: safe_stop.py.
 """
 from __future__ import annotations
 
@@ -308,16 +312,15 @@ class _GraphRun:
         ending = False
         while (code := plant.poll()) is None:
             if not ending and watch.finished.is_set():
-                # The plant's last sample is out (its final progress message comes after its
-                # last publish; publishing is synchronous): the controller has nothing left to
-                # answer, and the recorder drains until nothing has arrived for a while, so
-                # both start stopping now, beside the plant's own wait for acknowledgements (the
-                # watcher has acknowledged this message: it reported it).
+                # The run is over (the final progress message comes after the last sample's
+                # publish, and in lockstep after the controller's answer to it): the controller
+                # has nothing left to answer, so it starts stopping now, beside the plant's own
+                # wait for acknowledgements. Not the recorder: it records until the writers are
+                # gone (_stop_all).
                 ending = True
-                for name in ('controller', 'recorder'):
-                    if name in self.procs:
-                        self.procs[name].sample_cpu()
-                        self.procs[name].interrupt()
+                if 'controller' in self.procs:
+                    self.procs['controller'].sample_cpu()
+                    self.procs['controller'].interrupt()
                 self.watcher.interrupt()     # it reported all there is to follow
             for name in ('controller', 'recorder'):
                 if not ending and name in self.procs and self.procs[name].poll() is not None:
@@ -348,29 +351,22 @@ class _GraphRun:
             self.fault.update(node='plant', how=describe_exit(code), detected_unix_ns=time.time_ns())
 
     def _stop_all(self) -> None:
-        # Plant first (it may still run on an abort; it sends the run's last messages and waits
-        # for their acknowledgement), then the controller, the recorder and the watcher together:
-        # nothing the recorder must have comes after the plant's last sample (in realtime the
-        # controller goes on commanding 0 V into the void), and the recorder drains what it was
-        # sent before it closes the bag.
-        if 'plant' in self.procs:
-            self.procs['plant'].sample_cpu()
-            self.codes['plant'] = self.procs['plant'].stop()
-            self.gone['plant'] = time.monotonic()
-        rest = [name for name in ('controller', 'recorder') if name in self.procs]
-        for name in rest:
-            self.procs[name].sample_cpu()
-
-        def stop_one(name):
-            self.codes[name] = self.procs[name].stop()
-            self.gone[name] = time.monotonic()
-        stoppers = [threading.Thread(target=stop_one, args=(name,)) for name in rest]
-        if self.watcher is not None:
-            stoppers.append(threading.Thread(target=self.watcher.stop))
-        for t in stoppers:
-            t.start()
-        for t in stoppers:
-            t.join()
+        # Writers first, their reader last: the plant (it may still run on an abort; it sends the
+        # run's last messages and waits for their acknowledgement), then the controller (it waits
+        # for its commands' acknowledgement too), then the recorder, which drains what it was
+        # sent and closes the bag. Stopped together, a recorder that was behind (a loaded machine)
+        # lost the tail of what the controller had sent: the controller's writer was gone before
+        # it had repaired it (issue 17). The watcher goes beside them.
+        watcher = threading.Thread(target=self.watcher.stop) if self.watcher is not None else None
+        if watcher is not None:
+            watcher.start()
+        for name in ('plant', 'controller', 'recorder'):
+            if name in self.procs:
+                self.procs[name].sample_cpu()
+                self.codes[name] = self.procs[name].stop()
+                self.gone[name] = time.monotonic()
+        if watcher is not None:
+            watcher.join()
 
     def _result(self, t_gone: float) -> RunResult:
         if self.failed is None:
