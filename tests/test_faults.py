@@ -231,7 +231,7 @@ def test_commands_a_stalled_recorder_lacks_when_the_controller_stops_still_reach
     writer goes, so it is still there to repair.
     """
     bag = tmp_path / 'bag'
-    recorder = subprocess.Popen([sys.executable, '-m', 'flexcart_tools.recorder', '--bag', str(bag),
+    recorder = subprocess.Popen([sys.executable, '-m', 'flexcart_recorder.recorder', '--bag', str(bag),
                                  '--topics', 'motor_command'], env=_env(), stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, text=True)
     controller = None
