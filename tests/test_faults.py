@@ -323,10 +323,6 @@ def test_two_graphs_on_one_domain_in_different_namespaces_do_not_cross_talk(tmp_
         assert abs(y - setpoint) < 0.1 * abs(setpoint)
 
 
-# One rerun: this test failed now and then in full-suite runs for a cause not found yet (issue 17 is
-# open for it; the closing note of the stop that added this line lists what was seen). A failure
-# twice in a row still fails the suite.
-@pytest.mark.flaky(reruns=1)
 def test_realtime_nodes_stop_cleanly_on_sigint_mid_run():
     """Ctrl-C lands while the nodes publish at 1 kHz / 500 Hz: exit code 0 and no traceback.
     With rclpy's signal handler (it shuts the context down from inside the handler) 6 of 36
