@@ -196,3 +196,13 @@ def test_no_function_is_over_80_lines():
                 if n > MAX_FUNCTION_LINES:
                     long[f'{path.relative_to(ROOT)}:{node.name}'] = n
     assert not long, long
+
+
+def test_the_controller_node_imports_neither_numpy_nor_scipy():
+    """A controller meant for a real rig starts fast: its module needs rclpy, the messages and the
+    core's PD law, not the numerics stack (issue 17: the nodes import only what they use)."""
+    script = ('import sys, flexcart_controller.pd_node\n'
+              'print(sorted(m for m in sys.modules if m.split(".")[0] in ("numpy", "scipy", "flexcart_plant")))')
+    out = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == '[]'

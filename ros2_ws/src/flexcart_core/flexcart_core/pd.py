@@ -33,15 +33,13 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 PD_FORMS = ('filtered-derivative', 'filtered-pd')
 DERIVATIVE_ON = ('error', 'measurement')
 DEFAULT_TAU = 0.005          # s, the seed's 1/200 s derivative filter
 
 
 def controller_coefficients(kp: float, kd: float, tau: float = DEFAULT_TAU,
-                            form: str = 'filtered-derivative') -> tuple[np.ndarray, np.ndarray]:
+                            form: str = 'filtered-derivative') -> tuple:
     """(num, den) of the continuous C(s), highest power first:
     'filtered-derivative' ((Kp tau + Kd) s + Kp)/(tau s + 1), 'filtered-pd' (Kd s + Kp)/(tau s + 1).
 
@@ -50,6 +48,7 @@ def controller_coefficients(kp: float, kd: float, tau: float = DEFAULT_TAU,
         raise ValueError(f'unknown PD form {form!r} (choose from {", ".join(PD_FORMS)})')
     if not (math.isfinite(tau) and tau >= 0.0):
         raise ValueError(f'tau must be a finite number >= 0, got {tau}')
+    import numpy as np    # here, not at the top: the controller node imports this module and needs no numpy
     s_coefficient = kp * tau + kd if form == 'filtered-derivative' else kd
     num = np.array([s_coefficient, kp], dtype=float)
     den = np.array([tau, 1.0], dtype=float)

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from .params import RigParams
 
 
@@ -70,12 +68,14 @@ def encoder_count(displacement: float, resolution: float, bits: int, noise: floa
 
 def wrap_counts(counts, bits: int):
     """Signed wrap of a counter of `bits` bits: into [-2^(bits-1), 2^(bits-1))."""
+    import numpy as np
     half = 1 << (bits - 1)
     return (np.asarray(counts, dtype=np.int64) + half) % (1 << bits) - half
 
 
-def position_to_counts(displacement, params: RigParams, noise=0.0) -> np.ndarray:
+def position_to_counts(displacement, params: RigParams, noise=0.0):
     """encoder_count of every displacement (m) of an array (noise broadcast against it), int64."""
+    import numpy as np
     d, jitter = np.broadcast_arrays(np.asarray(displacement, dtype=float), np.asarray(noise, dtype=float))
     res, bits = params.encoder_resolution, params.encoder_bits
     counts = [encoder_count(float(a), res, bits, float(b)) for a, b in zip(d.ravel(), jitter.ravel())]
@@ -85,8 +85,9 @@ def position_to_counts(displacement, params: RigParams, noise=0.0) -> np.ndarray
 def position_from_counts(counts, resolution: float, origin=0.0):
     """Displacement in metres for encoder counts: counts * resolution (plus `origin`, the start-up
     position, if known). A float for a scalar count, an ndarray for an array of counts."""
-    if isinstance(counts, (int, np.integer)):      # the nodes' per-sample path: no array
+    if isinstance(counts, int):      # the nodes' per-sample path: no array
         return float(counts * resolution + origin)
+    import numpy as np
     pos = np.asarray(counts) * resolution + origin
     return float(pos) if pos.ndim == 0 else pos
 
