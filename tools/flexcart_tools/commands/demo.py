@@ -122,7 +122,7 @@ ROWS = [('RiseTime (s)', lambda s: s['lin']['stepinfo']['RiseTime'], lambda s: s
         ('SettlingTime (s)', lambda s: s['lin']['stepinfo']['SettlingTime'],
          lambda s: s['rec']['stepinfo']['SettlingTime']),
         ('Overshoot (%)', lambda s: s['lin']['stepinfo']['Overshoot'], lambda s: s['rec']['stepinfo']['Overshoot']),
-        ('SSE (% of step)', lambda s: 100 * s['lin']['sse'], lambda s: 100 * abs(s['rec']['sse'])),
+        ('SSE (% of step)', lambda s: 100 * abs(s['lin']['sse']), lambda s: 100 * abs(s['rec']['sse'])),
         ('peak command (V)', lambda s: s['lin']['peak_command'], lambda s: s['rec']['peaks'].get('command')),
         ('peak motor voltage (V)', lambda s: s['lin']['peak_voltage'], lambda s: s['rec']['peaks']['voltage']),
         ('peak current (A)', lambda s: s['lin']['peak_current'], lambda s: s['rec']['peaks']['current']),
