@@ -68,6 +68,19 @@ class Browser:
             self.proc.wait(timeout=20)
 
 
+LOADED = "return document.readyState === 'complete' && [...document.images].every(i => i.complete);"
+
+
+def wait_until_loaded(browser, bound: float = 60.0) -> None:
+    """Until the page is parsed and every image decoded (bounded: a wait, not a speed check).
+    Chromedriver's navigation returned before a 1.6 MB page of inline images was parsed in two
+    runs on a loaded machine: the script then saw 7 and 9 of its 14 images."""
+    deadline = time.monotonic() + bound
+    while not browser.call('POST', '/execute/sync', {'script': LOADED, 'args': []}):
+        assert time.monotonic() < deadline, f'the page did not finish loading within {bound:g} s'
+        time.sleep(0.1)
+
+
 @pytest.fixture(scope='module')
 def browser():
     b = Browser()
@@ -101,6 +114,7 @@ def test_report_in_chromium_loads_offline_with_mathml_and_the_counts_of_flexcart
     page = (out / report.REPORT_NAME).resolve()
     browser.call('POST', '/se/log', {'type': 'performance'})       # drop what came before
     browser.call('POST', '/url', {'url': page.as_uri()})
+    wait_until_loaded(browser)
     facts = browser.call('POST', '/execute/sync', {'script': PAGE_FACTS, 'args': []})
     log = browser.call('POST', '/se/log', {'type': 'performance'})
     urls = [m['params']['request']['url'] for m in (json.loads(e['message'])['message'] for e in log)
