@@ -39,6 +39,8 @@ def test_lockstep_graph_records_complete_bag_that_meets_the_spec(lockstep_bag):
     # on a loaded machine) is published again and answered again; load_run keeps one of each.
     extra = data.samples['/encoder'] - n
     assert 0 <= extra <= 10
+    # diagnostics: each node's report every second of wall time, and its final one
+    assert data.samples.pop('/diagnostics') >= 2
     assert data.samples == {'/encoder': n + extra, '/plant_state': n, '/motor_command': n // 2 + 1 + extra,
                             '/clock': n // 2 + 1}
     assert np.array_equal(data.encoder['sample'], np.arange(n))

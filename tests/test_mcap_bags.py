@@ -26,7 +26,8 @@ MSG_SRC = ROOT / 'ros2_ws' / 'src' / 'flexcart_msgs' / 'msg'
 KP, KD, STEP, DURATION = 20.0, 1.0, 0.01, 1.5
 RES = 2.275e-5
 TOPICS = {'/encoder': 'flexcart_msgs/msg/EncoderCounts', '/plant_state': 'flexcart_msgs/msg/PlantState',
-          '/motor_command': 'flexcart_msgs/msg/MotorCommand', '/clock': 'rosgraph_msgs/msg/Clock'}
+          '/motor_command': 'flexcart_msgs/msg/MotorCommand', '/clock': 'rosgraph_msgs/msg/Clock',
+          '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
 
 
 def _env():
@@ -103,17 +104,18 @@ def _type_hashes():
     """Type hashes as the middleware reports them for live publishers (rclpy graph API)."""
     import rclpy
     from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
+    from diagnostic_msgs.msg import DiagnosticArray
     from rosgraph_msgs.msg import Clock
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node('hash_probe', context=ctx)
     try:
         for cls, name in ((EncoderCounts, 'probe_e'), (PlantState, 'probe_s'), (MotorCommand, 'probe_c'),
-                          (Clock, 'probe_k')):
+                          (Clock, 'probe_k'), (DiagnosticArray, 'probe_d')):
             node.create_publisher(cls, name, 1)
         out = {}
         for name, msgtype in (('probe_e', 'EncoderCounts'), ('probe_s', 'PlantState'), ('probe_c', 'MotorCommand'),
-                              ('probe_k', 'Clock')):
+                              ('probe_k', 'Clock'), ('probe_d', 'DiagnosticArray')):
             info = node.get_publishers_info_by_topic('/' + name)
             out[msgtype] = str(info[0].topic_type_hash)
         return out
@@ -141,7 +143,13 @@ def test_mcap_bag_carries_rosbag2_jazzy_metadata(mcap_run):
         assert qos and all(q['reliability'] == 'reliable' and q['durability'] == 'volatile' for q in qos)
         assert set(qos[0]) == {'history', 'depth', 'reliability', 'durability', 'deadline', 'lifespan', 'liveliness',
                                'liveliness_lease_duration', 'avoid_ros_namespace_conventions'}
-        if topic != '/clock':   # the .msg text verbatim (comments kept), then its dependencies
+        if topic == '/diagnostics':   # common_interfaces' .msg text, then its dependencies
+            text = schema.data.decode()
+            own = (Path(sys.prefix) / 'share' / 'diagnostic_msgs' / 'msg' / 'DiagnosticArray.msg').read_text()
+            assert text.startswith(own)
+            assert '\n' + '=' * 80 + '\nMSG: diagnostic_msgs/DiagnosticStatus\n' in text
+            assert '\n' + '=' * 80 + '\nMSG: diagnostic_msgs/KeyValue\n' in text
+        elif topic != '/clock':   # the .msg text verbatim (comments kept), then its dependencies
             text = schema.data.decode()
             own = (MSG_SRC / (TOPICS[topic].rsplit('/', 1)[1] + '.msg')).read_text()
             assert text.startswith(own)

@@ -135,6 +135,28 @@ def safety_report(data) -> dict:
     return out
 
 
+def deadline_report(data, until: float | None = None) -> dict:
+    """The nodes' deadline misses from the bag's diagnostics (their last report: the run's
+    totals, the counters being cumulative), per node: {counter: count}, the scheduling its process
+    got ('scheduling', realtime only), how many reports warned and the time of the last ('t').
+    until (s, bag time): only the reports stamped up to then. Empty for a bag without them."""
+    out = {}
+    for status in data.diagnostics:
+        if until is not None and status['t'] > until:
+            continue
+        node = status['name'].split(':')[0]
+        entry = out.setdefault(node, {'reports': 0, 'warnings': 0})
+        entry['reports'] += 1
+        entry['warnings'] += int(status['level'] > 0)
+        entry['t'] = status['t']
+        for key, value in status['values'].items():
+            try:
+                entry[key] = int(value)
+            except ValueError:
+                entry[key] = value
+    return out
+
+
 def linear_prediction(data, setpoint: float, params):
     """The continuous linear loop for the bag's gains (flexcart_core.simulate), or None."""
     from flexcart_core.simulate import simulate

@@ -25,6 +25,7 @@ ENCODER = 'flexcart_msgs/msg/EncoderCounts'
 COMMAND = 'flexcart_msgs/msg/MotorCommand'
 STATE = 'flexcart_msgs/msg/PlantState'
 CLOCK = 'rosgraph_msgs/msg/Clock'
+DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
 NEEDED = {ENCODER: 'encoder', STATE: 'plant_state', COMMAND: 'motor_command'}
 
 
@@ -40,6 +41,8 @@ class RunData:
     current, voltage, power, commanded_voltage, timed_out, rejected, foreign, implausible,
     command_sample, command_age (T,), at_end_stop (T, N);
     command: t, sample, voltage (C,). Sorted by sample, duplicates (re-published samples) dropped.
+    diagnostics: the nodes' DiagnosticStatus messages in bag order, each a dict t (s), name,
+    level, message, values ({key: text}); empty for bags recorded before the nodes had them.
     """
     path: Path
     meta: dict
@@ -49,6 +52,7 @@ class RunData:
     command: dict
     complete: bool                    # the recorder closed the bag
     problems: list = field(default_factory=list)
+    diagnostics: list = field(default_factory=list)
 
     def meta_float(self, key: str, default=None):
         try:
@@ -239,6 +243,10 @@ def load_run(path, need=tuple(NEEDED)) -> RunData:
         command = {k: (v[idx] if isinstance(v, np.ndarray) else v) for k, v in command.items()}
     complete = meta.get('recording') == 'complete'
     data = RunData(path, meta, samples, encoder, state, command, complete, list(problems))
+    try:
+        data.diagnostics = decode_diagnostics(raws.get(DIAGNOSTICS) or [])
+    except (ValueError, IndexError, KeyError, AssertionError) as exc:
+        data.problems.append(f'diagnostics do not decode as diagnostic_msgs/DiagnosticArray ({exc})')
     _relative_times(data)
     _find_problems(data)
     return data
@@ -291,6 +299,8 @@ def _read_mcap(path: Path, files: list[Path]):
         samples[ch.topic] = s.count(cid)
         if msgtype in NEEDED and samples[ch.topic]:
             raws[msgtype] = s.matrix(cid)
+        elif msgtype == DIAGNOSTICS and samples[ch.topic]:
+            raws[msgtype] = s.messages(cid)
     if not s.complete:
         lost = s.size - s.data_end
         problems.append(f'the MCAP file {files[0].name} has no index (the recorder was killed or could not '
@@ -335,6 +345,27 @@ def _relative_times(data: RunData) -> None:
     for part in (data.state, data.encoder, data.command):
         if part is not None:
             part['t'] = (part['stamp'] - t0) * 1e-9
+    for status in data.diagnostics:
+        status['t'] = (status.pop('stamp') - t0) * 1e-9
+
+
+def decode_diagnostics(raws: list[bytes]) -> list[dict]:
+    """DiagnosticArray messages (a few per second: deserialized one by one with rosbags) as one
+    dict per DiagnosticStatus: stamp (ns), name, level (0 OK, 1 WARN, 2 ERROR, 3 STALE), message,
+    values."""
+    if not raws:
+        return []
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_JAZZY)
+    out = []
+    for raw in raws:
+        msg = store.deserialize_cdr(bytes(raw), DIAGNOSTICS)
+        stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        for st in msg.status:
+            level = st.level if isinstance(st.level, int) else int.from_bytes(bytes(st.level), 'little')
+            out.append({'stamp': stamp, 'name': st.name, 'level': int(level), 'message': st.message,
+                        'values': {kv.key: kv.value for kv in st.values}})
+    return out
 
 
 def _find_problems(data: RunData) -> None:

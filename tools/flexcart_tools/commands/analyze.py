@@ -43,9 +43,18 @@ def print_safety(report: dict) -> None:
               + f'; carts at rest (< {1e3 * REST_SPEED:g} mm/s) at {at(f["at_rest_at"])}')
 
 
+def print_deadlines(report: dict) -> None:
+    """One line per node: its deadline-miss counters (totals of the run) and its scheduling."""
+    for node, entry in sorted(report.items()):
+        counts = [f'{v} {k.replace("_", " ")}' for k, v in entry.items()
+                  if k not in ('reports', 'warnings', 'scheduling', 't') and isinstance(v, int)]
+        print(f'deadlines {node}: ' + (', '.join(counts) or 'none counted')
+              + (f'  [{entry["scheduling"]}]' if 'scheduling' in entry else ''))
+
+
 def run(args) -> int:
     from flexcart_core.params import load_params
-    from ..analysis import analyze_run, implausible_reasons, linear_prediction, safety_report
+    from ..analysis import analyze_run, deadline_report, implausible_reasons, linear_prediction, safety_report
     from ..bags import load_run
     from ..plots.signals import write_run_figure
     from .common import print_json
@@ -63,6 +72,7 @@ def run(args) -> int:
         raise FlexcartError(f'bag {data.path} is implausible, no figures: ' + '; '.join(reasons))
     summary = analyze_run(data, setpoint, params)
     summary['safety'] = safety_report(data)
+    summary['deadlines'] = deadline_report(data)
     figures = []
     if args.out:
         prediction = linear_prediction(data, setpoint, params)
@@ -87,6 +97,7 @@ def run(args) -> int:
     print(f'peaks: |V| {pk["voltage"]:.3f} V  |I| {pk["current"]:.3f} A  |P| {pk["power"]:.3f} W'
           + (f'  |command| {pk["command"]:.3f} V' if 'command' in pk else ''))
     print_safety(summary['safety'])
+    print_deadlines(summary['deadlines'])
     for f in figures:
         print(f'figure: {f}')
     return 0

@@ -38,9 +38,11 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from flexcart_msgs.msg import EncoderCounts, MotorCommand
 
+from flexcart_runtime.diagnostics import DeadlineDiagnostics
 from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
 from flexcart_runtime.node_main import run_node
-from flexcart_runtime.node_params import NodeConfigError, accept_integers_for_doubles, declare_checked
+from flexcart_runtime.node_params import (NodeConfigError, accept_integers_for_doubles, declare_checked,
+                                          declare_realtime_parameters)
 from flexcart_runtime.ratelog import RateLimitedLog
 
 from flexcart_core.params import load_params
@@ -99,6 +101,8 @@ class PDControllerNode(Node):
         self.tick_t0 = None                # realtime: time.monotonic() of tick 0
         self.ticks = 0                     # realtime: index of the next tick
         self.skipped_ticks = 0             # realtime: ticks not run because the node was late
+        self.late_ticks = 0                # realtime: ticks run more than half a period after due
+        self.timed_out_ticks = 0           # realtime: ticks at 0 V, no sample for encoder_timeout
         self.refusals = RateLimitedLog(self.get_logger())
         self.rejected = 0                  # EncoderCounts refused (wrong number of carts, implausible)
         self.implausible = 0               # of which implausible (jump, beyond the travel, bad stamp)
@@ -123,6 +127,8 @@ class PDControllerNode(Node):
             self.timer = self.create_timer(1.0 / self.rate, self._on_timer, clock=self.wall)
         else:
             self.timer = self.create_timer(0.005, self._flush_deferred, clock=self.wall)
+        # Deadline misses on `diagnostics` every second (and the totals at the end): a bag shows them.
+        self.diagnostics = DeadlineDiagnostics(self, self.deadline_misses, self._diagnostics_stamp_ns)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(
             f'PD up: kp {self.kp:g} V/m, kd {self.kd:g} V*s/m, tau {self.tau:g} s, {self.pd_form}, '
@@ -136,9 +142,21 @@ class PDControllerNode(Node):
         # writer's repairs, and a writer deleted first loses them for good (issue 17: the last
         # 109 commands of a lockstep run missing from its bag, although all 1501 were sent).
         if self.context.ok():       # (a context shut down first has no writer left to wait for)
+            self.diagnostics.finish()
             self.pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
         self.direct_encoder.destroy()
         super().destroy_node()
+
+    def deadline_misses(self) -> dict:
+        """The controller's missed deadlines so far (cumulative, realtime): ticks skipped because
+        the node was late, ticks run late, ticks without a fresh sample (no command sent), ticks
+        at 0 V for want of samples."""
+        return {'skipped_ticks': self.skipped_ticks, 'late_ticks': self.late_ticks,
+                'stale_sample_ticks': self.stale_ticks, 'timed_out_ticks': self.timed_out_ticks}
+
+    def _diagnostics_stamp_ns(self) -> int:
+        # The node's time: sim time (from /clock) in lockstep, the system clock in realtime.
+        return time.time_ns() if self.mode == 'realtime' else self.get_clock().now().nanoseconds
 
     # ---------------------------------------------------------------- parameters
     def _declare(self, name, default, description, **kwargs):
@@ -197,6 +215,7 @@ class PDControllerNode(Node):
             reason = self._implausible_parameter(name, value)
             if reason:
                 raise NodeConfigError(f'parameter {name}: {reason}')
+        declare_realtime_parameters(self, self.mode)
         if self.mode == 'realtime' and self.get_parameter('use_sim_time').value:
             raise NodeConfigError('parameter use_sim_time: must be false in realtime (the ticks and the '
                                   'command stamps follow the wall clock; no /clock is published)')
@@ -407,6 +426,8 @@ class PDControllerNode(Node):
             return
         if index > self.ticks:
             self.skipped_ticks += index - self.ticks
+        if now - (self.tick_t0 + index / self.rate) > 0.5 / self.rate:
+            self.late_ticks += 1
         self.ticks = index + 1
         self._tick()
 
@@ -419,6 +440,8 @@ class PDControllerNode(Node):
         age_ns = None if self.latest_wall is None else now_ns - self.latest_stamp_ns
         stale = age_ns is None or age_ns > self.encoder_timeout * 1e9
         if stale:
+            if self.latest_wall is not None:
+                self.timed_out_ticks += 1      # (not before the first sample: nothing was late yet)
             if not self.encoder_lost:
                 self.get_logger().warning(
                     f'no encoder sample for {self.encoder_timeout:g} s: commanding 0 V')

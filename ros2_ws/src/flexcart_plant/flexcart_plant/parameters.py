@@ -14,7 +14,7 @@ from rclpy.parameter import Parameter
 
 from flexcart_core.params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
 from flexcart_core.pd import controller_divisor
-from flexcart_runtime.node_params import NodeConfigError, declare_checked
+from flexcart_runtime.node_params import NodeConfigError, declare_checked, declare_realtime_parameters
 
 MODES = ('lockstep', 'realtime')
 
@@ -123,6 +123,7 @@ def declare_plant_parameters(node) -> None:
     if node.owner_timeout < node.command_timeout:
         raise NodeConfigError(f'parameter owner_timeout: must be >= command_timeout '
                               f'({node.command_timeout:g} s), got {node.owner_timeout:g}')
+    declare_realtime_parameters(node, node.mode)
     if node.mode == 'realtime' and node.get_parameter('use_sim_time').value:
         raise NodeConfigError('parameter use_sim_time: must be false in realtime (the samples follow '
                               'the wall clock; sim time is what the plant publishes in lockstep)')

@@ -56,6 +56,7 @@ from rclpy.task import Future
 from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantProgress, PlantState
 from rosgraph_msgs.msg import Clock
 
+from flexcart_runtime.diagnostics import DeadlineDiagnostics
 from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
 from flexcart_runtime.node_main import run_node
 from flexcart_runtime.node_params import NodeConfigError
@@ -98,6 +99,10 @@ class PlantNode(Node):
         self.rig = Rig(p, dt=self.dt, initial_position=initial, encoder_noise=self.encoder_noise,
                        rng_seed=self.rng_seed)
         self.drop_rng = np.random.default_rng(self.rng_seed + 7919)
+        # One step of a throwaway rig: what numpy and its BLAS allocate on first use is allocated
+        # now, before the memory is locked, not at sample 1 (measured there: 0.8 ms, and 9 ms when
+        # locked memory was faulted in whole).
+        Rig(p, dt=self.dt, initial_position=initial).step(1.0)
         self.n_steps_total = int(round(self.duration * self.rate)) if self.duration > 0 else 0
 
         self.pub_encoder = self.create_publisher(EncoderCounts, 'encoder', DATA_QOS)
@@ -109,32 +114,14 @@ class PlantNode(Node):
         self.sub_command = self.create_subscription(MotorCommand, 'motor_command', self._on_command,
                                                     COMMAND_QOS)
         self.direct_command = DirectWait(self, self.sub_command)
-        # The end-stop solver's import (~0.2 s), off the start-up path but long before a cart can
-        # reach a stop; a contact before it is done waits for it (the import lock).
-        threading.Thread(target=event_root_finder, name='import end-stop solver', daemon=True).start()
+        # The end-stop solver's import (~0.2 s), beside discovery, off the start-up path. Sample 0
+        # waits for it (_start): the import holds the interpreter, and in realtime a stall of the
+        # first samples (measured: 90 ms, 94 samples skipped) would be the run's worst deadline miss.
+        self.solver_import = threading.Thread(target=event_root_finder, name='import end-stop solver',
+                                              daemon=True)
+        self.solver_import.start()
 
-        # Command state.
-        self.command = 0.0                 # last accepted command (V), before D/A
-        self.command_stamp_ns = None       # its header stamp (ns): its age is judged by it
-        self.command_sample = -1           # its MotorCommand.sample
-        self.timed_out = True              # amplifier held at 0 V (no command yet)
-        # Safety (see _check_command): refused commands, by reason, logged rate-limited.
-        self.refusals = RateLimitedLog(self.get_logger())
-        self.foreign = 0                   # refused: another source owns the motor
-        self.implausible = 0               # refused: NaN/inf, beyond the D/A range, bad stamp
-        self.owner = None                  # the source (MotorCommand.header.frame_id) owning the motor
-        self.owner_heard = 0.0             # time.monotonic() of the owner's last accepted command
-        self.start_ns = time.time_ns()     # realtime: commands stamped before this are refused
-        # Source token in EncoderCounts.header.frame_id: a controller follows one plant.
-        self.source_id = f'{self.get_fully_qualified_name()}#{os.getpid()}-{uuid.uuid4().hex[:8]}'
-        self._applied_stamp_ns = None      # command applied over the last step (PlantState)
-        self._applied_sample = -1
-        self.dropped = 0                   # encoder samples not published (drop_probability)
-        self.overruns = 0                  # realtime samples skipped after a stall (> MAX_CATCH_UP late)
-        self.last_published_counts = None  # what the controller saw last (lockstep drop = hold)
-        # Counts of the last d + 1 samples (one entry per sample): [0] is sample k - d.
-        self.counts_history = collections.deque(maxlen=self.encoder_delay_samples + 1)
-
+        self._init_run_state()
         self._step_ns = None               # realtime: system time of the sample being stepped
         self.started = False
         self.finished: Future = Future()
@@ -156,15 +143,56 @@ class PlantNode(Node):
                                            clock=RclpyClock(clock_type=ClockType.STEADY_TIME))
         else:
             self.timer = self.create_timer(min(self.republish_period, 0.01), self._on_lockstep_watchdog)
+        # Deadline misses on `diagnostics` every second (and the totals at the end): a bag shows them.
+        self.diagnostics = DeadlineDiagnostics(self, self.deadline_misses, self._diagnostics_stamp_ns)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(
             f'plant up: {p.n_carts} carts, mode {self.mode}, {self.rate:g} Hz'
             + (f', controller {self.controller_rate:g} Hz (D = {self.decimation})' if self.mode == 'lockstep' else '')
             + (f', duration {self.duration:g} s' if self.duration > 0 else ''))
 
+    def _init_run_state(self) -> None:
+        """The command held, the safety and deadline counters, the run's bookkeeping."""
+        # Command state.
+        self.command = 0.0                 # last accepted command (V), before D/A
+        self.command_stamp_ns = None       # its header stamp (ns): its age is judged by it
+        self.command_sample = -1           # its MotorCommand.sample
+        self.timed_out = True              # amplifier held at 0 V (no command yet)
+        # Safety (see _check_command): refused commands, by reason, logged rate-limited.
+        self.refusals = RateLimitedLog(self.get_logger())
+        self.foreign = 0                   # refused: another source owns the motor
+        self.implausible = 0               # refused: NaN/inf, beyond the D/A range, bad stamp
+        self.owner = None                  # the source (MotorCommand.header.frame_id) owning the motor
+        self.owner_heard = 0.0             # time.monotonic() of the owner's last accepted command
+        self.start_ns = time.time_ns()     # realtime: commands stamped before this are refused
+        # Source token in EncoderCounts.header.frame_id: a controller follows one plant.
+        self.source_id = f'{self.get_fully_qualified_name()}#{os.getpid()}-{uuid.uuid4().hex[:8]}'
+        self._applied_stamp_ns = None      # command applied over the last step (PlantState)
+        self._applied_sample = -1
+        self.dropped = 0                   # encoder samples not published (drop_probability)
+        self.overruns = 0                  # realtime samples skipped after a stall (> MAX_CATCH_UP late)
+        self.late_samples = 0              # realtime samples stepped more than one period after due
+        self.timed_out_samples = 0         # samples at 0 V because the command was too old / missing
+        self.last_published_counts = None  # what the controller saw last (lockstep drop = hold)
+        # Counts of the last d + 1 samples (one entry per sample): [0] is sample k - d.
+        self.counts_history = collections.deque(maxlen=self.encoder_delay_samples + 1)
+
+
     def destroy_node(self):
         self.direct_command.destroy()
         super().destroy_node()
+
+    def deadline_misses(self) -> dict:
+        """The plant's missed deadlines so far (cumulative): samples stepped late, samples skipped
+        after a stall, samples run at 0 V for want of a fresh command."""
+        return {'late_samples': self.late_samples, 'skipped_samples': self.overruns,
+                'timed_out_samples': self.timed_out_samples}
+
+    def _diagnostics_stamp_ns(self) -> int:
+        # The node's time: the sim time of the latest sample in lockstep, the system clock in realtime.
+        if self.mode == 'lockstep':
+            return int(round(self.rig.sample * 1e9 / self.rate))
+        return time.time_ns()
 
     # ---------------------------------------------------------------- parameters
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -311,6 +339,8 @@ class PlantNode(Node):
         st.commanded_voltage = float(s.commanded_voltage)
         st.at_end_stop = s.at_end_stop.tolist()
         st.command_timed_out = bool(self.timed_out)
+        if self.timed_out and self.command_stamp_ns is not None and s.sample > 0:
+            self.timed_out_samples += 1    # (not before the first command: nothing was late yet)
         st.rejected_commands = int(self.rejected)
         st.foreign_commands = int(self.foreign)
         st.implausible_commands = int(self.implausible)
@@ -380,6 +410,7 @@ class PlantNode(Node):
 
     def _finish(self) -> None:
         self._publish_progress(finished=True)
+        self.diagnostics.finish()
         # Make sure subscribers (the recorder, the launcher) have every sample before this process goes away.
         for pub in (self.pub_encoder, self.pub_state, self.pub_clock, self.pub_progress):
             if pub is not None:
@@ -393,7 +424,7 @@ class PlantNode(Node):
 
     def _start(self, now: float) -> bool:
         """Publish sample 0 once every expected reader is matched; True when it did."""
-        if not self._ready():
+        if not self._ready() or self.solver_import.is_alive():
             return False
         self.started = True
         self.wall_start = now
@@ -482,9 +513,9 @@ class PlantNode(Node):
             return
         now = time.monotonic()
         if not self.started:
-            if self._start(now):
-                self._publish_progress()
-            return
+            if not self._start(now):
+                return
+            self._publish_progress()   # and on into the fast path: sample 1 is due in 1 ms
         self._step_due(now)
         if self.finished.done() or not alone_in_executor(self):
             return
@@ -521,6 +552,9 @@ class PlantNode(Node):
             self.wall_start += (due - 1) / self.rate
             due = 1
         for _ in range(max(due, 0)):
+            # Late: stepped more than one period after the sample was due.
+            if now - (self.wall_start + (self.rig.sample + 1) / self.rate) > self.dt:
+                self.late_samples += 1
             # Before every step, not once per batch: commands that arrive while the plant catches
             # up on late samples are applied at the next sample.
             self._drain_commands()

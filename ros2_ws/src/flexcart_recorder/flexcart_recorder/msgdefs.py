@@ -14,6 +14,7 @@ MSG_TYPES = {
     'motor_command': 'flexcart_msgs/msg/MotorCommand',
     'plant_state': 'flexcart_msgs/msg/PlantState',
     '/clock': 'rosgraph_msgs/msg/Clock',
+    'diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',    # the nodes' deadline misses, 1 Hz
 }
 DEFAULT_TOPICS = tuple(MSG_TYPES)
 CUSTOM_MSGS = ('EncoderCounts', 'MotorCommand', 'PlantState')

@@ -15,6 +15,7 @@ sim_time_timers). Start gate: under the launcher the plant may wait before it sp
 """
 from __future__ import annotations
 
+import gc
 import os
 import select
 import sys
@@ -86,6 +87,21 @@ def wait_start_gate(stop) -> bool:
         os.close(fd)
 
 
+def apply_realtime_scheduling(node) -> None:
+    """The node's realtime_scheduling (priority, lock_memory, cpu_latency_us), when it has one,
+    for this whole process (flexcart_runtime.realtime); what it got in node.scheduling and in its
+    diagnostics."""
+    wanted = getattr(node, 'realtime_scheduling', None)
+    if not wanted:
+        return
+    from . import realtime
+    priority, lock, latency = wanted
+    node.scheduling = realtime.apply(priority, lock, logger=node.get_logger(), cpu_latency_us=latency)
+    diagnostics = getattr(node, 'diagnostics', None)
+    if diagnostics is not None:
+        diagnostics.info['scheduling'] = node.scheduling.summary()
+
+
 def run_node(factory, prog: str, args=None) -> int:
     """Create the node with factory() and spin it until a signal or node.finished; exit code."""
     stop = record_signals()     # also when started as `python -m` (not through node_entry)
@@ -101,6 +117,12 @@ def run_node(factory, prog: str, args=None) -> int:
             print(f'{prog}: error: {exc}', file=sys.stderr, flush=True)
             return 2
         executor.add_node(node)
+        apply_realtime_scheduling(node)
+        # Everything the imports and the set-up made is kept for good: a full collection of it
+        # costs ~14 ms (50,000 objects: rclpy, numpy, scipy), a stall of 14 plant samples each
+        # time the interpreter decides to run one; frozen, the collector scans only new objects.
+        gc.collect()
+        gc.freeze()
         if not wait_start_gate(stop):
             return 0
         finished = getattr(node, 'finished', None)   # the plant ends after `duration`

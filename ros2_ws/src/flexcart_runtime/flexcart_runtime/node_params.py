@@ -55,3 +55,25 @@ def accept_integers_for_doubles(node, names) -> None:
         return [Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
                 if p.name in names and p.type_ == Parameter.Type.INTEGER else p for p in params]
     node.add_pre_set_parameters_callback(convert)
+
+
+DEFAULT_THREAD_PRIORITY = 50     # ros2_control's default thread_priority
+
+
+def declare_realtime_parameters(node, mode: str) -> None:
+    """thread_priority, lock_memory and cpu_latency_us (both nodes): how the process is scheduled in realtime.
+    Sets node.realtime_scheduling = (priority, lock_memory, cpu_latency_us) in realtime, None in lockstep (whose
+    samples wait for each other and need no deadline; at a real-time priority its flat-out loop
+    would starve the recorder). node_main.run_node applies it: only a node that is its own
+    process (an executable), never a node created inside another program (a test, the pytest rig)."""
+    priority = declare_checked(
+        node, 'thread_priority', DEFAULT_THREAD_PRIORITY, 'realtime: SCHED_FIFO priority of the '
+        "node's threads (1-98; 0 = normal scheduling); not permitted -> a warning, normal scheduling",
+        ints=(0, 98))
+    lock = declare_checked(node, 'lock_memory', True, 'realtime: lock the process memory (mlockall); '
+                           'not permitted -> a warning, unlocked')
+    latency = declare_checked(
+        node, 'cpu_latency_us', 0, 'realtime: hold a PM QoS request (/dev/cpu_dma_latency) that CPUs '
+        'wake within this many us while the node runs (machine-wide: idle CPUs poll); -1 = none',
+        ints=(-1, 1_000_000))
+    node.realtime_scheduling = (priority, lock, latency) if mode == 'realtime' else None

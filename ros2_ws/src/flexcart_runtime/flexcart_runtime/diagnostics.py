@@ -1,0 +1,72 @@
+"""A node's deadline misses on `diagnostics` (diagnostic_msgs/DiagnosticArray, common_interfaces).
+
+The ROS convention (diagnostic_updater, ros2_control): every second a node publishes a
+DiagnosticStatus per thing it watches, level OK / WARN / ERROR, a one-line message and key-value
+pairs. Here one status per node, "<node>: deadlines", whose values are the node's counters of
+missed deadlines since it started (cumulative, so the last message of a bag has the run's totals)
+and how the process is scheduled. The level is WARN while a counter grew since the previous
+message, OK otherwise. The topic is relative like the rig's others: `/diagnostics` in the root
+namespace, `/rig2/diagnostics` for a rig in /rig2 (two rigs' statuses never mix).
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+DIAGNOSTICS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+PERIOD = 1.0            # s (steady clock) between messages: diagnostic_updater's default rate
+HARDWARE_ID = 'flexcart: simulated Quanser IP02 + LFJ'
+
+
+class DeadlineDiagnostics:
+    """counters(): {name: count} of the node's deadline misses (cumulative); info: constant
+    key-values (the scheduling); stamp_ns(): the stamp of a message (the node's time)."""
+
+    def __init__(self, node, counters: Callable[[], dict], stamp_ns: Callable[[], int],
+                 info: dict | None = None, period: float = PERIOD):
+        self.node = node
+        self.counters = counters
+        self.stamp_ns = stamp_ns
+        self.info = dict(info or {})
+        self.previous: dict = {}
+        self.name = f'{node.get_name()}: deadlines'
+        self.pub = node.create_publisher(DiagnosticArray, 'diagnostics', DIAGNOSTICS_QOS)
+        self.timer = node.create_timer(period, self.publish, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def status(self) -> DiagnosticStatus:
+        counts = {k: int(v) for k, v in self.counters().items()}
+        grown = {k: v - self.previous.get(k, 0) for k, v in counts.items() if v > self.previous.get(k, 0)}
+        self.previous = counts
+        st = DiagnosticStatus(name=self.name, hardware_id=HARDWARE_ID)
+        if grown:
+            st.level = DiagnosticStatus.WARN
+            st.message = 'missed since the last report: ' + ', '.join(f'{v} {k.replace("_", " ")}'
+                                                                         for k, v in grown.items())
+        else:
+            st.level = DiagnosticStatus.OK
+            st.message = 'no deadline missed since the last report'
+        st.values = ([KeyValue(key=k, value=str(v)) for k, v in counts.items()]
+                     + [KeyValue(key=k, value=str(v)) for k, v in self.info.items()])
+        return st
+
+    def publish(self) -> None:
+        msg = DiagnosticArray()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(self.stamp_ns()), 1_000_000_000)
+        msg.status = [self.status()]
+        self.pub.publish(msg)
+
+    def finish(self, timeout: float = 0.5) -> None:
+        """The run's totals, once more at the end, acknowledged by the readers (the recorder)
+        before the node goes."""
+        from rclpy.duration import Duration
+        self.timer.cancel()
+        self.publish()
+        self.pub.wait_for_all_acked(Duration(seconds=timeout))
+
+
+def system_time_ns() -> int:
+    return time.time_ns()
