@@ -164,37 +164,52 @@ class Recorder:
         for name in list(self.writer.topics):
             self.writer.update_qos(name, self.publishers(name))
 
+    def start(self, flush_interval: float) -> None:
+        """Before the first poll(): the clocks of the periodic work, a first look at the graph."""
+        self.flush_interval = flush_interval
+        self._last_flush = self._last_graph = time.monotonic()
+        self._last_qos = 0.0
+        self.look_for_best_effort_writers()
+
+    def poll(self, pause: float = 0.0) -> int:
+        """One round of the recording: report new matches, look at the graph now and then, take
+        every queue, release what is in order, flush every flush_interval; the messages taken.
+
+        pause: s to sleep between the take and the release when the take was small (record()'s
+        poll period). A composed graph calls poll() from a timer of its executor with no pause
+        (recorder_poll_timer): the timer's period is the poll period there."""
+        if self.unmatched:
+            self.report_matches()
+        if time.monotonic() - self._last_graph >= GRAPH_PERIOD:
+            self.look_for_best_effort_writers()
+            self._last_graph = time.monotonic()
+        t_take = time.monotonic()
+        n_taken = self.take_all()
+        # Everything published before t_take has now been taken, on every topic.
+        self.orderer.caught_up = t_take
+        if n_taken < CATCH_UP_BATCH and pause > 0:
+            time.sleep(pause)
+        self.orderer.release(time.monotonic())
+        now = time.monotonic()
+        if now - self._last_flush >= self.flush_interval:
+            self.orderer.release(now)
+            if now - self._last_qos >= QOS_PERIOD:     # publishers that came later
+                self._last_qos = now
+                self.update_qos()
+            self.writer.flush()
+            self._last_flush = time.monotonic()
+        return n_taken
+
     def record(self, stop: dict, flush_interval: float, poll_period: float) -> None:
-        """Take, order and write until `stop['flag']`.
+        """Take, order and write until `stop['flag']`: poll() in a loop.
 
         Poll instead of waking per message: the middleware queues what arrives (keep-all) and the
         recorder takes it in batches, ~1/poll_period wake-ups a second instead of one per message,
         which leaves the CPU to the plant and controller. Only a large batch (the recorder is
         behind) is followed by another take at once."""
-        last_flush = last_graph = time.monotonic()
-        last_qos = 0.0
-        self.look_for_best_effort_writers()
+        self.start(flush_interval)
         while not stop['flag']:
-            if self.unmatched:
-                self.report_matches()
-            if time.monotonic() - last_graph >= GRAPH_PERIOD:
-                self.look_for_best_effort_writers()
-                last_graph = time.monotonic()
-            t_take = time.monotonic()
-            n_taken = self.take_all()
-            # Everything published before t_take has now been taken, on every topic.
-            self.orderer.caught_up = t_take
-            if n_taken < CATCH_UP_BATCH:
-                time.sleep(poll_period)
-            self.orderer.release(time.monotonic())
-            now = time.monotonic()
-            if now - last_flush >= flush_interval:
-                self.orderer.release(now)
-                if now - last_qos >= QOS_PERIOD:     # publishers that came later
-                    last_qos = now
-                    self.update_qos()
-                self.writer.flush()
-                last_flush = time.monotonic()
+            self.poll(poll_period)
 
     def drain_and_close(self) -> None:
         """After a stop: keep taking until the middleware has had nothing for DRAIN_IDLE s, write
@@ -242,20 +257,33 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
         try:
             recorder.record(stop, flush_interval, poll_period)
             recorder.drain_and_close()
-        except (OSError, sqlite3.Error) as exc:
-            writer.fail(exc)
-            print(f'recorder: error: writing {bag} failed ({type(exc).__name__}: {exc}); the bag keeps the '
-                  f'{writer.written} messages of its last flush (metadata says recording: incomplete)',
-                  file=sys.stderr, flush=True)
-            status = 2
+        except WRITE_ERRORS as exc:
+            status = write_failed(writer, bag, exc)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
     if status == 0:
-        late = recorder.orderer.late
-        extra = (f', {late} out of stamp order' if late else '')
-        print(f'recorder: closed {bag} ({writer.written} messages{extra})', flush=True)
+        say_closed(recorder, bag)
     return status
+
+
+WRITE_ERRORS = (OSError, sqlite3.Error)     # what writing the bag can raise (disk full, I/O)
+
+
+def write_failed(writer: BagWriter, bag: Path, exc: BaseException) -> int:
+    """A write failure: the bag cut back to its last flush (metadata: incomplete), one error
+    line; the exit status (2)."""
+    writer.fail(exc)
+    print(f'recorder: error: writing {bag} failed ({type(exc).__name__}: {exc}); the bag keeps the '
+          f'{writer.written} messages of its last flush (metadata says recording: incomplete)',
+          file=sys.stderr, flush=True)
+    return 2
+
+
+def say_closed(recorder: Recorder, bag: Path) -> None:
+    late = recorder.orderer.late
+    extra = (f', {late} out of stamp order' if late else '')
+    print(f'recorder: closed {bag} ({recorder.writer.written} messages{extra})', flush=True)
 
 
 def parse_meta(items) -> dict[str, str]:
@@ -268,7 +296,9 @@ def parse_meta(items) -> dict[str, str]:
     return out
 
 
-def main(argv=None) -> int:
+def options(argv=None):
+    """The recorder's command line, parsed and checked: (args, custom data). Raises ValueError
+    with the one-line reason on a bad one (the composed graph parses its recorder's with it too)."""
     parser = argparse.ArgumentParser(prog='python -m flexcart_recorder.recorder', description=__doc__.splitlines()[0])
     parser.add_argument('--bag', required=True, help='bag directory to create (must not exist)')
     parser.add_argument('--storage', choices=tuple(STORAGES), default=DEFAULT_STORAGE,
@@ -284,22 +314,26 @@ def main(argv=None) -> int:
                         help='seconds between takes when little is queued (default 0.02)')
     parser.add_argument('--namespace', default='', help='namespace of the rig (relative topics resolve in it)')
     args = parser.parse_args(argv)
-    bag = Path(args.bag)
+    bag = args.bag = Path(args.bag)
     if bag.exists():
-        print(f'recorder: error: {bag} exists already, not overwriting', file=sys.stderr)
-        return 2
+        raise ValueError(f'{bag} exists already, not overwriting')
     if not bag.parent.is_dir():
-        print(f'recorder: error: parent directory {bag.parent} does not exist', file=sys.stderr)
-        return 2
+        raise ValueError(f'parent directory {bag.parent} does not exist')
     if not args.flush_interval > 0:
-        print('recorder: error: --flush-interval must be > 0', file=sys.stderr)
-        return 2
+        raise ValueError('--flush-interval must be > 0')
+    for topic in args.topics:
+        if topic not in MSG_TYPES:
+            raise ValueError(f'unknown topic {topic} (known: {", ".join(MSG_TYPES)})')
+    return args, parse_meta(args.meta)
+
+
+def main(argv=None) -> int:
     try:
-        meta = parse_meta(args.meta)
+        args, meta = options(argv)
     except ValueError as exc:
         print(f'recorder: error: {exc}', file=sys.stderr)
         return 2
-    return run(bag, args.topics, args.flush_interval, meta, args.namespace, args.poll_period, args.storage)
+    return run(args.bag, args.topics, args.flush_interval, meta, args.namespace, args.poll_period, args.storage)
 
 
 if __name__ == '__main__':
