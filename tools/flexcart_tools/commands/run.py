@@ -23,6 +23,9 @@ def register(subparsers) -> None:
                    help='extra plant node parameter, e.g. encoder_noise:=0.5 (repeatable)')
     p.add_argument('--controller-arg', action='append', default=[], metavar='NAME:=VALUE',
                    help='extra controller node parameter (repeatable)')
+    p.add_argument('--composed', action='store_true',
+                   help='lockstep only: plant, controller and recorder as nodes of one process and one '
+                        'executor (still talking over their topics; the same bag, faster)')
     p.add_argument('--json', action='store_true', help='print the run result as JSON')
     p.add_argument('--live', nargs='?', type=int, const=5006, metavar='PORT',
                    help='also serve the live scope page (`flexcart scope`) on http://127.0.0.1:PORT '
@@ -35,6 +38,9 @@ def run(args) -> int:
     common.check_controller_args(args)
     common.check_reference_args(args, step=False)
     common.check_carts(args)
+    if args.composed:
+        from ..graph.composed import check_composed
+        check_composed(args.mode, 'events', None, None)
     live = _start_live(args) if args.live is not None else None
     try:
         result = _run(args, run_graph, live)
@@ -66,7 +72,7 @@ def _run(args, run_graph, live):
                        domain_id=args.domain_id, params_file=args.params, n_carts=args.carts, tau=args.tau,
                        pd_form=args.pd_form, derivative_on=args.derivative_on, plant_args=args.plant_arg,
                        controller_args=args.controller_arg, progress=not args.json, storage=args.storage,
-                       extra_readers=1 if live is not None else 0)
+                       extra_readers=1 if live is not None else 0, composed=args.composed)
 
 
 def _report(args, result) -> int:

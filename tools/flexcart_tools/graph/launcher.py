@@ -147,7 +147,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
               progress: bool | None = None, timeout: float | None = None,
               log_dir: str | os.PathLike | None = None, namespace: str = '',
               node_wrappers: dict | None = None, node_env: dict | None = None,
-              shared_memory: bool = False, extra_readers: int = 0, storage: str = 'mcap') -> RunResult:
+              shared_memory: bool = False, extra_readers: int = 0, storage: str = 'mcap',
+              composed: bool = False, composed_executor: str = 'events') -> RunResult:
     """Run plant + PD controller (+ recorder) as separate processes for `duration` simulated s.
 
     kp (V/m), kd (V*s/m), setpoint (m, last cart, from its start position), duration (s > 0).
@@ -161,6 +162,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     extra_readers: readers of `encoder` and `plant_state` besides the recorder and the controller
     (the live scope of `flexcart run --live`) that the plant waits for before its first sample.
     storage: the bag's rosbag2 storage, 'mcap' (default) or 'sqlite3'.
+    composed: the lockstep graph as nodes of one child process and one executor instead
+    (composed.py; composed_executor 'events' or 'single'); the same arguments, bag and result.
     Raises FlexcartError on bad arguments or when a node fails (naming it); returns RunResult.
     """
     t_call = time.monotonic()
@@ -168,6 +171,9 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
         domain_id = pick_domain_id()
     bag_path = _check_arguments({'kp': kp, 'kd': kd, 'setpoint': setpoint, 'duration': duration, 'tau': tau},
                                 duration, storage, mode, domain_id, params_file, bag)
+    if composed:
+        from .composed import check_composed
+        check_composed(mode, composed_executor, node_wrappers, node_env)
     unknown = sorted((set(node_wrappers or {}) | set(node_env or {})) - set(NODES))
     if unknown:
         raise FlexcartError(f'unknown node {unknown[0]!r} in node_wrappers/node_env (plant, controller, recorder)')
@@ -192,7 +198,12 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                 'params_file': str(Path(params_file).resolve()) if params_file else '',
                 'plant_args': ' '.join(plant_items), 'controller_args': ' '.join(controller_items)}
         argvs['recorder'] = node_args.recorder_argv(bag_path, storage, meta, namespace)
-    run = _GraphRun(mode, float(duration), domain_id, log_dir, bag_path, namespace, plant_items,
+    graph_run = _GraphRun
+    if composed:
+        from .composed import ComposedRun, composed_argv
+        graph_run = ComposedRun
+        argvs = {'composed': composed_argv(sys.executable, argvs, composed_executor, namespace)}
+    run = graph_run(mode, float(duration), domain_id, log_dir, bag_path, namespace, plant_items,
                     sys.stderr.isatty() if progress is None else progress,
                     timeout if timeout is not None else max(120.0, 20.0 * duration + 60.0), t_call)
     return run.run(argvs, _environments(domain_id, log_dir, shared_memory, node_env or {}), node_wrappers or {})
@@ -308,7 +319,6 @@ class _GraphRun:
         """From the gate's opening to the plant's exit: progress, a node that dies, a stall."""
         plant, watch = self.procs['plant'], self.watch
         t_start, last_print = time.monotonic(), 0.0
-        tty = sys.stderr.isatty()
         ending = False
         while (code := plant.poll()) is None:
             if not ending and watch.finished.is_set():
@@ -333,11 +343,8 @@ class _GraphRun:
             now = time.monotonic()
             if now - t_start > self.deadline:
                 self._abort('plant', f'no end after {self.deadline:.0f} s wall (stalled?)')
-            if self.progress and now - last_print >= (0.5 if tty else 5.0):
-                last_print = now
-                self.printed = tty
-                print(f'\r  sim {watch.time:7.2f} / {self.duration:g} s   wall {now - t_start:6.1f} s',
-                      end='' if tty else '\n', file=sys.stderr, flush=True)
+            if self.progress:
+                last_print = self.print_progress(now, t_start, last_print)
             time.sleep(0.02)
         self.wall_time = time.monotonic() - t_start
         if code == 0:
@@ -349,6 +356,17 @@ class _GraphRun:
         if code != 0:
             self.failed, self.message = 'plant', plant.how_it_ended(code)
             self.fault.update(node='plant', how=describe_exit(code), detected_unix_ns=time.time_ns())
+
+    def print_progress(self, now: float, t_start: float, last_print: float) -> float:
+        """The progress line every 0.5 s on a terminal (rewritten in place), every 5 s otherwise;
+        when it was printed last."""
+        tty = sys.stderr.isatty()
+        if now - last_print < (0.5 if tty else 5.0):
+            return last_print
+        self.printed = tty
+        print(f'\r  sim {self.watch.time:7.2f} / {self.duration:g} s   wall {now - t_start:6.1f} s',
+              end='' if tty else '\n', file=sys.stderr, flush=True)
+        return now
 
     def _stop_all(self) -> None:
         # Writers first, their reader last: the plant (it may still run on an abort; it sends the

@@ -54,6 +54,7 @@ class Watch:
         self.recorder_topics = None            # None until the recorder reported
         self.recorder_matched: set[str] = set()
         self.other_lines: list[str] = []       # anything not an event (kept for the log)
+        self.failure = None                    # (node, message): a composed graph's node that failed
 
     def on_line(self, line: str) -> None:
         now = time.monotonic()
@@ -81,6 +82,8 @@ class Watch:
             self.sample, self.time = int(event['sample']), float(event['time'])
             if event['finished']:
                 self.finished.set()
+        elif kind == 'failed':
+            self.failure = (str(event['node']), str(event['message']))
 
     @property
     def started(self) -> bool:
