@@ -11,7 +11,8 @@ is printed as a share of each floor. The machine is shared and its speed drifts 
 only ratios measured side by side compare (the load average is printed at start and end).
 
 Lockstep (1 kHz plant / 500 Hz controller): simulated seconds per wall second with and without
-the recorder, per node executor (FLEXCART_EXECUTOR; `-nofast` = without the direct-wait fast
+the recorder, per node executor, and of the composed graph (`flexcart run --composed`: the three
+nodes in one process and one executor, beside the one-process floor of that executor) (FLEXCART_EXECUTOR; `-nofast` = without the direct-wait fast
 path), each run --repeats times (the median is the figure), start-up (run_graph's call to the
 plant's first sample) and shutdown (last sample to every process gone), CPU per process, and
 where the time of one controller tick goes. Realtime: achieved rates of encoder and
@@ -19,7 +20,8 @@ motor_command, period jitter p50/p99, encoder-to-command age p50/p99 (also in fl
 messages lost, CPU per process.
 
     python bench/bench_graph.py [--lockstep-seconds 10] [--repeats 3] [--realtime-seconds 60]
-                                [--executors events single] [--floor-round-trips 3000]
+                                [--executors events single] [--composed-executors events]
+                                [--floor-round-trips 3000]
 """
 import argparse
 import subprocess
@@ -253,14 +255,18 @@ def plant_side_costs(n: int = 3000) -> dict:
         rclpy.shutdown()
 
 
-def lockstep_run(seconds: float, bag: Path | None, executor: str | None, i: int = 0) -> float | None:
-    """One lockstep run; its speed (x real time), or None when it failed."""
-    label = ('with' if bag else 'without') + ' recorder' + (f', {executor} executor' if executor else '')
-    env = {'FLEXCART_EXECUTOR': executor.split('-')[0]} if executor else {}
+def lockstep_run(seconds: float, bag: Path | None, executor: str | None, i: int = 0,
+                 composed: bool = False) -> float | None:
+    """One lockstep run; its speed (x real time), or None when it failed. composed: the graph as
+    nodes of one process and one executor (`flexcart run --composed`), `executor` its executor."""
+    label = ('composed, ' if composed else '') + ('with' if bag else 'without') + ' recorder' \
+        + (f', {executor} executor' if executor else '')
+    env = {'FLEXCART_EXECUTOR': executor.split('-')[0]} if executor and not composed else {}
     if executor and executor.endswith('-nofast'):
         env['FLEXCART_DIRECT_WAIT'] = '0'
+    more = {'composed': True, 'composed_executor': executor} if composed else {}
     r = run_graph(KP, KD, STEP, seconds, mode='lockstep', bag=bag, progress=False,
-                  node_env={'plant': env, 'controller': env} if env else None)
+                  node_env={'plant': env, 'controller': env} if env else None, **more)
     if not r.ok:
         print(f'  {label}: run failed: {r.failed}: {r.message}')
         return None
@@ -283,11 +289,15 @@ def lockstep_run(seconds: float, bag: Path | None, executor: str | None, i: int 
     return speed
 
 
-def lockstep_round(seconds: float, bag_dir: Path, i: int, executors) -> None:
+def lockstep_round(seconds: float, bag_dir: Path, i: int, executors, composed_executors=()) -> None:
     for executor in executors:
         for recorder in (False, True):
             bag = bag_dir / f'lockstep-{executor}-{i}' if recorder else None
             lockstep_run(seconds, bag, executor, i)
+    for executor in composed_executors:
+        for recorder in (False, True):
+            bag = bag_dir / f'composed-{executor}-{i}' if recorder else None
+            lockstep_run(seconds, bag, executor, i, composed=True)
 
 
 def lockstep_summary() -> None:
@@ -296,6 +306,21 @@ def lockstep_summary() -> None:
         RESULTS[label] = median
         print(f'  => {label}: median {median:.2f}x real time '
               f'(min {min(speeds):.2f}x, max {max(speeds):.2f}x, {len(speeds)} runs)')
+
+
+def composed_summary(fl: dict) -> None:
+    """The composed graph against the one-process floor of its executor (both nodes in one
+    executor, one participant), overall and round by round."""
+    for label, median in RESULTS.items():
+        if not label.startswith('composed'):
+            continue
+        kind = label.rsplit(', ', 1)[1].split()[0]
+        case = (kind, 1, 'udp')
+        rounds = BY_ROUND[label]
+        ratios = [v / (2e-3 / FLOOR_RUNS[case][i]) for i, v in rounds.items()]
+        print(f'  {label}: median {median:.2f}x real time = {median / (2e-3 / fl[case]):.2f} of the one-process '
+              f'{kind} floor ({2e-3 / fl[case]:.1f}x); round by round {np.median(ratios):.2f} '
+              f'(rounds: {", ".join(f"{x:.2f}" for x in ratios)})')
 
 
 RUNS: dict = {}        # graph configuration -> speeds of its runs
@@ -356,9 +381,12 @@ def main() -> int:
     ap.add_argument('--repeats', type=int, default=3)
     ap.add_argument('--realtime-seconds', type=float, default=60.0)
     ap.add_argument('--floor-round-trips', type=int, default=FLOOR_ROUND_TRIPS)
-    ap.add_argument('--executors', nargs='+', default=['events', 'single'],
+    ap.add_argument('--executors', nargs='*', default=['events', 'single'],
                     help='node executors to run the lockstep graph with (FLEXCART_EXECUTOR; a suffix '
                          '-nofast turns the direct-wait fast path off, e.g. events-nofast)')
+    ap.add_argument('--composed-executors', nargs='*', default=['events'],
+                    help='executors of the composed lockstep graph (`flexcart run --composed`: one '
+                         'process, one executor), events and/or single; none to leave it out')
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix='flexcart-bench-graph-'))
     print(f'start: {load()} (2 cores)')
@@ -372,7 +400,7 @@ def main() -> int:
         print(f'round {i + 1} of {args.repeats} ({load()}):')
         floor_round(args.floor_round_trips, FLOOR_WARMUP)
         if args.lockstep_seconds > 0:
-            lockstep_round(args.lockstep_seconds, tmp, i, args.executors)
+            lockstep_round(args.lockstep_seconds, tmp, i, args.executors, args.composed_executors)
     print(f'floor: bare ping-pong of EncoderCounts/MotorCommand, {args.floor_round_trips} round trips after '
           f'{FLOOR_WARMUP} warm-up, median of {args.repeats} runs each (one per round):')
     fl = floor_summary()
@@ -380,6 +408,7 @@ def main() -> int:
         print('lockstep 1 kHz / 500 Hz (separate processes), medians over the rounds:')
         lockstep_summary()
         own = 2 * sum(plant.values()) + cost / 2
+        composed_summary(fl)
         for label, median in RESULTS.items():
             if label.startswith('with recorder'):
                 tick = 2e-3 / median
