@@ -120,6 +120,7 @@ class PDControllerNode(Node):
         self.source_id = f'{self.get_fully_qualified_name()}#{os.getpid()}-{uuid.uuid4().hex[:8]}'
         self.answered_sample = None        # lockstep: last sample answered, and its command
         self.answered_voltage = 0.0
+        self.answered_stamp_ns = 0         # ... and its stamp (sim time)
         self.deferred = []                 # lockstep: commands waiting for subscribers
         self.commands_sent = 0
 
@@ -154,9 +155,13 @@ class PDControllerNode(Node):
         return {'skipped_ticks': self.skipped_ticks, 'late_ticks': self.late_ticks,
                 'stale_sample_ticks': self.stale_ticks, 'timed_out_ticks': self.timed_out_ticks}
 
-    def _diagnostics_stamp_ns(self) -> int:
-        # The node's time: sim time (from /clock) in lockstep, the system clock in realtime.
-        return time.time_ns() if self.mode == 'realtime' else self.get_clock().now().nanoseconds
+    def _diagnostics_stamp_ns(self) -> int | None:
+        # The system clock in realtime; in lockstep the stamp of the last sample answered (sim
+        # time). Not the node's ROS clock: /clock reaches it between fast-path slices, up to 20 ms
+        # behind the samples, and a report stamped that far back is written out of stamp order.
+        if self.mode == 'realtime':
+            return time.time_ns()
+        return None if self.answered_sample is None else self.answered_stamp_ns
 
     # ---------------------------------------------------------------- parameters
     def _declare(self, name, default, description, **kwargs):
@@ -374,6 +379,7 @@ class PDControllerNode(Node):
             self.get_logger().info('sample 0 again: a new plant run, controller reset')
         u = self.pd.update(self._reference(), position_from_counts(msg.counts[-1], self.encoder_resolution))
         self.answered_sample, self.answered_voltage = k, u
+        self.answered_stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         self._send(k, u, msg.header.stamp)
 
     def _reference(self) -> float:

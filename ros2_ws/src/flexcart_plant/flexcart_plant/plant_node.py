@@ -188,9 +188,12 @@ class PlantNode(Node):
         return {'late_samples': self.late_samples, 'skipped_samples': self.overruns,
                 'timed_out_samples': self.timed_out_samples}
 
-    def _diagnostics_stamp_ns(self) -> int:
-        # The node's time: the sim time of the latest sample in lockstep, the system clock in realtime.
+    def _diagnostics_stamp_ns(self) -> int | None:
+        # The node's time: the sim time of the latest sample in lockstep (none before sample 0),
+        # the system clock in realtime.
         if self.mode == 'lockstep':
+            if not self.started:
+                return None
             return int(round(self.rig.sample * 1e9 / self.rate))
         return time.time_ns()
 

@@ -24,7 +24,10 @@ HARDWARE_ID = 'flexcart: simulated Quanser IP02 + LFJ'
 
 class DeadlineDiagnostics:
     """counters(): {name: count} of the node's deadline misses (cumulative); info: constant
-    key-values (the scheduling); stamp_ns(): the stamp of a message (the node's time)."""
+    key-values (the scheduling); stamp_ns(): the stamp of a message (the node's time), None while
+    the node has no time yet (lockstep before its first sample: a report stamped 0 then would
+    reach the bag after samples with later stamps, out of order); such periodic reports are left
+    out, the final one is sent in any case."""
 
     def __init__(self, node, counters: Callable[[], dict], stamp_ns: Callable[[], int],
                  info: dict | None = None, period: float = PERIOD):
@@ -53,9 +56,12 @@ class DeadlineDiagnostics:
                      + [KeyValue(key=k, value=str(v)) for k, v in self.info.items()])
         return st
 
-    def publish(self) -> None:
+    def publish(self, final: bool = False) -> None:
+        stamp = self.stamp_ns()
+        if stamp is None and not final:
+            return
         msg = DiagnosticArray()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(self.stamp_ns()), 1_000_000_000)
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp or 0), 1_000_000_000)
         msg.status = [self.status()]
         self.pub.publish(msg)
 
@@ -64,7 +70,7 @@ class DeadlineDiagnostics:
         before the node goes."""
         from rclpy.duration import Duration
         self.timer.cancel()
-        self.publish()
+        self.publish(final=True)
         self.pub.wait_for_all_acked(Duration(seconds=timeout))
 
 
