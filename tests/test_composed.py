@@ -109,7 +109,8 @@ def _decode(bag: Path) -> dict:
                     continue
                 seen.add(key)
             out.setdefault(channel.topic, []).append((message.log_time, fields, frame_id))
-    return out
+    # In stamp order: a message the recorder took late (a starved moment) sits later in the file.
+    return {topic: sorted(msgs, key=lambda m: m[0]) for topic, msgs in out.items()}
 
 
 def _as_dict(msg):
