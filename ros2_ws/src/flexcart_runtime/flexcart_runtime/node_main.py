@@ -11,7 +11,9 @@ destroying the node afterwards crashed in destroy_publisher (SIGSEGV) about once
 Executor: rclpy.executors.SingleThreadedExecutor (make_executor; FLEXCART_EXECUTOR=events for
 rclpy.experimental.EventsExecutor, except for a node with sim-time timers, which it mishandles:
 sim_time_timers). Start gate: under the launcher the plant may wait before it spins
-(wait_start_gate).
+(wait_start_gate). Before that, a realtime node's process gets its real-time scheduling
+(apply_realtime_scheduling, flexcart_runtime.realtime) and the interpreter's start-up objects are
+frozen out of the garbage collector's reach.
 """
 from __future__ import annotations
 
