@@ -37,6 +37,7 @@ import time
 import numpy as np
 
 TASK_ROWS = 20_000
+ROUND_FROM = 16          # scans of this many tasks or more get a multiple of 4 (scan_stride)
 SCATTER_BYTES = 32_768       # task arguments at least this large are shipped once, not per task
 CONNECT_TIMEOUT_S = 10.0
 
@@ -97,11 +98,14 @@ def scan_stride(points: int, rows: int = TASK_ROWS) -> int:
     """The number of scan tasks nb: task b holds the flat grid points b, b + nb, b + 2 nb, ...
     (scan_tasks(points, rows)[b], as a slice).
 
-    Tasks of at most `rows` points, and when there is more than one, a multiple of 4 of them:
-    the strided tasks cost about the same each, so 2 or 4 workers then get equal shares (41
-    tasks on 2 workers would leave one worker idle for the last task's time, ~2.5 %)."""
+    Tasks of at most `rows` points; from ROUND_FROM tasks on, a multiple of 4 of them: the
+    strided tasks cost about the same each, so 2 or 4 workers then get equal shares (41 tasks on
+    2 workers would leave one worker idle for the last task's time, ~2.5 %). Not below: every
+    strided task marches as long as the grid's slowest point, so the default 401 x 201 scan in 8
+    tasks instead of 5 cost 10-15 % more CPU serially (measured), for a scan of half a second
+    that nobody distributes."""
     nb = -(-int(points) // max(1, int(rows)))
-    return 1 if nb <= 1 else 4 * -(-nb // 4)
+    return nb if nb < ROUND_FROM else 4 * -(-nb // 4)
 
 
 # ------------------------------------------------------------------------------------------
