@@ -65,6 +65,22 @@ def test_the_launcher_follows_the_run_through_the_graph_not_the_node_logs(lockst
     assert 0 < lockstep_bag.sim_wall_time < lockstep_bag.wall_time
     plant_log = (lockstep_bag.log_dir / 'plant.log').read_text()
     assert 'plant up' in plant_log and 'progress ' not in plant_log
+    # With a bag the recorder hosts the watch: no watcher process starts beside the nodes.
+    assert 'watcher: started' not in events and not (lockstep_bag.log_dir / 'watcher.log').exists()
+
+
+def test_a_run_without_a_bag_is_followed_by_the_watcher_process(tmp_path):
+    """No recorder to host the watch: the launcher's watcher starts beside the plant, follows it
+    from before the gate to the last sample, and is gone with the rest."""
+    result = run_graph(KP, KD, STEP, 1.0, mode='lockstep', progress=False, log_dir=tmp_path / 'logs')
+    assert result.ok, f'{result.failed}: {result.message}'
+    assert result.bag_path is None and result.sim_time == 1.0
+    events = result.startup_events
+    for key in ('watcher: started', 'plant: in the graph', 'controller: in the graph'):
+        assert key in events, sorted(events)
+    assert 'recorder: subscribed' not in events
+    assert events['watcher: following the plant'] <= events['plant: start gate opened'] <= events['plant: first sample']
+    assert (tmp_path / 'logs' / 'watcher.log').exists()
 
 
 def test_lockstep_graph_equals_offline_rig_simulation_sample_for_sample(lockstep_bag):

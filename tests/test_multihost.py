@@ -13,6 +13,7 @@ import shutil
 import subprocess
 import uuid
 
+import numpy as np
 import pytest
 
 from flexcart_tools.bags import load_run
@@ -94,6 +95,32 @@ def test_plant_and_controller_on_two_hosts_keep_the_loop_closed(two_hosts, tmp_p
     assert data.command is not None and data.command['voltage'].size > 0.8 * DURATION * 500
     assert timed_out < 0.1 * samples
     assert summary['meets_spec'] == {'settling': True, 'overshoot': True, 'sse': True}, summary['stepinfo']
+
+
+def test_a_recorder_on_the_controllers_host_follows_the_plant_on_the_other(two_hosts, tmp_path):
+    """The recorder hosts the launcher's watch: on the host without the plant it still sees the
+    plant's progress across the link, so the gate opens, the run is followed to its end and the
+    bag has the run."""
+    ns_a, dev_a, ip_a, ns_b, dev_b, ip_b = two_hosts
+    bag = tmp_path / 'recorder_on_b'
+    duration = 2.0
+    result = run_graph(KP, KD, SETPOINT, duration, mode='realtime', bag=bag, progress=False,
+                       domain_id=random.randint(150, 199), log_dir=tmp_path / 'logs',
+                       node_wrappers={'plant': ['ip', 'netns', 'exec', ns_a],
+                                      'recorder': ['ip', 'netns', 'exec', ns_b],
+                                      'controller': ['ip', 'netns', 'exec', ns_b]},
+                       node_env={'plant': {'ROS_STATIC_PEERS': ip_b},
+                                 'recorder': {'ROS_STATIC_PEERS': ip_a},
+                                 'controller': {'ROS_STATIC_PEERS': ip_a}})
+    assert result.ok, f'{result.failed}: {result.message}'
+    assert result.sim_time == pytest.approx(duration)
+    assert 'plant: in the graph' in result.startup_events and 'watcher: started' not in result.startup_events
+    data = load_run(bag)
+    # Every plant sample from the first on reached the bag across the link (reliable writers,
+    # the plant waited for the recorder's readers before its first sample).
+    assert np.array_equal(data.state['sample'], np.arange(data.state['sample'].size))
+    assert data.state['sample'].size >= 0.99 * duration * 1000
+    assert data.command is not None and data.command['voltage'].size > 0.8 * duration * 500
 
 
 def test_two_graphs_on_one_machine_do_not_cross_talk(tmp_path):

@@ -3,15 +3,16 @@
 `run_graph(...)` is the one entry point (the `flexcart run` command, the demo and the ladder
 call it). Processes: the recorder (if a bag is asked for), the PD controller, the plant (each
 the installed executable, or `python -m flexcart_recorder.recorder`, with its arguments from
-node_args) and the launcher's watcher (watcher.py: a ROS node beside the plant that reports the
-nodes in the graph, the recorder's matches and the plant's progress), in the environment of
-`rosenv.child_environment()` on an isolated ROS domain unless one is given. Node output goes to
-log files (processes.py); the launcher reads none of it to follow the run.
+node_args), in the environment of `rosenv.child_environment()` on an isolated ROS domain unless
+one is given. The launcher's watch (watcher.py: the nodes in the graph, the recorder's matches
+and the plant's progress) runs in the recorder (`--report-fd`, its reports on a pipe), or,
+without a bag, in the launcher's watcher process beside the plant. Node output goes to log
+files (processes.py); the launcher reads none of it to follow the run.
 
 Order: all start at once (imports and discovery overlap). The plant waits until its topics have
 the expected subscribers (`wait_subscribers`), the controller until `motor_command` has them, so
 no sample is published before every reader is matched. The plant is created but does not spin
-until the launcher opens its start gate (node_main.wait_start_gate, a pipe): once the watcher
+until the launcher opens its start gate (node_main.wait_start_gate, a pipe): once the watch
 follows the plant's progress and, with a recorder, the recorder reported that it matched the
 controller's motor_command (which the plant cannot see; discovery can take seconds on a loaded
 machine, and a realtime run would otherwise miss its first commands in the bag).
@@ -155,7 +156,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     node_wrappers: node name ('plant', 'controller', 'recorder') -> argv prefix, e.g.
     ['ip', 'netns', 'exec', 'hostA'] to start that node on another (namespaced) host; node_env:
     node name -> extra environment variables (e.g. ROS_STATIC_PEERS) for that node only. The
-    watcher runs with the plant's.
+    watcher (a run without a bag) runs with the plant's.
     shared_memory: let Fast DDS carry user data over shared memory (rosenv.fastdds_profiles:
     off by default, because a SIGKILLed node can then silence its peers for seconds).
     extra_readers: readers of `encoder` and `plant_state` besides the recorder and the controller
@@ -182,9 +183,10 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                  plant_items, namespace),
              'controller': [str(CONTROLLER_EXE)] + node_args.ros_args(node_args.controller_parameters(
                  params, mode, kp, kd, tau, pd_form, derivative_on, setpoint, plant_rate, controller_rate,
-                 readers), controller_items, namespace),
-             'watcher': watcher_argv(sys.executable, namespace)}
-    if bag_path is not None:
+                 readers), controller_items, namespace)}
+    if bag_path is None:
+        argvs['watcher'] = watcher_argv(sys.executable, namespace)
+    else:
         meta = {'kp': kp, 'kd': kd, 'tau': tau, 'pd_form': pd_form, 'derivative_on': derivative_on,
                 'setpoint': setpoint, 'duration': duration, 'mode': mode, 'plant_rate': plant_rate,
                 'controller_rate': controller_rate, 'n_carts': params.n_carts,
@@ -212,6 +214,12 @@ def _environments(domain_id: int, log_dir: Path, shared_memory: bool, node_env: 
     return out
 
 
+def _pump_lines(fd: int, on_line) -> None:
+    with open(fd, encoding='utf-8', errors='replace') as stream:
+        for line in stream:
+            on_line(line)
+
+
 class _Abort(Exception):
     pass
 
@@ -226,7 +234,8 @@ class _GraphRun:
         self.progress, self.deadline, self.t_call = progress, deadline, t_call
         self.procs: dict[str, NodeProcess] = {}
         self.watch = Watch()
-        self.watcher: NodeProcess | None = None
+        self.watcher: NodeProcess | None = None     # the watcher process (a run without a recorder)
+        self.reports: threading.Thread | None = None  # reads the recorder's watch reports
         self.codes: dict[str, int] = {}
         self.gone: dict[str, float] = {}
         self.fault: dict = {}                   # a node that died mid-run (written beside the bag)
@@ -259,12 +268,12 @@ class _GraphRun:
         def wrap(name, argv):
             return [str(a) for a in wrappers.get(name, ())] + argv
         if 'recorder' in argvs:
-            self.procs['recorder'] = NodeProcess('recorder', wrap('recorder', argvs['recorder']),
-                                                 envs['recorder'], self.log_dir)
+            self._start_recorder(wrap('recorder', argvs['recorder']), envs['recorder'])
         self.procs['controller'] = NodeProcess('controller', wrap('controller', argvs['controller']),
                                                envs['controller'], self.log_dir, hold_signals=True)
-        self.watcher = NodeProcess('watcher', wrap('plant', argvs['watcher']), envs['watcher'], self.log_dir,
-                                   hold_signals=True, on_line=self.watch.on_line, stdin=subprocess.PIPE)
+        if 'watcher' in argvs:
+            self.watcher = NodeProcess('watcher', wrap('plant', argvs['watcher']), envs['watcher'], self.log_dir,
+                                       hold_signals=True, on_line=self.watch.on_line, stdin=subprocess.PIPE)
         gate_r, gate_w = os.pipe()
         try:
             self.procs['plant'] = NodeProcess('plant', wrap('plant', argvs['plant']),
@@ -277,12 +286,27 @@ class _GraphRun:
             os.close(gate_r)
         return gate_w
 
+    def _start_recorder(self, argv: list[str], env: dict) -> None:
+        """The recorder, hosting the launcher's watch: its reports come on a pipe (its write end
+        only in the recorder, so the pipe ends when the recorder does)."""
+        report_r, report_w = os.pipe()
+        try:
+            self.procs['recorder'] = NodeProcess('recorder', argv + ['--report-fd', str(report_w)], env,
+                                                 self.log_dir, pass_fds=(report_w,))
+        except BaseException:
+            os.close(report_r)
+            raise
+        finally:
+            os.close(report_w)
+        self.reports = threading.Thread(target=_pump_lines, args=(report_r, self.watch.on_line), daemon=True)
+        self.reports.start()
+
     def _abort(self, name: str, message: str):
         self.failed, self.message = name, message
         raise _Abort()
 
     def _wait_until_ready(self) -> None:
-        """Until the watcher follows the plant and the recorder (if any) matched motor_command."""
+        """Until the watch follows the plant and the recorder (if any) matched motor_command."""
         command_topic = '/' + '/'.join(x for x in (self.namespace.strip('/'), 'motor_command') if x)
         recorder = self.procs.get('recorder')
         watch = self.watch
@@ -291,7 +315,7 @@ class _GraphRun:
             for name in ('controller', 'plant'):
                 if self.procs[name].poll() is not None:
                     self._abort(name, self.procs[name].how_it_ended() + ' (at start-up)')
-            if self.watcher.poll() is not None:
+            if self.watcher is not None and self.watcher.poll() is not None:
                 self._abort('watcher', self.watcher.how_it_ended() + ' (at start-up)')
             waited = time.monotonic() - t0
             if recorder is not None and command_topic not in watch.recorder_matched and (
@@ -321,12 +345,14 @@ class _GraphRun:
                 if 'controller' in self.procs:
                     self.procs['controller'].sample_cpu()
                     self.procs['controller'].interrupt()
-                self.watcher.interrupt()     # it reported all there is to follow
+                if self.watcher is not None:
+                    self.watcher.interrupt()     # it reported all there is to follow
             for name in ('controller', 'recorder'):
                 if not ending and name in self.procs and self.procs[name].poll() is not None:
                     self._abort(name, safe_stop(self.procs, watch.started, name, self.mode,
                                                 self.plant_items, self.fault))
-            if not ending and self.watcher.poll() is not None:   # the run can no longer be followed
+            if not ending and self.watcher is not None and self.watcher.poll() is not None:
+                # the run can no longer be followed
                 self._abort('watcher', self.watcher.how_it_ended() + ' (mid-run)')
             for proc in self.procs.values():
                 proc.sample_cpu()
@@ -367,6 +393,8 @@ class _GraphRun:
                 self.gone[name] = time.monotonic()
         if watcher is not None:
             watcher.join()
+        if self.reports is not None:
+            self.reports.join(timeout=2.0)   # the recorder is gone: its pipe is at its end
 
     def _result(self, t_gone: float) -> RunResult:
         if self.failed is None:

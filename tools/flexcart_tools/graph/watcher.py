@@ -1,24 +1,29 @@
 """How the launcher follows a run: from the ROS graph, not from the nodes' log lines.
 
-The watcher is a small ROS node of the launcher's, `python -m flexcart_tools.graph.watcher`,
+The launcher's watch (flexcart_recorder.graph_watch.GraphWatch) runs on a ROS node beside the
+rig: with a bag, on the recorder's (`recorder --report-fd FD`: its reports on a pipe of the
+launcher's; no process of its own, so nothing more competes with the nodes' start-up), without
+one, on the watcher, a small ROS node of the launcher's, `python -m flexcart_tools.graph.watcher`,
 started beside the plant (with the plant's wrapper and environment: same domain, Fast DDS
-profile, discovery range and static peers, the same network namespace or host), so it sees the
-graph the plant sees, also when the launcher's own process is elsewhere (test_multihost: the
-nodes in network namespaces the launcher's loopback does not reach). It keeps ROS out of the
-launcher's process too (several run_graph calls in threads of one process, each on its domain).
+profile, discovery range and static peers, the same network namespace or host). Either way it
+sees the graph the rig's nodes see, also when the launcher's own process is elsewhere
+(test_multihost: the nodes in network namespaces the launcher's loopback does not reach; the
+recorder records the plant, so it sees it wherever it runs). It keeps ROS out of the launcher's
+process too (several run_graph calls in threads of one process, each on its domain).
 
-What it follows, each reported once as a JSON line on its stdout (its logs go to stderr):
+What it follows, each reported once as a JSON line (the watcher's stdout; its logs go to stderr):
 - the rig's nodes appearing in the graph ({"event": "node", "name": "plant"});
 - the plant's `plant_progress` (flexcart_msgs/PlantProgress, transient local): the match of
-  that writer with the watcher's reader ({"event": "following"}), then every message
+  that writer with the watch's reader ({"event": "following"}), then every message
   ({"event": "progress", "sample", "time", "finished"});
-- the recorder's `recorder_status` (flexcart_msgs/RecorderStatus, transient local): the topics
-  it subscribed to and those with a writer matched ({"event": "recorder", "topics", "matched"}).
+- the recorder's topics and matches ({"event": "recorder", "topics", "matched"}): said by the
+  recorder hosting the watch, or read by the watcher from `recorder_status`
+  (flexcart_msgs/RecorderStatus, transient local).
 The recorder's own matches are what open the start gate: whether the recorder's reader of
 motor_command has matched the controller's writer is something only the recorder knows (the
 graph lists both endpoints as soon as either side announced them).
 
-It ends on SIGINT/SIGTERM or when its stdin closes (the launcher went away).
+The watcher ends on SIGINT/SIGTERM or when its stdin closes (the launcher went away).
 `Watch` is the launcher's side: it reads those lines and keeps the state with arrival times.
 """
 from __future__ import annotations
@@ -32,9 +37,7 @@ import sys
 import threading
 import time
 
-NODE_NAMES = {'flexcart_plant': 'plant', 'flexcart_pd_controller': 'controller',
-              'flexcart_recorder': 'recorder'}
-GRAPH_PERIOD = 0.02    # s between looks at the graph until every node is in it
+GRAPH_PERIOD = 0.02    # s between looks at the graph until every node is in it (= graph_watch's)
 
 
 class Watch:
@@ -112,9 +115,9 @@ def _stdin_closed() -> bool:
 def follow(stop: list, namespace: str) -> None:
     """Create the watcher node and report what it sees until `stop` is not empty."""
     import rclpy
-    from flexcart_msgs.msg import PlantProgress, RecorderStatus
+    from flexcart_msgs.msg import RecorderStatus
+    from flexcart_recorder.graph_watch import GraphWatch
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.signals import SignalHandlerOptions
 
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
@@ -122,26 +125,12 @@ def follow(stop: list, namespace: str) -> None:
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
-        qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        progress = node.create_subscription(PlantProgress, 'plant_progress', lambda m: _say(
-            event='progress', sample=int(m.sample), time=float(m.time), finished=bool(m.finished)), qos)
-        node.create_subscription(RecorderStatus, 'recorder_status', lambda m: _say(
-            event='recorder', topics=list(m.topics), matched=list(m.matched)), qos)
-        own_namespace = node.get_namespace()
-        unseen = dict(NODE_NAMES)
-        following = False
-        last_look = 0.0
+        watch = GraphWatch(node, _say)
+        node.create_subscription(RecorderStatus, 'recorder_status',
+                                 lambda m: watch.recorder(m.topics, m.matched), watch.qos)
         while not stop and not _stdin_closed():
-            executor.spin_once(timeout_sec=GRAPH_PERIOD if unseen or not following else 0.1)
-            if not following and progress.get_publisher_count() > 0:
-                following = True
-                _say(event='following')
-            if unseen and time.monotonic() - last_look >= GRAPH_PERIOD:
-                last_look = time.monotonic()
-                for name, ns in node.get_node_names_and_namespaces():
-                    if ns == own_namespace and name in unseen:
-                        _say(event='node', name=unseen.pop(name))
+            executor.spin_once(timeout_sec=0.1 if watch.settled else GRAPH_PERIOD)
+            watch.look()
     finally:
         executor.shutdown()
         node.destroy_node()

@@ -41,6 +41,11 @@ Status: on `recorder_status` (flexcart_msgs/RecorderStatus, transient local) the
 subscribed to and those with a publisher matched, for the launcher (which opens the plant's
 start gate once motor_command is matched); the same as log lines `recorder: ready` and
 `recorder: matched TOPIC` for people.
+
+Launcher's watch (`--report-fd FD`, what `flexcart run --bag` passes): the recorder also does
+the launcher's watcher's job (graph_watch.py: the rig's nodes in the graph, the plant's
+plant_progress, its own matches) and writes it as JSON lines on that file descriptor, so no
+watcher process starts beside the nodes.
 """
 from __future__ import annotations
 
@@ -70,11 +75,12 @@ def _message_class(msgtype: str):
 class Recorder:
     """The recorder node: raw subscriptions to the topics, the ordering stage, the bag."""
 
-    def __init__(self, node, writer: BagWriter, topics):
+    def __init__(self, node, writer: BagWriter, topics, watch=None):
         from flexcart_msgs.msg import RecorderStatus
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         self.node = node
         self.writer = writer
+        self.watch = watch              # the launcher's watch it hosts (graph_watch.GraphWatch), or None
         self.orderer = Orderer(writer, self.publishers)
         self.subs = []                  # (subscription, message class, topic name, reliable)
         self.best_effort: set[str] = set()
@@ -118,6 +124,8 @@ class Recorder:
         msg.topics = sorted({name for _, _, name, _ in self.subs})
         msg.matched = list(self.matched)
         self.status.publish(msg)
+        if self.watch is not None:
+            self.watch.recorder(msg.topics, msg.matched)
 
     def report_matches(self) -> None:
         """A recorded topic has its first publisher: say so (status topic and log line)."""
@@ -177,6 +185,8 @@ class Recorder:
         while not stop['flag']:
             if self.unmatched:
                 self.report_matches()
+            if self.watch is not None:
+                self.watch.poll()
             if time.monotonic() - last_graph >= GRAPH_PERIOD:
                 self.look_for_best_effort_writers()
                 last_graph = time.monotonic()
@@ -215,7 +225,8 @@ class Recorder:
 
 
 def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], namespace: str = '',
-        poll_period: float = 0.02, storage: str = DEFAULT_STORAGE) -> int:
+        poll_period: float = 0.02, storage: str = DEFAULT_STORAGE, report=None) -> int:
+    """report: a text stream for the launcher's watch (None: no watch)."""
     import rclpy
     from rclpy.node import Node
     from rclpy.signals import SignalHandlerOptions
@@ -238,7 +249,11 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
     writer = BagWriter(bag, custom_data, storage)
     status = 0
     try:
-        recorder = Recorder(node, writer, topics)
+        watch = None
+        if report is not None:
+            from .graph_watch import GraphWatch, json_line_writer
+            watch = GraphWatch(node, json_line_writer(report))
+        recorder = Recorder(node, writer, topics, watch)
         try:
             recorder.record(stop, flush_interval, poll_period)
             recorder.drain_and_close()
@@ -283,6 +298,8 @@ def main(argv=None) -> int:
     parser.add_argument('--poll-period', type=float, default=0.02,
                         help='seconds between takes when little is queued (default 0.02)')
     parser.add_argument('--namespace', default='', help='namespace of the rig (relative topics resolve in it)')
+    parser.add_argument('--report-fd', type=int, metavar='FD',
+                        help="also host the launcher's watch: its JSON lines on this file descriptor")
     args = parser.parse_args(argv)
     bag = Path(args.bag)
     if bag.exists():
@@ -299,7 +316,22 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f'recorder: error: {exc}', file=sys.stderr)
         return 2
-    return run(bag, args.topics, args.flush_interval, meta, args.namespace, args.poll_period, args.storage)
+    report = None
+    if args.report_fd is not None:
+        try:
+            report = open(args.report_fd, 'w', buffering=1, closefd=True)
+        except OSError as exc:
+            print(f'recorder: error: --report-fd {args.report_fd}: {exc}', file=sys.stderr)
+            return 2
+    try:
+        return run(bag, args.topics, args.flush_interval, meta, args.namespace, args.poll_period, args.storage,
+                   report)
+    finally:
+        if report is not None:
+            try:
+                report.close()
+            except OSError:  # the launcher went away: nobody reads it
+                pass
 
 
 if __name__ == '__main__':
