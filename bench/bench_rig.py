@@ -23,7 +23,8 @@ import scipy.linalg  # noqa: E402
 
 from flexcart_core.model import plant_matrices  # noqa: E402
 from flexcart_core.params import load_params  # noqa: E402
-from flexcart_core.rig import Rig, dac_output  # noqa: E402
+from flexcart_core.quantizers import dac_output  # noqa: E402
+from flexcart_core.rig import Rig  # noqa: E402
 from flexcart_core.simulate import simulate  # noqa: E402
 
 
