@@ -119,16 +119,17 @@ HAS_METRICS, HAS_ROOTS, STABLE, FEASIBLE = 1, 2, 4, 8  # bits of a scan task's p
 
 
 def scan_task(plant_num, plant_den, kp_values, kd_values, start: int, stride: int, tau: float, form: str,
-              settling_band: float = 0.02) -> dict:
+              settling_band: float = 0.02, pack: bool = True) -> dict:
     """One task of a scan: the flat grid points start, start + stride, ... (point i * Nkd + j is
-    (kp_values[i], kd_values[j]), as meshgrid(indexing='ij').ravel()), packed by pack_scan.
+    (kp_values[i], kd_values[j]), as meshgrid(indexing='ij').ravel()), packed by pack_scan for the
+    trip back from a worker (pack=False in process: packing and filling cost ~2 % of a serial scan).
 
     The gain pairs are built here from the two axes (a few kB), not sent (16 B per point)."""
     from .scan import scan_block
     nkd = kd_values.size
     ix = np.arange(start, kp_values.size * nkd, stride)
-    return pack_scan(scan_block(plant_num, plant_den, kp_values[ix // nkd], kd_values[ix % nkd], tau, form,
-                                settling_band))
+    block = scan_block(plant_num, plant_den, kp_values[ix // nkd], kd_values[ix % nkd], tau, form, settling_band)
+    return pack_scan(block) if pack else block
 
 
 def pack_scan(out: dict) -> dict:
@@ -162,14 +163,21 @@ class ScanMaps:
         self.maps = None
 
     def add(self, b: int, part: dict) -> None:
+        """Task b's result: packed (pack_scan) or scan_block's full arrays (a task run in process)."""
+        packed = 'code' in part
         if self.maps is None:
+            order = part['order'] if packed else np.asarray(part['roots']).shape[1]
             m = {k: np.full(self.points, np.nan) for k in SCAN_METRICS}
-            m.update(roots=np.full((self.points, part['order']), np.nan + 0j),
+            m.update(roots=np.full((self.points, order), np.nan + 0j),
                      stable=np.zeros(self.points, bool), feasible=np.zeros(self.points, bool))
             self.maps = m
         m = self.maps
-        code, data = part['code'], part['data']
         sl = slice(b, self.points, self.stride)
+        if not packed:
+            for name in SCAN_METRICS + ('roots', 'stable', 'feasible'):
+                m[name][sl] = part[name]
+            return
+        code, data = part['code'], part['data']
         m['stable'][sl] = (code & STABLE) != 0
         m['feasible'][sl] = (code & FEASIBLE) != 0
         has_m = (code & HAS_METRICS) != 0
@@ -243,6 +251,7 @@ class SerialBackend:
     """The tasks in this process, in order."""
     name = 'serial'
     workers = 1
+    in_process = True          # results need no packing for a trip
 
     def map(self, fn, tasks, *, progress: Progress | None = None, on_result=None) -> list:
         out = []

@@ -116,7 +116,9 @@ def scan_gain_plane(plant_num, plant_den, kp_values, kd_values, tau: float = DEF
     points = kp_values.size * kd_values.size
     stride = cluster.scan_stride(points, cluster.TASK_ROWS)
     # Task b: the flat points b::stride of meshgrid(kp, kd, indexing='ij'), built on the worker.
-    tasks = [(pn, pd, kp_values, kd_values, b, stride, float(tau), form, settling_band) for b in range(stride)]
+    pack = not getattr(backend, 'in_process', False)
+    tasks = [(pn, pd, kp_values, kd_values, b, stride, float(tau), form, settling_band, pack)
+             for b in range(stride)]
     maps = cluster.ScanMaps(points, stride)       # filled as the tasks' results come in
     parts = backend.map(cluster.scan_task, tasks, progress=progress, on_result=maps.add)
     timings: dict = {}
