@@ -225,10 +225,9 @@ class Rig:
         # encoder_count per cart in plain floats (this runs every plant step).
         n = self.n_carts
         res, bits = self.params.encoder_resolution, self.params.encoder_bits
-        noise = self._rng.normal(0.0, self.encoder_noise, n) if self.encoder_noise > 0 else (0.0,) * n
-        x, x0 = self._x, self.initial_position
-        return np.array([encoder_count(float(x[k]) - float(x0[k]), res, bits, float(noise[k])) for k in range(n)],
-                        dtype=np.int64)
+        noise = self._rng.normal(0.0, self.encoder_noise, n).tolist() if self.encoder_noise > 0 else (0.0,) * n
+        x, x0 = self._x[:n].tolist(), self.initial_position.tolist()     # floats at once, not one by one
+        return np.array([encoder_count(x[k] - x0[k], res, bits, noise[k]) for k in range(n)], dtype=np.int64)
 
     def state_vector(self) -> np.ndarray:
         """A copy of the state x = [positions (m), velocities (m/s), current (A)] of this sample."""
