@@ -164,12 +164,20 @@ def _encoder_count(bag: Path) -> int:
                if t['topic_metadata']['name'] == '/encoder')
 
 
+def _as_a_terminal_job():
+    # SIGINT as a shell's foreground job has it: a suite started in the background by a shell
+    # (`(make test &)`) inherits SIGINT ignored, and a program started with it ignored rightly
+    # keeps ignoring it (the Unix convention Python follows): the Ctrl-C below would not arrive.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_mid_run_leaves_a_complete_readable_bag(tmp_path):
     bag = tmp_path / 'interrupted'
     duration = 300.0                # far beyond the moment of the Ctrl-C at any speed
     proc = subprocess.Popen([str(ROOT / 'tools' / 'flexcart'), 'run', '--composed', '--kp', str(KP), '--kd', str(KD),
                              '--setpoint', str(STEP), '--duration', str(duration), '--bag', str(bag)],
-                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_as_a_terminal_job)
     try:
         t0 = time.monotonic()
         while _encoder_count(bag) < 1000 and proc.poll() is None and time.monotonic() - t0 < 120:
