@@ -199,3 +199,106 @@ def test_recorder_killed_keeps_everything_up_to_the_last_flush_and_analyze_says_
                          timeout=60, env=env)
     assert 'Traceback' not in out.stderr
     assert 'did not close' in out.stdout
+
+
+def _recorder_pid(bag: Path, timeout: float = 60.0) -> int:
+    """The pid of the recorder process writing `bag` (found by its command line)."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        for entry in Path('/proc').iterdir():
+            if not entry.name.isdigit():
+                continue
+            try:
+                argv = (entry / 'cmdline').read_bytes().split(b'\0')
+            except OSError:
+                continue
+            if b'flexcart_recorder.recorder' in argv and str(bag).encode() in argv:
+                return int(entry.name)
+        time.sleep(0.02)
+    raise AssertionError(f'no recorder process for {bag}')
+
+
+def test_a_recorder_stalled_for_seconds_in_a_lockstep_run_loses_no_sample(tmp_path):
+    """A lockstep run's recorder that stands still (SIGSTOP, as a starved process does) for 2 s
+    while the plant goes on at several thousand samples a second: its bag still holds every sample
+    of every topic, in order.
+
+    The multi-graph test once lost plant_state samples 529-786 of a lockstep run: with two graphs
+    on two cores the recorder fell behind, datagrams overflowed its socket buffer, and the plant's
+    keep-last-1000 writers had dropped those samples before the repair asked for them. In lockstep
+    the plant's and the controller's writers now keep every sample a reliable reader has not
+    acknowledged (keep-all): a reader that stalls slows the run down instead of losing its data.
+    """
+    from flexcart_tools.graph.launcher import run_graph
+    import threading
+
+    bag = tmp_path / 'stalled'
+    result = {}
+    runner = threading.Thread(target=lambda: result.update(
+        r=run_graph(20.0, 1.0, 0.01, 20.0, mode='lockstep', bag=bag, progress=False, log_dir=tmp_path / 'logs')))
+    runner.start()
+    pid = None
+    try:
+        pid = _recorder_pid(bag)
+        # Data is flowing once the first flush has reached the file (the plant has started).
+        t_end = time.monotonic() + 60
+        while time.monotonic() < t_end and sum(f.stat().st_size for f in bag.glob('*.mcap')) < 50_000:
+            time.sleep(0.02)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(2.0)
+    finally:
+        if pid is not None:
+            os.kill(pid, signal.SIGCONT)
+        runner.join()
+    r = result['r']
+    assert r.ok, r.message
+    d = load_run(bag)
+    assert d.complete
+    n = 20001     # samples 0..20000 of 20 s at 1 kHz
+    for topic, field in (('state', d.state), ('encoder', d.encoder)):
+        missing = np.setdiff1d(np.arange(n), field['sample'])
+        assert missing.size == 0, (f'{topic}: {missing.size} of {n} samples missing, '
+                                   f'{missing[:3]} .. {missing[-3:]}')
+    ticks = np.setdiff1d(np.arange(0, n, 2), d.command['sample'])
+    assert ticks.size == 0, f'motor_command: {ticks.size} controller ticks missing'
+
+
+def test_a_recorder_stopped_longer_than_the_blocking_time_fails_the_lockstep_run_in_one_line(tmp_path):
+    """A recorder that stands still for longer than a keep-all writer may wait (5 s, the profile's
+    max_blocking_time) ends the lockstep run, not hangs it: the plant exits with one line saying
+    why, the run fails naming the plant, and the bag is closed with what was recorded, in order."""
+    from flexcart_tools.graph.launcher import run_graph
+    from flexcart_runtime.data_qos import LOCKSTEP_BLOCKING_S
+    from flexcart_tools.graph.rosenv import fastdds_profiles
+    import threading
+
+    # The node-side bound and the profile's must agree (the plant waits as long at its end).
+    assert f'<max_blocking_time><sec>{LOCKSTEP_BLOCKING_S:g}</sec>' in fastdds_profiles()
+    bag = tmp_path / 'stopped'
+    result = {}
+    runner = threading.Thread(target=lambda: result.update(
+        r=run_graph(20.0, 1.0, 0.01, 30.0, mode='lockstep', bag=bag, progress=False, log_dir=tmp_path / 'logs')))
+    runner.start()
+    pid = None
+    try:
+        pid = _recorder_pid(bag)
+        t_end = time.monotonic() + 60
+        while time.monotonic() < t_end and sum(f.stat().st_size for f in bag.glob('*.mcap')) < 50_000:
+            time.sleep(0.02)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(LOCKSTEP_BLOCKING_S + 4.0)
+    finally:
+        if pid is not None:
+            os.kill(pid, signal.SIGCONT)
+        runner.join()
+    r = result['r']
+    assert not r.ok
+    assert 'plant' in r.message and 'could not be published' in r.message, r.message
+    assert 'Traceback' not in (tmp_path / 'logs' / 'plant.log').read_text()
+    # What reached the recorder before it stopped, without a gap (what it had not acknowledged
+    # went with the plant's writers), and the analysis says the run ended early.
+    d = load_run(bag)
+    assert d.complete
+    s = d.state['sample']
+    assert s.size > 0 and (s == np.arange(s.size)).all()
+    assert any('ends at' in p for p in d.problems), d.problems

@@ -47,11 +47,20 @@ DEFAULT_DISCOVERY_RANGE = 'LOCALHOST'
 # from listening on it, and discovery already runs over UDP.) `shared_memory=True` keeps the old
 # transport, for comparison in the benchmarks. A user's own node on the graph (a probe, a
 # viewer) run in `flexcart env` gets the same profile, so the plant's death cannot stall it either.
+# Blocking: a keep-all writer (the lockstep data writers, flexcart_runtime.data_qos) with 5000
+# samples unacknowledged blocks in publish() until a reader catches up, at most max_blocking_time
+# (Fast DDS's default: 0.1 s), then fails; 5 s lets a recorder starved for seconds catch up.
+# Keep-last writers (realtime) never block on their history.
 _HEARTBEATS = """  <publisher profile_name="flexcart_writer" is_default_profile="true">
     <times>
       <heartbeatPeriod><sec>0</sec><nanosec>20000000</nanosec></heartbeatPeriod>
       <nackResponseDelay><sec>0</sec><nanosec>0</nanosec></nackResponseDelay>
     </times>
+    <qos>
+      <reliability>
+        <max_blocking_time><sec>5</sec><nanosec>0</nanosec></max_blocking_time>
+      </reliability>
+    </qos>
   </publisher>
   <subscriber profile_name="flexcart_reader" is_default_profile="true">
     <times>

@@ -38,6 +38,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from flexcart_msgs.msg import EncoderCounts, MotorCommand
 
+from flexcart_runtime.data_qos import LOCKSTEP_BLOCKING_S, data_qos
 from flexcart_runtime.diagnostics import DeadlineDiagnostics
 from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
 from flexcart_runtime.node_main import run_node
@@ -50,7 +51,7 @@ from flexcart_core.pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper
 from flexcart_core.quantizers import position_from_counts
 
 ENCODER_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
-COMMAND_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+COMMAND_DEPTH = 1000       # realtime keep-last; lockstep keep-all (flexcart_runtime.data_qos)
 MODES = ('lockstep', 'realtime')
 RUNTIME_PARAMETERS = ('kp', 'kd', 'setpoint')
 # Declared ranges (also the run-time validation).
@@ -86,7 +87,7 @@ class PDControllerNode(Node):
         self.shaper = SetpointShaper(rate_limit=self.rate_limit or None, prefilter_tau=self.prefilter_tau or None,
                                      dt=1.0 / self.rate)
 
-        self.pub = self.create_publisher(MotorCommand, 'motor_command', COMMAND_QOS)
+        self.pub = self.create_publisher(MotorCommand, 'motor_command', data_qos(self.mode, COMMAND_DEPTH))
         self.sub = self.create_subscription(EncoderCounts, 'encoder', self._on_encoder, ENCODER_QOS)
         self.direct_encoder = DirectWait(self, self.sub)
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
@@ -144,7 +145,8 @@ class PDControllerNode(Node):
         # 109 commands of a lockstep run missing from its bag, although all 1501 were sent).
         if self.context.ok():       # (a context shut down first has no writer left to wait for)
             self.diagnostics.finish()
-            self.pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
+            self.pub.wait_for_all_acked(Duration(seconds=LOCKSTEP_BLOCKING_S if self.mode == 'lockstep'
+                                                else ACK_TIMEOUT))
         self.direct_encoder.destroy()
         super().destroy_node()
 

@@ -57,6 +57,7 @@ from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantProgress, PlantS
 from rosgraph_msgs.msg import Clock
 
 from flexcart_runtime.diagnostics import DeadlineDiagnostics
+from flexcart_runtime.data_qos import LOCKSTEP_BLOCKING_S, data_qos
 from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
 from flexcart_runtime.node_main import run_node
 from flexcart_runtime.node_params import NodeConfigError
@@ -66,9 +67,8 @@ from flexcart_core.params import ParamsError
 from flexcart_runtime.ratelog import RateLimitedLog
 from flexcart_core.rig import Rig, event_root_finder
 
-# Reliable, deep keep-last: a recorder that falls behind by a few hundred samples loses nothing
-# (the recorder's reader is keep-all, so what reached it stays until it is taken).
-DATA_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+# Realtime: reliable keep-last DATA_DEPTH; lockstep: keep-all (flexcart_runtime.data_qos).
+DATA_DEPTH = 1000
 COMMAND_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 # The latest progress of the run, also for a reader that comes late (the launcher's watcher).
 PROGRESS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -116,9 +116,10 @@ class PlantNode(Node):
         self._state_msgs = [PlantState() for _ in range(size)]
         self._encoder_msgs = [EncoderCounts() for _ in range(size)]
         self._clock_msg = Clock()
-        self.pub_encoder = self.create_publisher(EncoderCounts, 'encoder', DATA_QOS)
-        self.pub_state = self.create_publisher(PlantState, 'plant_state', DATA_QOS)
-        self.pub_clock = (self.create_publisher(Clock, '/clock', DATA_QOS)
+        qos = data_qos(self.mode, DATA_DEPTH)
+        self.pub_encoder = self.create_publisher(EncoderCounts, 'encoder', qos)
+        self.pub_state = self.create_publisher(PlantState, 'plant_state', qos)
+        self.pub_clock = (self.create_publisher(Clock, '/clock', qos)
                           if self.mode == 'lockstep' else None)
         self.pub_progress = (self.create_publisher(PlantProgress, 'plant_progress', PROGRESS_QOS)
                              if self.progress else None)
@@ -396,10 +397,12 @@ class PlantNode(Node):
     def _finish(self) -> None:
         self._publish_progress(finished=True)
         self.diagnostics.finish()
-        # Make sure subscribers (the recorder, the launcher) have every sample before this process goes away.
+        # Make sure subscribers (the recorder, the launcher) have every sample before this process
+        # goes away; in lockstep a reader that is behind gets as long as publish() would wait for it.
+        wait = Duration(seconds=LOCKSTEP_BLOCKING_S if self.mode == 'lockstep' else ACK_TIMEOUT)
         for pub in (self.pub_encoder, self.pub_state, self.pub_clock, self.pub_progress):
             if pub is not None:
-                pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
+                pub.wait_for_all_acked(wait)
         self.get_logger().info(f'plant done: {self.rig.sample} samples ({self.rig.time:.3f} s), '
                                f'{self.rejected} commands rejected ({self.foreign} from another source, {self.implausible} '
                                f'implausible), {self.dropped} encoder samples dropped'

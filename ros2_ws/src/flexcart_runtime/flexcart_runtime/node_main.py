@@ -25,7 +25,10 @@ import sys
 import rclpy
 from rclpy.clock import ClockType
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerOptions
+
+from .data_qos import publish_failure
 
 from .node_entry import record_signals
 from .node_params import NodeConfigError
@@ -131,8 +134,15 @@ def run_node(factory, prog: str, args=None) -> int:
         # spin_once in a loop, not spin_until_future_complete: with a 1 kHz timer the latter grows
         # the process by ~12 MiB/min in rclpy 7.1.6 (measured by bench/bench_soak.py; a bare 1 kHz
         # timer node: +3.0 MiB in 15 s with it, +0.0 MiB with spin_once).
-        while not stop and rclpy.ok() and not (finished is not None and finished.done()):
-            executor.spin_once(timeout_sec=0.1)
+        try:
+            while not stop and rclpy.ok() and not (finished is not None and finished.done()):
+                executor.spin_once(timeout_sec=0.1)
+        except _rclpy.RCLError as exc:
+            reason = publish_failure(exc)
+            if reason is None:
+                raise
+            print(f'{prog}: error: {reason}', file=sys.stderr, flush=True)
+            return 3
         if finished is not None and finished.done():
             return int(finished.result() or 0)
         return 0
