@@ -7,6 +7,10 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 mkdir -p "$ROOT/.cache"
+if [ -n "${FLEXCART_ENV:-}" ] && [ "${FLEXCART_ENV%/}" != "$ROOT" ]; then
+  echo "flexcart setup: this shell has the flexcart environment of $FLEXCART_ENV sourced: its paths are left out here"
+fi
+source "$ROOT/scripts/forget_other_checkout.sh"
 VENV="$ROOT/.venv"
 PY="$VENV/bin/python"
 # Network hygiene: colcon and every Python started here keep DDS discovery on loopback.

@@ -123,3 +123,51 @@ def test_every_requirement_is_pinned_and_agrees_with_the_constraints():
     assert 'ros-jazzy-rclpy' in reqs and 'ros-jazzy-common-interfaces' in reqs
     for name, version in reqs.items():
         assert cons.get(name) == version, name
+
+
+def test_another_checkouts_flexcart_env_in_the_shell_is_replaced_not_mixed_in(tmp_path):
+    """A shell with another checkout's `flexcart env` sourced (a user with two clones): this
+    checkout's environment drops that checkout's paths and Fast DDS profile and keeps the user's
+    own entries. (A fresh-clone run in such a shell used the other checkout's profile file.)"""
+    from flexcart_tools.graph import rosenv
+    other = tmp_path / 'other-clone'
+    foreign = {
+        'FLEXCART_ENV': str(other),
+        'PYTHONPATH': f'{other}/ros2_ws/install/flexcart_msgs/lib/python3.11/site-packages:/opt/mine:{other}/tools',
+        'AMENT_PREFIX_PATH': f'{other}/ros2_ws/install/flexcart_msgs:{other}/.venv',
+        'LD_LIBRARY_PATH': f'{other}/ros2_ws/install/flexcart_msgs/lib:/opt/mine/lib',
+        'PATH': f'{other}/.venv/bin:/usr/bin:/bin',
+        'FASTRTPS_DEFAULT_PROFILES_FILE': f'{other}/.cache/fastdds_profiles.xml',
+        'FASTDDS_DEFAULT_PROFILES_FILE': f'{other}/.cache/fastdds_profiles.xml',
+    }
+    env = rosenv.environment(base=foreign)
+    leaked = {k: v for k, v in env.items() if str(other) in v}
+    assert not leaked, leaked
+    assert '/opt/mine' in env['PYTHONPATH'].split(':') and '/opt/mine/lib' in env['LD_LIBRARY_PATH'].split(':')
+    assert env['PATH'].split(':')[1:] == ['/usr/bin', '/bin']
+    assert env['FASTRTPS_DEFAULT_PROFILES_FILE'] == str(ROOT / '.cache' / 'fastdds_profiles.xml')
+    assert env['FLEXCART_ENV'] == str(ROOT)
+    # A profile of the user's own (outside any checkout) is still theirs.
+    mine = dict(foreign, FASTRTPS_DEFAULT_PROFILES_FILE='/opt/mine/dds.xml', FASTDDS_DEFAULT_PROFILES_FILE='/opt/mine/dds.xml')
+    assert rosenv.environment(base=mine)['FASTRTPS_DEFAULT_PROFILES_FILE'] == '/opt/mine/dds.xml'
+
+
+def test_the_shell_wrapper_and_the_setup_leave_another_checkouts_env_out_too(tmp_path):
+    """tools/flexcart and scripts/setup.sh source scripts/forget_other_checkout.sh before anything
+    runs Python: PYTHONPATH is read before the venv's own paths, so the other checkout's tools
+    would otherwise be the ones this checkout's console script imports."""
+    other = tmp_path / 'other-clone'
+    env = {'HOME': os.environ.get('HOME', '/root'), 'FLEXCART_ENV': str(other),
+           'PYTHONPATH': f'{other}/tools:/opt/mine', 'PATH': f'{other}/.venv/bin:/usr/bin:/bin',
+           'FASTRTPS_DEFAULT_PROFILES_FILE': f'{other}/.cache/fastdds_profiles.xml'}
+    script = (f'ROOT={ROOT}; source {ROOT}/scripts/forget_other_checkout.sh; '
+              'echo "$PYTHONPATH|$PATH|${FLEXCART_ENV-unset}|${FASTRTPS_DEFAULT_PROFILES_FILE-unset}"')
+    out = subprocess.run(['/bin/bash', '-euc', script], capture_output=True, text=True, env=env, timeout=30)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == '/opt/mine|/usr/bin:/bin|unset|unset'
+    for path in (ROOT / 'tools' / 'flexcart', ROOT / 'scripts' / 'setup.sh'):
+        assert 'source "$ROOT/scripts/forget_other_checkout.sh"' in path.read_text(), path
+    # This checkout's own environment is left as it is.
+    same = dict(env, FLEXCART_ENV=str(ROOT), PYTHONPATH=f'{ROOT}/tools')
+    out = subprocess.run(['/bin/bash', '-euc', script], capture_output=True, text=True, env=same, timeout=30)
+    assert out.stdout.strip().split('|')[0] == f'{ROOT}/tools'

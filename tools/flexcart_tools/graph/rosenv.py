@@ -122,9 +122,34 @@ def _python_paths(prefix: Path) -> list[str]:
     return paths
 
 
+PATH_VARIABLES = ('AMENT_PREFIX_PATH', 'PYTHONPATH', 'LD_LIBRARY_PATH', 'PATH', 'CMAKE_PREFIX_PATH')
+PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
+
+
+def without_other_checkout(env: dict[str, str]) -> dict[str, str]:
+    """`env` without what another checkout's `flexcart env` put there (its MARKER names it): its
+    path entries and its Fast DDS profile. Mixed in behind this checkout's, its packages are
+    shadowed only as long as both have the same modules, and its profile was taken for the user's."""
+    other = env.get(MARKER)
+    if not other or other == str(ROOT):
+        return env
+    env = dict(env)
+    prefix = other.rstrip('/') + '/'
+    for name in PATH_VARIABLES:
+        if name in env:
+            env[name] = os.pathsep.join(p for p in env[name].split(os.pathsep)
+                                        if p and not (p + '/').startswith(prefix))
+    for name in PROFILE_VARIABLES:
+        if env.get(name, '').startswith(prefix):
+            env.pop(name)
+    env.pop(MARKER)
+    return env
+
+
 def environment(base: dict[str, str] | None = None, discovery_range: str | None = None) -> dict[str, str]:
-    """A copy of `base` (default os.environ) with the flexcart ROS environment applied."""
-    env = dict(os.environ if base is None else base)
+    """A copy of `base` (default os.environ) with the flexcart ROS environment applied (and another
+    checkout's, when `base` has one, taken out first: without_other_checkout)."""
+    env = without_other_checkout(dict(os.environ if base is None else base))
     pkgs = [WS_INSTALL / p for p in WS_PACKAGES]
     env['AMENT_PREFIX_PATH'] = _join([str(p) for p in pkgs] + [str(VENV)], env.get('AMENT_PREFIX_PATH'))
     env['PYTHONPATH'] = _join([d for p in pkgs for d in _python_paths(p)] + [str(ROOT / 'tools')],
