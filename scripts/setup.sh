@@ -120,4 +120,17 @@ if ! { command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null
   { command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1; } \
     || fail "chromium/chromedriver still missing after apt-get"
 fi
+step="iproute2 for the two-host tests"
+# tests/test_multihost.py makes its two hosts as network namespaces joined by a veth pair, with
+# `ip` from iproute2. Missing and not installable: the set-up fails (the test would only skip).
+if ! command -v ip >/dev/null 2>&1; then
+  command -v apt-get >/dev/null 2>&1 || fail "ip (iproute2) missing and no apt-get: install Debian's iproute2"
+  say "installing iproute2 (apt-get) ..."
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get -o DPkg::Lock::Timeout=600 install -y iproute2 >"$ROOT/.cache/apt-iproute2.log" 2>&1 \
+    || { apt-get -o DPkg::Lock::Timeout=600 update >>"$ROOT/.cache/apt-iproute2.log" 2>&1 \
+         && apt-get -o DPkg::Lock::Timeout=600 install -y iproute2 >>"$ROOT/.cache/apt-iproute2.log" 2>&1; } \
+    || fail "apt-get install iproute2 failed (see .cache/apt-iproute2.log)"
+  command -v ip >/dev/null 2>&1 || fail "ip still missing after apt-get"
+fi
 say "ready (.venv $(du -sh "$VENV" 2>/dev/null | cut -f1))"
