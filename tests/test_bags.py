@@ -154,9 +154,9 @@ def _publish_for(seconds, period=0.002):
     return sent
 
 
-def _start_recorder(bag):
+def _start_recorder(bag, *extra):
     env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
-    proc = subprocess.Popen([sys.executable, '-m', 'flexcart_recorder.recorder', '--bag', str(bag),
+    proc = subprocess.Popen([sys.executable, '-m', 'flexcart_recorder.recorder', '--bag', str(bag), *extra,
                              '--topics', 'encoder', 'plant_state', 'motor_command', '--flush-interval', '0.2',
                              '--meta', 'setpoint=0.01', '--meta', 'duration=100.0'],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
@@ -302,3 +302,17 @@ def test_a_recorder_stopped_longer_than_the_blocking_time_fails_the_lockstep_run
     s = d.state['sample']
     assert s.size > 0 and (s == np.arange(s.size)).all()
     assert any('ends at' in p for p in d.problems), d.problems
+
+
+@pytest.mark.parametrize('policy, expected', [(None, os.SCHED_BATCH), ('normal', os.SCHED_OTHER)])
+def test_recorder_threads_run_at_sched_batch_unless_asked_otherwise(tmp_path, policy, expected):
+    """Every thread of the recorder, the middleware's included (made after the policy was set),
+    at SCHED_BATCH by default: its wake-ups, one per datagram, do not preempt the nodes."""
+    proc = _start_recorder(tmp_path / 'rec', *(['--cpu-policy', policy] if policy else []))
+    try:
+        tids = [int(t) for t in os.listdir(f'/proc/{proc.pid}/task')]
+        assert len(tids) > 3          # rclpy's and Fast DDS's threads are there by 'ready'
+        assert {os.sched_getscheduler(t) for t in tids} == {expected}
+    finally:
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=20) == 0

@@ -50,6 +50,7 @@ watcher process starts beside the nodes.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sqlite3
 import sys
@@ -336,6 +337,9 @@ def options(argv=None):
     parser.add_argument('--poll-period', type=float, default=0.02,
                         help='seconds between takes when little is queued (default 0.02)')
     parser.add_argument('--namespace', default='', help='namespace of the rig (relative topics resolve in it)')
+    parser.add_argument('--cpu-policy', choices=CPU_POLICIES, default='batch',
+                        help="the process's scheduling policy: 'batch' (SCHED_BATCH, default: its wake-ups "
+                             "do not preempt the nodes) or 'normal' (SCHED_OTHER)")
     parser.add_argument('--report-fd', type=int, metavar='FD',
                         help="also host the launcher's watch: its JSON lines on this file descriptor")
     args = parser.parse_args(argv)
@@ -352,12 +356,34 @@ def options(argv=None):
     return args, parse_meta(args.meta)
 
 
+CPU_POLICIES = ('batch', 'normal')
+
+
+def set_cpu_policy(policy: str) -> None:
+    """The process's scheduling policy, set before rclpy makes its threads (they inherit it).
+
+    'batch': SCHED_BATCH, the CPU share of SCHED_OTHER at nice 0, but a thread that wakes does not
+    preempt the one running. The recorder's middleware thread wakes for every datagram (7 per
+    lockstep controller tick); at SCHED_OTHER such a wake preempted the plant or the controller in
+    the middle of a hand-off. Measured, 7 alternated pairs of recorded 20 s lockstep runs (the
+    recorder started under `chrt -b 0` for 'batch'): 4.06-4.51x normal, 4.53-5.29x batch. (SCHED_IDLE
+    was faster still, 5.0-5.3x, but gets almost no CPU beside busy processes, and a lockstep
+    writer waits for its recorder at most 5 s.) A policy refused: one line, recording goes on."""
+    if policy == 'normal':
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except (OSError, AttributeError) as exc:
+        print(f'recorder: SCHED_BATCH not set ({exc}); recording at the default policy', flush=True)
+
+
 def main(argv=None) -> int:
     try:
         args, meta = options(argv)
     except ValueError as exc:
         print(f'recorder: error: {exc}', file=sys.stderr)
         return 2
+    set_cpu_policy(args.cpu_policy)
     report = None
     if args.report_fd is not None:
         try:
