@@ -218,6 +218,32 @@ def _recorder_pid(bag: Path, timeout: float = 60.0) -> int:
     raise AssertionError(f'no recorder process for {bag}')
 
 
+def _lockstep_run_with_its_recorder_stopped(tmp_path, duration: float, stopped_s: float):
+    """A recorded lockstep run whose recorder is SIGSTOPped for `stopped_s` once data flows (the
+    first flush has reached the file: the plant has started); (RunResult, bag path)."""
+    from flexcart_tools.graph.launcher import run_graph
+    import threading
+
+    bag = tmp_path / 'bag'
+    result = {}
+    runner = threading.Thread(target=lambda: result.update(
+        r=run_graph(20.0, 1.0, 0.01, duration, mode='lockstep', bag=bag, progress=False, log_dir=tmp_path / 'logs')))
+    runner.start()
+    pid = None
+    try:
+        pid = _recorder_pid(bag)
+        t_end = time.monotonic() + 60
+        while time.monotonic() < t_end and sum(f.stat().st_size for f in bag.glob('*.mcap')) < 50_000:
+            time.sleep(0.02)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(stopped_s)
+    finally:
+        if pid is not None:
+            os.kill(pid, signal.SIGCONT)
+        runner.join()
+    return result['r'], bag
+
+
 def test_a_recorder_stalled_for_seconds_in_a_lockstep_run_loses_no_sample(tmp_path):
     """A lockstep run's recorder that stands still (SIGSTOP, as a starved process does) for 2 s
     while the plant goes on at several thousand samples a second: its bag still holds every sample
@@ -229,28 +255,7 @@ def test_a_recorder_stalled_for_seconds_in_a_lockstep_run_loses_no_sample(tmp_pa
     the plant's and the controller's writers now keep every sample a reliable reader has not
     acknowledged (keep-all): a reader that stalls slows the run down instead of losing its data.
     """
-    from flexcart_tools.graph.launcher import run_graph
-    import threading
-
-    bag = tmp_path / 'stalled'
-    result = {}
-    runner = threading.Thread(target=lambda: result.update(
-        r=run_graph(20.0, 1.0, 0.01, 20.0, mode='lockstep', bag=bag, progress=False, log_dir=tmp_path / 'logs')))
-    runner.start()
-    pid = None
-    try:
-        pid = _recorder_pid(bag)
-        # Data is flowing once the first flush has reached the file (the plant has started).
-        t_end = time.monotonic() + 60
-        while time.monotonic() < t_end and sum(f.stat().st_size for f in bag.glob('*.mcap')) < 50_000:
-            time.sleep(0.02)
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(2.0)
-    finally:
-        if pid is not None:
-            os.kill(pid, signal.SIGCONT)
-        runner.join()
-    r = result['r']
+    r, bag = _lockstep_run_with_its_recorder_stopped(tmp_path, 20.0, 2.0)
     assert r.ok, r.message
     d = load_run(bag)
     assert d.complete
@@ -267,31 +272,12 @@ def test_a_recorder_stopped_longer_than_the_blocking_time_fails_the_lockstep_run
     """A recorder that stands still for longer than a keep-all writer may wait (5 s, the profile's
     max_blocking_time) ends the lockstep run, not hangs it: the plant exits with one line saying
     why, the run fails naming the plant, and the bag is closed with what was recorded, in order."""
-    from flexcart_tools.graph.launcher import run_graph
     from flexcart_runtime.data_qos import LOCKSTEP_BLOCKING_S
     from flexcart_tools.graph.rosenv import fastdds_profiles
-    import threading
 
     # The node-side bound and the profile's must agree (the plant waits as long at its end).
     assert f'<max_blocking_time><sec>{LOCKSTEP_BLOCKING_S:g}</sec>' in fastdds_profiles()
-    bag = tmp_path / 'stopped'
-    result = {}
-    runner = threading.Thread(target=lambda: result.update(
-        r=run_graph(20.0, 1.0, 0.01, 30.0, mode='lockstep', bag=bag, progress=False, log_dir=tmp_path / 'logs')))
-    runner.start()
-    pid = None
-    try:
-        pid = _recorder_pid(bag)
-        t_end = time.monotonic() + 60
-        while time.monotonic() < t_end and sum(f.stat().st_size for f in bag.glob('*.mcap')) < 50_000:
-            time.sleep(0.02)
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(LOCKSTEP_BLOCKING_S + 4.0)
-    finally:
-        if pid is not None:
-            os.kill(pid, signal.SIGCONT)
-        runner.join()
-    r = result['r']
+    r, bag = _lockstep_run_with_its_recorder_stopped(tmp_path, 30.0, LOCKSTEP_BLOCKING_S + 4.0)
     assert not r.ok
     assert 'plant' in r.message and 'could not be published' in r.message, r.message
     assert 'Traceback' not in (tmp_path / 'logs' / 'plant.log').read_text()
