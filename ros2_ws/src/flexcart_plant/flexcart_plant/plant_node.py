@@ -398,11 +398,12 @@ class PlantNode(Node):
         self._publish_progress(finished=True)
         self.diagnostics.finish()
         # Make sure subscribers (the recorder, the launcher) have every sample before this process
-        # goes away; in lockstep a reader that is behind gets as long as publish() would wait for it.
-        wait = Duration(seconds=LOCKSTEP_BLOCKING_S if self.mode == 'lockstep' else ACK_TIMEOUT)
+        # goes away; in lockstep a reader that is behind gets as long as publish() would wait for
+        # it. One bound for all publishers: a dead reader (SIGKILLed, still matched) costs it once.
+        end = time.monotonic() + (LOCKSTEP_BLOCKING_S if self.mode == 'lockstep' else ACK_TIMEOUT)
         for pub in (self.pub_encoder, self.pub_state, self.pub_clock, self.pub_progress):
             if pub is not None:
-                pub.wait_for_all_acked(wait)
+                pub.wait_for_all_acked(Duration(nanoseconds=int(1e9 * max(0.0, end - time.monotonic()))))
         self.get_logger().info(f'plant done: {self.rig.sample} samples ({self.rig.time:.3f} s), '
                                f'{self.rejected} commands rejected ({self.foreign} from another source, {self.implausible} '
                                f'implausible), {self.dropped} encoder samples dropped'
