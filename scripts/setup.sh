@@ -105,18 +105,24 @@ for exe in ros2_ws/install/flexcart_plant/lib/flexcart_plant/plant_node \
            ros2_ws/install/flexcart_recorder/lib/flexcart_recorder/recorder; do
   [ -x "$exe" ] || fail "$exe missing after the build"
 done
+# Debian packages the suite needs, with apt-get (a failed install is retried once after an
+# update): apt_install LOG PACKAGE...; the caller checks that the commands are there afterwards.
+apt_install() {
+  local log="$ROOT/.cache/$1"; shift
+  command -v apt-get >/dev/null 2>&1 || fail "$* missing and no apt-get: install Debian's $*"
+  say "installing $* (apt-get) ..."
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get -o DPkg::Lock::Timeout=600 install -y "$@" >"$log" 2>&1 \
+    || { apt-get -o DPkg::Lock::Timeout=600 update >>"$log" 2>&1 \
+         && apt-get -o DPkg::Lock::Timeout=600 install -y "$@" >>"$log" 2>&1; } \
+    || fail "apt-get install $* failed (see .cache/$(basename "$log"))"
+}
 step="headless chromium for the browser tests"
 # The report (tests/test_report_browser.py) and `flexcart scope` (tests/test_scope_browser.py) are
 # tested in a real browser: Debian's chromium + chromium-driver, driven through
 # /usr/bin/chromedriver (nothing is downloaded). Missing and not installable: the set-up fails.
 if ! { command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1; }; then
-  command -v apt-get >/dev/null 2>&1 || fail "chromium and chromedriver missing and no apt-get: install Debian's chromium chromium-driver"
-  say "installing chromium and chromium-driver (apt-get) ..."
-  export DEBIAN_FRONTEND=noninteractive
-  apt-get -o DPkg::Lock::Timeout=600 install -y chromium chromium-driver >"$ROOT/.cache/apt-chromium.log" 2>&1 \
-    || { apt-get -o DPkg::Lock::Timeout=600 update >>"$ROOT/.cache/apt-chromium.log" 2>&1 \
-         && apt-get -o DPkg::Lock::Timeout=600 install -y chromium chromium-driver >>"$ROOT/.cache/apt-chromium.log" 2>&1; } \
-    || fail "apt-get install chromium chromium-driver failed (see .cache/apt-chromium.log)"
+  apt_install apt-chromium.log chromium chromium-driver
   { command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1; } \
     || fail "chromium/chromedriver still missing after apt-get"
 fi
@@ -124,13 +130,7 @@ step="iproute2 for the two-host tests"
 # tests/test_multihost.py makes its two hosts as network namespaces joined by a veth pair, with
 # `ip` from iproute2. Missing and not installable: the set-up fails (the test would only skip).
 if ! command -v ip >/dev/null 2>&1; then
-  command -v apt-get >/dev/null 2>&1 || fail "ip (iproute2) missing and no apt-get: install Debian's iproute2"
-  say "installing iproute2 (apt-get) ..."
-  export DEBIAN_FRONTEND=noninteractive
-  apt-get -o DPkg::Lock::Timeout=600 install -y iproute2 >"$ROOT/.cache/apt-iproute2.log" 2>&1 \
-    || { apt-get -o DPkg::Lock::Timeout=600 update >>"$ROOT/.cache/apt-iproute2.log" 2>&1 \
-         && apt-get -o DPkg::Lock::Timeout=600 install -y iproute2 >>"$ROOT/.cache/apt-iproute2.log" 2>&1; } \
-    || fail "apt-get install iproute2 failed (see .cache/apt-iproute2.log)"
+  apt_install apt-iproute2.log iproute2
   command -v ip >/dev/null 2>&1 || fail "ip still missing after apt-get"
 fi
 say "ready (.venv $(du -sh "$VENV" 2>/dev/null | cut -f1))"

@@ -72,11 +72,11 @@ DATA_DEPTH = 1000
 COMMAND_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 # The latest progress of the run, also for a reader that comes late (the launcher's watcher).
 PROGRESS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-# s wall the plant waits at the end, per publisher, for subscribers to acknowledge every sample.
-# Fast DDS acknowledges on its heartbeat period (one of the publishers typically takes the whole
-# bound), so this is a bound, not the usual wait; completeness of the bag is checked by
-# `flexcart analyze` (missing samples are listed).
-ACK_TIMEOUT = 0.5
+# s wall the realtime plant waits at the end, over all its publishers, for subscribers to
+# acknowledge every sample (lockstep: LOCKSTEP_BLOCKING_S). Fast DDS acknowledges on its heartbeat
+# period (20 ms in the project's profile), so this is a bound, not the usual wait (2 s: what 0.5 s
+# per publisher allowed before); completeness of the bag is checked by `flexcart analyze`.
+ACK_TIMEOUT = 2.0
 MAX_CATCH_UP = 50       # realtime: most plant steps made up in one timer callback
 STARTUP_TIMEOUT = 60.0   # s wall the plant waits for the answer to sample 0 in lockstep
 PROGRESS_PERIOD = 0.5    # s wall between PlantProgress messages (parameter progress)

@@ -29,7 +29,6 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerOptions
 
 from .data_qos import publish_failure
-
 from .node_entry import record_signals
 from .node_params import NodeConfigError
 
