@@ -68,14 +68,29 @@ _HEARTBEATS = """  <publisher profile_name="flexcart_writer" is_default_profile=
     </times>
   </subscriber>
 """
-# Discovery: Fast DDS's defaults (5 announcements 100 ms apart at creation, then every 3 s). A
-# profile of 30 announcements 50 ms apart, then every 1 s, cut the matching of nodes started
-# together (the plant had waited 0.02-1.9 s for its readers), but in the suite a test process then
-# hung in rcl_node_fini: rmw's destroy_participant spinning in DomainParticipant::set_listener
-# while a UDP receive thread sat in PDPListener::onNewCacheChangeAdded waiting for a mutex (gdb),
-# i.e. a participant torn down while a discovery message was being processed. More discovery
-# traffic makes that likelier, so the defaults are back until that deadlock is understood.
-_DISCOVERY = ''
+# Discovery: Fast DDS announces a new participant at once and 5 more times (its defaults: 100 ms
+# apart), then every 3 s. A participant created later than that first 0.5 s of another's learns of it only
+# from the next periodic announcement: the nodes started together, the plant (the slowest to
+# import) made its participant up to ~0.5 s after the recorder's, and on a loaded machine the
+# recorder matched the plant's topics 3 s late, start-up ~4.1 s instead of ~1.3 s (2 busy loops,
+# 3 of 4 runs; also 2 of 15 quiet runs). The same announcements 200 ms apart cover 1 s
+# (measured: 4 of 4 loaded runs 1.27-1.6 s), with no more discovery traffic than the defaults:
+# a profile of 30 announcements 50 ms apart, then every 1 s, had also cut start-up, but in the
+# suite a test process then hung in rcl_node_fini: rmw's destroy_participant spinning in
+# DomainParticipant::set_listener while a UDP receive thread sat in
+# PDPListener::onNewCacheChangeAdded waiting for a mutex (gdb), i.e. a participant torn down
+# while a discovery message was being processed, which more discovery traffic makes likelier.
+ANNOUNCEMENTS = 5                   # initial announcements of a participant (Fast DDS's default)
+ANNOUNCEMENT_PERIOD_NS = 200_000_000
+_DISCOVERY = (f"""      <builtin>
+        <discovery_config>
+          <initialAnnouncements>
+            <count>{ANNOUNCEMENTS}</count>
+            <period><sec>0</sec><nanosec>{ANNOUNCEMENT_PERIOD_NS}</nanosec></period>
+          </initialAnnouncements>
+        </discovery_config>
+      </builtin>
+""")
 _UDP_ONLY = """      <defaultUnicastLocatorList>
         <locator><udpv4/></locator>
       </defaultUnicastLocatorList>
