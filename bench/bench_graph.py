@@ -7,7 +7,11 @@ and Fast DDS profile (user data over UDP), with rclpy's SingleThreadedExecutor, 
 EventsExecutor and the nodes' direct-wait fast path, in two processes and in one (both nodes in
 one executor), and over shared memory beside UDP so that the transport's cost shows. A 500 Hz
 lockstep tick is one round trip, so a floor's speed is 2 ms / round trip, and every graph speed
-is printed as a share of each floor. The machine is shared and its speed drifts within minutes:
+is printed as a share of each floor. Also per round the floor of the graph's own message
+pattern (pattern_floor.py: stub nodes that send and read exactly the graph's messages, with its
+QoS, and do nothing else: 5 messages from the plant and 1 from the controller per tick, with and
+without the recorder's readers, in three processes and composed in one); every lockstep figure
+is also printed as a share of the pattern floor of its shape. The machine is shared and its speed drifts within minutes:
 only ratios measured side by side compare (the load average is printed at start and end).
 The floor's processes hold the same CPU wake-up latency request as the graph's nodes
 (`--cpu-latency-us`, default 0 us as the nodes' cpu_latency_us; -1: none for both), so that floor
@@ -40,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'tools'))
 from flexcart_tools.bags import load_run  # noqa: E402
 from flexcart_tools.graph.launcher import run_graph  # noqa: E402
 from realtime_run import busy_loops, stop_busy_loops  # noqa: E402
+import pattern_floor  # noqa: E402
 
 KP, KD, STEP = 20.0, 1.0, 0.01
 
@@ -224,6 +229,48 @@ def floor_summary() -> dict:
     return out
 
 
+# The floor of the graph's own message pattern (pattern_floor.py: stub nodes that send what the
+# graph sends, and do nothing else), per round beside the bare ping-pong: (composed, recorder).
+PATTERN_CASES = [(False, False), (False, True), (True, False), (True, True)]
+PATTERN_RUNS: dict = {c: [] for c in PATTERN_CASES}
+PATTERN_TICKS, PATTERN_WARMUP = 5000, 300
+
+
+def pattern_round() -> None:
+    for c in PATTERN_CASES:
+        PATTERN_RUNS[c].append(pattern_floor.pattern_once(c[0], c[1], PATTERN_TICKS, PATTERN_WARMUP,
+                                                          CPU_LATENCY_US))
+
+
+def _pattern_name(case) -> str:
+    return ('composed (1 process, EventsExecutor)' if case[0] else 'separate (3 processes, direct wait)') \
+        + (', with recorder' if case[1] else ', without recorder')
+
+
+def pattern_summary() -> dict:
+    """(composed, recorder) -> median s per controller tick of the stubs, printed."""
+    out = {}
+    for c in PATTERN_CASES:
+        runs = PATTERN_RUNS[c]
+        out[c] = med = float(np.median(runs))
+        print(f'  {_pattern_name(c)}: median {1e3 * med:.3f} ms per controller tick = {2e-3 / med:.2f}x '
+              f'real time (runs: ' + ', '.join(f'{2e-3 / x:.2f}x' for x in runs) + ')')
+    return out
+
+
+def pattern_comparison() -> None:
+    """Every graph figure over the pattern floor of its shape, overall and round by round."""
+    for label, median in RESULTS.items():
+        if 'busy' in label:
+            continue
+        case = (label.startswith('composed'), 'with recorder' in label)
+        rounds = BY_ROUND[label]
+        ratios = [v / (2e-3 / PATTERN_RUNS[case][i]) for i, v in rounds.items()]
+        floor = 2e-3 / float(np.median(PATTERN_RUNS[case]))
+        print(f'  {label}: {median:.2f}x = {median / floor:.2f} of its pattern floor ({floor:.2f}x); '
+              f'round by round {np.median(ratios):.2f} (rounds: {", ".join(f"{x:.2f}" for x in ratios)})')
+
+
 def compute_cost(ticks: int = 5000) -> float:
     """Wall s per controller tick of the pure core: 2 Rig steps + 1 PD update."""
     from flexcart_core.pd import DiscretePD
@@ -307,6 +354,10 @@ def _lockstep_run(seconds, bag, executor, i, composed, label):
     if bag:
         d = load_run(bag)
         print(f'    bag: {d.samples}, complete {d.complete}, problems {d.problems or "none"}')
+        expected = {t: n * int(round(ticks)) + 1 for t, n in pattern_floor.PER_TICK.items()}
+        if any(d.samples.get(t) != n for t, n in expected.items()):
+            print(f'    NOTE: the pattern floor sends other messages than this graph ({expected}): its figures do '
+                  f'not apply (bench/pattern_floor.py PER_TICK)')
     RUNS.setdefault(label, []).append(speed)
     BY_ROUND.setdefault(label, {})[i] = speed
     return speed
@@ -439,12 +490,17 @@ def main() -> int:
         print(f'round {i + 1} of {args.repeats} ({load()}):')
         floor_round(args.floor_round_trips, FLOOR_WARMUP)
         if args.lockstep_seconds > 0:
+            pattern_round()
             lockstep_round(args.lockstep_seconds, tmp, i, args.executors, args.composed_executors,
                            args.busy_loops)
     print(f'floor: bare ping-pong of EncoderCounts/MotorCommand, {args.floor_round_trips} round trips after '
           f'{FLOOR_WARMUP} warm-up, median of {args.repeats} runs each (one per round):')
     fl = floor_summary()
     if args.lockstep_seconds > 0:
+        print(f"pattern floor: the graph's messages sent by stub nodes that do nothing else "
+              f'(bench/pattern_floor.py), {PATTERN_TICKS} controller ticks after {PATTERN_WARMUP} warm-up, '
+              f'median of {args.repeats} runs each (one per round):')
+        pattern_summary()
         print('lockstep 1 kHz / 500 Hz (separate processes), medians over the rounds:')
         lockstep_summary()
         own = 2 * sum(plant.values()) + cost / 2
@@ -477,6 +533,8 @@ def main() -> int:
             for (kind, procs, tr), rt in fl.items():
                 parts.append(f'{speed / (2e-3 / rt):.2f} of {kind} {procs}p {tr}')
             print(f'  {label}: {speed:.2f}x = ' + ', '.join(parts))
+        print('graph speed as a share of its message-pattern floor (the same messages, no work in the nodes):')
+        pattern_comparison()
         print('same, round by round (each graph run over the floor run of its own round), median:')
         for label, rounds in BY_ROUND.items():
             parts = []
