@@ -171,15 +171,8 @@ CPU_LATENCY_US = 0      # --cpu-latency-us: the nodes' default request (-1: none
 
 def floor_once(kind: str, processes: int, shared_memory: bool, n: int, warmup: int) -> float:
     """s per round trip of one ping-pong run (processes 1 or 2), in the graph's environment."""
-    from flexcart_tools.graph import rosenv
-    from flexcart_tools.graph.launcher import pick_domain_id
     with tempfile.TemporaryDirectory(prefix='flexcart-floor-') as d:
-        profiles = rosenv.fastdds_profiles_file(Path(d), shared_memory)
-        env = rosenv.child_environment(ROS_DOMAIN_ID=str(pick_domain_id()), PYTHONUNBUFFERED='1',
-                                       RMW_FASTRTPS_PUBLICATION_MODE='SYNCHRONOUS',
-                                       FASTRTPS_DEFAULT_PROFILES_FILE=str(profiles),
-                                       FASTDDS_DEFAULT_PROFILES_FILE=str(profiles),
-                                       ROS_LOG_DIR=d)
+        env = pattern_floor.graph_environment(Path(d), shared_memory)
         argv = [sys.executable, str(Path(__file__).resolve()), '--floor-worker']
         common = [kind, str(n), str(warmup), str(CPU_LATENCY_US)]
         pong = None

@@ -304,16 +304,22 @@ def worker(role: str, ticks: int, warmup: int, recorder: bool, stop_file: str) -
         rclpy.try_shutdown()
 
 
-def pattern_once(composed: bool, recorder: bool, ticks: int, warmup: int, cpu_latency_us: int) -> float:
-    """s per controller tick of one run of the stubs, in the graph's environment and profile."""
+def graph_environment(directory: Path, shared_memory: bool = False) -> dict:
+    """A bench process's environment as the launcher gives the nodes theirs: a free domain of its
+    own, the project's Fast DDS profile (written into `directory`, also its ROS log folder)."""
     from flexcart_tools.graph import rosenv
     from flexcart_tools.graph.launcher import pick_domain_id
+    profiles = rosenv.fastdds_profiles_file(directory, shared_memory)
+    return rosenv.child_environment(ROS_DOMAIN_ID=str(pick_domain_id()), PYTHONUNBUFFERED='1',
+                                    RMW_FASTRTPS_PUBLICATION_MODE='SYNCHRONOUS',
+                                    FASTRTPS_DEFAULT_PROFILES_FILE=str(profiles),
+                                    FASTDDS_DEFAULT_PROFILES_FILE=str(profiles), ROS_LOG_DIR=str(directory))
+
+
+def pattern_once(composed: bool, recorder: bool, ticks: int, warmup: int, cpu_latency_us: int) -> float:
+    """s per controller tick of one run of the stubs, in the graph's environment and profile."""
     with tempfile.TemporaryDirectory(prefix='flexcart-pattern-') as d:
-        profiles = rosenv.fastdds_profiles_file(Path(d), False)
-        env = rosenv.child_environment(ROS_DOMAIN_ID=str(pick_domain_id()), PYTHONUNBUFFERED='1',
-                                       RMW_FASTRTPS_PUBLICATION_MODE='SYNCHRONOUS',
-                                       FASTRTPS_DEFAULT_PROFILES_FILE=str(profiles),
-                                       FASTDDS_DEFAULT_PROFILES_FILE=str(profiles), ROS_LOG_DIR=d)
+        env = graph_environment(Path(d))
         stop_file = Path(d) / 'stop'
         argv = [sys.executable, str(Path(__file__).resolve()), '--pattern-worker']
         common = [str(ticks), str(warmup), '1' if recorder else '0', str(stop_file), str(cpu_latency_us)]
