@@ -33,7 +33,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from .model import plant_matrices
 from .params import RigParams
@@ -78,7 +77,12 @@ def _constrained_matrices(params: RigParams, held: frozenset) -> tuple[np.ndarra
 
 
 def zoh_discretize(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact zero-order-hold (Ad, Bd) over h seconds via expm of [[A, B], [0, 0]] h."""
+    """Exact zero-order-hold (Ad, Bd) over h seconds via expm of [[A, B], [0, 0]] h.
+
+    scipy.linalg is imported here, on first use, not with the module: it is half of the plant
+    node's imports (~0.2 s), and imported once the node exists its import overlaps the node's
+    discovery instead of delaying it (the plant was the last node of a graph to be discovered)."""
+    import scipy.linalg
     n, m = B.shape
     M = np.zeros((n + m, n + m))
     M[:n, :n] = A

@@ -94,6 +94,11 @@ class PlantNode(Node):
         except ParamsError as exc:
             raise NodeConfigError(str(exc)) from None
 
+        # The topics first, then the rig: its first use imports scipy.linalg (~0.2 s, see
+        # flexcart_core.rig.zoh_discretize), and with the endpoints already announced that import
+        # overlaps their discovery by the recorder and the controller.
+        self._create_endpoints()
+
         p = self.rig_params
         self.dt = 1.0 / self.rate
         initial = self.initial_positions if self.initial_positions else self.initial_position
@@ -116,16 +121,6 @@ class PlantNode(Node):
         self._state_msgs = [PlantState() for _ in range(size)]
         self._encoder_msgs = [EncoderCounts() for _ in range(size)]
         self._clock_msg = Clock()
-        qos = data_qos(self.mode, DATA_DEPTH)
-        self.pub_encoder = self.create_publisher(EncoderCounts, 'encoder', qos)
-        self.pub_state = self.create_publisher(PlantState, 'plant_state', qos)
-        self.pub_clock = (self.create_publisher(Clock, '/clock', qos)
-                          if self.mode == 'lockstep' else None)
-        self.pub_progress = (self.create_publisher(PlantProgress, 'plant_progress', PROGRESS_QOS)
-                             if self.progress else None)
-        self.sub_command = self.create_subscription(MotorCommand, 'motor_command', self._on_command,
-                                                    COMMAND_QOS)
-        self.direct_command = DirectWait(self, self.sub_command)
         # The end-stop solver's import (~0.2 s), beside discovery, off the start-up path. Sample 0
         # waits for it (_start): the import holds the interpreter, and in realtime a stall of the
         # first samples (measured: 90 ms, 94 samples skipped) would be the run's worst deadline miss.
@@ -162,6 +157,18 @@ class PlantNode(Node):
             f'plant up: {p.n_carts} carts, mode {self.mode}, {self.rate:g} Hz'
             + (f', controller {self.controller_rate:g} Hz (D = {self.decimation})' if self.mode == 'lockstep' else '')
             + (f', duration {self.duration:g} s' if self.duration > 0 else ''))
+
+    def _create_endpoints(self) -> None:
+        qos = data_qos(self.mode, DATA_DEPTH)
+        self.pub_encoder = self.create_publisher(EncoderCounts, 'encoder', qos)
+        self.pub_state = self.create_publisher(PlantState, 'plant_state', qos)
+        self.pub_clock = (self.create_publisher(Clock, '/clock', qos)
+                          if self.mode == 'lockstep' else None)
+        self.pub_progress = (self.create_publisher(PlantProgress, 'plant_progress', PROGRESS_QOS)
+                             if self.progress else None)
+        self.sub_command = self.create_subscription(MotorCommand, 'motor_command', self._on_command,
+                                                    COMMAND_QOS)
+        self.direct_command = DirectWait(self, self.sub_command)
 
     def _init_run_state(self) -> None:
         """The command held, the safety and deadline counters, the run's bookkeeping."""
