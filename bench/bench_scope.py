@@ -10,7 +10,8 @@ stamp minus the stamp of the sample it used), samples lost, plant samples at 0 V
 timeouts. The medians over the repeats are printed per condition with the ratio B/A.
 For B also what the page saw (in the browser): stream updates per second and the lag, the age
 of the newest point when the browser got it (Date.now() minus the sample's stamp: plant ->
-scope -> websocket -> BokehJS), p50/p90/p99; and the scope's CPU.
+scope -> websocket -> BokehJS), p50/p90/p99; the scope's CPU and the browser's (chromedriver and the
+Chromium processes it started).
 
     python bench/bench_scope.py [--seconds 20] [--repeats 3] [--no-browser]
 """
@@ -49,13 +50,30 @@ def figures(bag: Path) -> dict:
     }
 
 
+def browser_cpu_seconds(page) -> float:
+    """CPU seconds (user + system) so far of chromedriver and every Chromium process it started."""
+    import psutil
+    total = 0.0
+    try:
+        root = psutil.Process(page.driver.service.process.pid)
+        for p in [root] + root.children(recursive=True):
+            try:
+                t = p.cpu_times()
+                total += t.user + t.system
+            except psutil.Error:
+                pass
+    except psutil.Error:
+        pass
+    return total
+
+
 class BrowserWatch(threading.Thread):
     """Keeps a headless Chromium on the page and samples window.flexcartScope once a second."""
 
     def __init__(self, url: str, nice: int = 10):
         super().__init__(daemon=True)
         self.url, self.nice = url, nice
-        self.samples = []          # (time, updates, lags, transit)
+        self.samples = []          # (time, updates, lags, transit, browser CPU s)
         self.error = None
         self.stop_flag = threading.Event()
 
@@ -70,7 +88,7 @@ class BrowserWatch(threading.Thread):
                 while not self.stop_flag.wait(1.0):
                     s = page.stats()
                     self.samples.append((time.monotonic(), s['updates'], list(s['lags']),
-                                         list(s.get('transit', []))))
+                                         list(s.get('transit', [])), browser_cpu_seconds(page)))
         except Exception as exc:   # report, do not hide
             self.error = f'{type(exc).__name__}: {exc}'
 
@@ -83,7 +101,9 @@ class BrowserWatch(threading.Thread):
         n = last[1] - first[1]
         lags = np.array(last[2][-n:]) * 1e3 if n else np.array([np.nan])
         transit = np.array(last[3][-n:]) * 1e3 if n and last[3] else np.array([np.nan])
+        cpu = (last[4] - first[4]) / (last[0] - first[0])
         return {'page updates/s': n / (last[0] - first[0]),
+                'browser CPU (% of a core)': 100 * cpu,
                 'page lag p50 (ms)': float(np.percentile(lags, 50)),
                 'page lag p90 (ms)': float(np.percentile(lags, 90)),
                 'page lag p99 (ms)': float(np.percentile(lags, 99)),
