@@ -499,13 +499,16 @@ def main() -> int:
         own = 2 * sum(plant.values()) + cost / 2
         composed_summary(fl)
         for label, median in RESULTS.items():
-            if label.startswith('with recorder'):
-                tick = 2e-3 / median
-                print(f'  where a controller tick goes ({label}, median): {1e3 * tick:.3f} ms wall; the '
-                      f'plant\'s own Python for 2 samples + the PD {1e3 * own:.3f} ms; the rest '
-                      f'({1e3 * (tick - own):.3f} ms) is middleware: 10 deliveries a tick (encoder x2 to 2 '
-                      f'readers, plant_state x2, /clock x2 readers, motor_command x2 readers) and the '
-                      f'wake-ups of 3 processes sharing 2 cores')
+            if 'with recorder' not in label or 'busy' in label:
+                continue
+            tick = 2e-3 / median
+            pattern = float(np.median(PATTERN_RUNS[(label.startswith('composed'), True)]))
+            print(f'  where a controller tick goes ({label}, median): {1e3 * tick:.3f} ms wall = '
+                  f'{1e3 * pattern:.3f} ms its messages alone (the pattern floor: 6 publishes, their '
+                  f'deliveries to the controller and the recorder, the wake-ups) + {1e3 * (tick - pattern):.3f} ms '
+                  f'the nodes\' own work (the plant\'s Python for 2 samples + the PD alone: {1e3 * own:.3f} ms '
+                  f'in this process; the rest: the recorder\'s ordering and writing, the nodes\' callbacks '
+                  f'and message conversions)')
         for label, pairs in STARTUP.items():
             ups, downs = zip(*pairs)
             print(f'  {label}: start-up, run_graph to the first plant sample: median {np.median(ups):.2f} s '
