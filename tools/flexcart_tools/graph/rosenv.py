@@ -69,8 +69,8 @@ _HEARTBEATS = """  <publisher profile_name="flexcart_writer" is_default_profile=
   </subscriber>
 """
 # Discovery: Fast DDS announces a new participant at once and 5 more times (its defaults: 100 ms
-# apart), then every 3 s. A participant created later than that first 0.5 s of another's learns of it only
-# from the next periodic announcement: the nodes started together, the plant (the slowest to
+# apart), then every 3 s. A participant created later than that first 0.5 s of another's learns
+# of it only from its next periodic announcement: the nodes started together, the plant (the slowest to
 # import) made its participant up to ~0.5 s after the recorder's, and on a loaded machine the
 # recorder matched the plant's topics 3 s late, start-up ~4.1 s instead of ~1.3 s (2 busy loops,
 # 3 of 4 runs; also 2 of 15 quiet runs). The same announcements 200 ms apart cover 1 s
