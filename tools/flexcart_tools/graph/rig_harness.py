@@ -12,8 +12,8 @@ default, made at the first run and kept; `executor='single'` for the SingleThrea
 spun in a thread of its own; they talk over the real topics (`encoder`, `plant_state`, `/clock`,
 `motor_command`). The nodes share the executor, so neither node's direct_wait fast path is used. The plant publishes each controller-tick sample k
 and waits for the MotorCommand with sample == k, so the run is deterministic whatever the wall
-clock does. The recorder takes what went over the wire; `rig_run.assemble_run` turns it into
-numpy arrays (`rig_run.RigRun`).
+clock does. The recorder takes what went over the wire (PlantState and EncoderCounts raw, in
+batches, decoded at the end); `rig_run.assemble_run` turns it into numpy arrays (`rig_run.RigRun`).
 
 Failures are RigError with one line, never a hang:
 - a controller that does not answer a controller-tick sample within `answer_timeout` s wall
@@ -50,6 +50,7 @@ from rosgraph_msgs.msg import Clock
 from flexcart_runtime.node_params import NodeConfigError
 from flexcart_plant.plant_node import PlantNode
 
+from ..bags import decode_encoder, decode_state, encoder_layout
 from .rig_run import RigError, Watch, assemble_run
 
 ANSWER_TIMEOUT = 2.0     # s wall a controller may take to answer one controller-tick sample
@@ -67,6 +68,9 @@ RIG_OWNED = {'mode': 'lockstep', 'duration': None, 'wait_subscribers': 2, 'progr
 # Plant parameters declared as integers (every other number is passed as a float).
 INT_PARAMS = {'n_carts', 'rng_seed', 'encoder_delay_samples', 'encoder_bits', 'dac_bits'}
 RECORD_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+# The recorder's raw readers of plant_state and encoder: keep-all, nothing is lost between takes.
+TAP_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL)
+TAKE_PERIOD = 0.01       # s between the recorder's takes of its raw queues
 
 EXECUTORS = ('events', 'single')
 
@@ -131,34 +135,79 @@ def _foreign_nodes(context) -> list[str]:
 
 
 class _Recorder(Node):
-    """Takes every message of the run off the wire (plain tuples, for rig_run.assemble_run)."""
+    """What the run put on the wire, for rig_run.assemble_run (plain tuples).
+
+    PlantState and EncoderCounts, 4 of the 5 messages of a tick, are read by keep-all raw
+    subscriptions on a node of their own (`flexcart_rig_tap`) that no executor serves; a 10 ms
+    timer of this node takes them in batches (serialized, no message objects) and the run's end
+    decodes them in bulk with the bag decoders (flexcart_tools.bags). Taken one callback each in
+    the executor they cost a quarter of a run's wall time (measured: a 5 s run's plant 1.13-1.41 s
+    with them, 0.85-0.94 s without). MotorCommand, the user's message (any header, one a tick),
+    keeps its callback. The watch sees each encoder sample when its batch is taken (at most
+    TAKE_PERIOD late, against answer timeouts of seconds)."""
 
     def __init__(self, context, watch_box):
         super().__init__('flexcart_rig_recorder', context=context, start_parameter_services=False)
-        self.states, self.encoders, self.commands = [], [], []
+        self.state_raws, self.encoder_raws, self.commands = [], [], []
         self.watch_box = watch_box     # [Watch or None]
-        self.create_subscription(PlantState, 'plant_state', self._on_state, RECORD_QOS)
-        self.create_subscription(EncoderCounts, 'encoder', self._on_encoder, RECORD_QOS)
+        self.tap = Node('flexcart_rig_tap', context=context, start_parameter_services=False)
+        self._raw = [(self.tap.create_subscription(cls, topic, lambda _raw: None, TAP_QOS, raw=True), cls, raws)
+                     for topic, cls, raws in (('plant_state', PlantState, self.state_raws),
+                                              ('encoder', EncoderCounts, self.encoder_raws))]
+        self._sample_offset = {}       # EncoderCounts size -> offset of its sample (CDR, bags.encoder_layout)
         self.create_subscription(MotorCommand, 'motor_command', self._on_command, RECORD_QOS)
+        self.create_timer(TAKE_PERIOD, self.take)
 
     def reset(self):
-        self.states, self.encoders, self.commands = [], [], []
+        self.take()                    # what an earlier run left in the queues is not this run's
+        for _, _, raws in self._raw:
+            raws.clear()
+        self.commands = []
 
-    def _on_state(self, m):
-        self.states.append((m.sample, tuple(m.position), tuple(m.velocity), m.voltage, m.current,
-                            m.commanded_voltage, m.command_timed_out))
-
-    def _on_encoder(self, m):
-        self.encoders.append((m.sample, tuple(m.counts)))
+    def take(self) -> None:
+        """Everything the tap's queues hold; each new encoder sample to the watch."""
+        now = time.monotonic()
+        seen = len(self.encoder_raws)
+        for sub, cls, raws in self._raw:
+            with sub.handle:
+                while (got := sub.handle.take_message(cls, True)) is not None:
+                    raws.append(got[0])
         w = self.watch_box[0]
         if w is not None:
-            w.seen_encoder(m.sample, time.monotonic())
+            for raw in self.encoder_raws[seen:]:
+                w.seen_encoder(self._encoder_sample(raw), now)
+
+    def _encoder_sample(self, raw: bytes) -> int:
+        off = self._sample_offset.get(len(raw))
+        if off is None:
+            off = self._sample_offset[len(raw)] = 4 + encoder_layout(raw)['sample']
+        return int.from_bytes(raw[off:off + 8], 'little')
+
+    def states(self) -> list[tuple]:
+        """(sample, position, velocity, voltage, current, commanded, timed_out) per PlantState."""
+        if not self.state_raws:
+            return []
+        d = decode_state(self.state_raws)
+        return list(zip(d['sample'].tolist(), map(tuple, d['position'].tolist()), map(tuple, d['velocity'].tolist()),
+                        d['voltage'].tolist(), d['current'].tolist(), d['commanded_voltage'].tolist(),
+                        d['timed_out'].tolist()))
+
+    def encoders(self) -> list[tuple]:
+        """(sample, counts) per EncoderCounts."""
+        if not self.encoder_raws:
+            return []
+        d = decode_encoder(self.encoder_raws)
+        return list(zip(d['sample'].tolist(), map(tuple, d['counts'].tolist())))
 
     def _on_command(self, m):
         self.commands.append((m.sample, m.voltage))
         w = self.watch_box[0]
         if w is not None:
             w.answered(m.sample)
+
+    def destroy_node(self):
+        self.tap.destroy_node()
+        super().destroy_node()
 
 
 class _ClockReader(Node):
@@ -323,7 +372,7 @@ class FlexcartRig:
             raise error
         self.runs += 1
         settings = dict(plant_params, duration=seconds, domain_id=self.domain_id, executor=self.executor_kind)
-        return assemble_run(states=self.recorder.states, encoders=self.recorder.encoders,
+        return assemble_run(states=self.recorder.states(), encoders=self.recorder.encoders(),
                             commands=self.recorder.commands, n_steps=n_steps, decimation=D, rate=rate,
                             encoder_resolution=resolution, wall_time=wall,
                             settings=settings)
@@ -433,7 +482,8 @@ class FlexcartRig:
         end = time.monotonic() + DRAIN_TIMEOUT
 
         def complete():
-            if len(rec.states) < n_steps + 1 or len(rec.encoders) < n_steps + 1:
+            rec.take()
+            if len(rec.state_raws) < n_steps + 1 or len(rec.encoder_raws) < n_steps + 1:
                 return False
             return rec.commands and max(s for s, _ in rec.commands) >= max(need_ticks, default=0)
 
