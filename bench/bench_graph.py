@@ -58,16 +58,6 @@ FLOOR_EXECUTORS = ('single', 'events', 'direct')
 _STOP_SAMPLE = 2**63
 
 
-def _floor_executor(kind: str, context=None):
-    if kind == 'direct':     # the nodes' lockstep fast path: one subscription's wait set
-        kind = 'single'
-    if kind == 'events':
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor(context=context)
-    from rclpy.executors import SingleThreadedExecutor
-    return SingleThreadedExecutor(context=context)
-
-
 def _floor_worker(role: str, kind: str, n: int, warmup: int, cpu_latency_us: int) -> int:
     """role: 'ping' (prints 'floor <s per round trip>'), 'pong', or 'both' (one process).
     cpu_latency_us >= 0: hold the CPU wake-up latency request the graph's nodes hold (their
@@ -81,7 +71,7 @@ def _floor_worker(role: str, kind: str, n: int, warmup: int, cpu_latency_us: int
     from flexcart_msgs.msg import EncoderCounts, MotorCommand
     qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
     rclpy.init()
-    ex = _floor_executor(kind)
+    ex = pattern_floor.make_executor(kind)     # 'direct': a SingleThreadedExecutor beside the fast path
     nodes, done = [], {'last': -1, 'stop': False}
     if role in ('pong', 'both'):
         pong = Node('floor_pong')
@@ -183,11 +173,7 @@ def floor_once(kind: str, processes: int, shared_memory: bool, n: int, warmup: i
                                  text=True, timeout=300)
         finally:
             if pong is not None:
-                try:
-                    pong.wait(5)
-                except subprocess.TimeoutExpired:
-                    pong.kill()
-                    pong.wait()
+                pattern_floor.stop_process(pong, 5)
         for line in out.stdout.splitlines():
             if line.startswith('floor '):
                 return float(line.split()[1])

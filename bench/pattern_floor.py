@@ -55,7 +55,7 @@ class PlantStub:
     def __init__(self, node, qos, readers: int):
         from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
         from rosgraph_msgs.msg import Clock
-        self.node, self.readers = node, readers
+        self.readers = readers
         self.pub_enc = node.create_publisher(EncoderCounts, 'encoder', qos['data'])
         self.pub_state = node.create_publisher(PlantState, 'plant_state', qos['data'])
         self.pub_clock = node.create_publisher(Clock, '/clock', qos['data'])
@@ -98,7 +98,7 @@ class PlantStub:
         self.sent_at = time.monotonic()
 
     def on_command(self, msg) -> None:
-        self.answered = msg.sample
+        """The composed run's handler replaces this; the separate run takes commands itself."""
 
     def stop(self) -> None:
         from rclpy.duration import Duration
@@ -139,24 +139,31 @@ class RecorderStub:
         from rosgraph_msgs.msg import Clock
         self.subs = [(node.create_subscription(cls, topic, lambda _raw: None, qos['recorder'], raw=True), cls)
                      for topic, cls in zip(TOPICS, (EncoderCounts, PlantState, Clock, MotorCommand))]
-        self.taken = 0
-
     def take_all(self) -> int:
         n = 0
         for sub, cls in self.subs:
             with sub.handle:
                 while sub.handle.take_message(cls, True) is not None:
                     n += 1
-        self.taken += n
         return n
 
 
-def _executor(kind: str):
+def make_executor(kind: str):
+    """rclpy's EventsExecutor ('events') or SingleThreadedExecutor (anything else)."""
     if kind == 'events':
         from rclpy.experimental import EventsExecutor
         return EventsExecutor()
     from rclpy.executors import SingleThreadedExecutor
     return SingleThreadedExecutor()
+
+
+def stop_process(proc, timeout: float) -> None:
+    """Wait for a helper process to end by itself; kill it after `timeout` s."""
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def _wait_matched(plant: PlantStub, spin) -> bool:
@@ -173,7 +180,7 @@ def _wait_matched(plant: PlantStub, spin) -> bool:
 def _run_plant_separate(node, qos, ticks: int, warmup: int, readers: int) -> int:
     from flexcart_runtime.direct_wait import DirectWait
     plant = PlantStub(node, qos, readers)
-    ex = _executor('single')
+    ex = make_executor('single')
     ex.add_node(node)
     waiter = DirectWait(node, plant.sub)
     try:
@@ -202,7 +209,7 @@ def _run_plant_separate(node, qos, ticks: int, warmup: int, readers: int) -> int
 def _run_controller_separate(node, qos) -> int:
     from flexcart_runtime.direct_wait import DirectWait
     ctl = ControllerStub(node, qos)
-    ex = _executor('single')
+    ex = make_executor('single')
     ex.add_node(node)
     waiter = DirectWait(node, ctl.sub)
     slice_end = time.monotonic() + 0.02
@@ -236,7 +243,7 @@ def _run_composed(node_factory, qos, ticks: int, warmup: int, recorder: bool) ->
     plant_node, ctl_node = node_factory('pattern_plant'), node_factory('pattern_controller')
     plant = PlantStub(plant_node, qos, 2 if recorder else 1)
     ControllerStub(ctl_node, qos)
-    ex = _executor('events')
+    ex = make_executor('events')
     nodes = [plant_node, ctl_node]
     if recorder:
         rec_node = node_factory('pattern_recorder')
@@ -333,11 +340,7 @@ def pattern_once(composed: bool, recorder: bool, ticks: int, warmup: int, cpu_la
         finally:
             stop_file.touch()
             for p in helpers:
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+                stop_process(p, 10)
         for line in out.stdout.splitlines():
             if line.startswith('pattern '):
                 return float(line.split()[1])
