@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 import os
 import random
+import struct
 import threading
 import time
 
@@ -50,7 +51,7 @@ from rosgraph_msgs.msg import Clock
 from flexcart_runtime.node_params import NodeConfigError
 from flexcart_plant.plant_node import PlantNode
 
-from ..bags import decode_encoder, decode_state, encoder_layout
+from ..bags import command_layout, decode_encoder, decode_state, encoder_layout
 from .rig_run import RigError, Watch, assemble_run
 
 ANSWER_TIMEOUT = 2.0     # s wall a controller may take to answer one controller-tick sample
@@ -67,8 +68,7 @@ DOMAIN_PROBE = 0.2       # s wall of listening for other participants on a new d
 RIG_OWNED = {'mode': 'lockstep', 'duration': None, 'wait_subscribers': 2, 'progress': False}
 # Plant parameters declared as integers (every other number is passed as a float).
 INT_PARAMS = {'n_carts', 'rng_seed', 'encoder_delay_samples', 'encoder_bits', 'dac_bits'}
-RECORD_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
-# The recorder's raw readers of plant_state and encoder: keep-all, nothing is lost between takes.
+# The recorder's raw readers of plant_state, encoder and motor_command: keep-all, nothing is lost between takes.
 TAP_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL)
 TAKE_PERIOD = 0.01       # s between the recorder's takes of its raw queues
 
@@ -137,14 +137,15 @@ def _foreign_nodes(context) -> list[str]:
 class _Recorder(Node):
     """What the run put on the wire, for rig_run.assemble_run (plain tuples).
 
-    PlantState and EncoderCounts, 4 of the 5 messages of a tick, are read by keep-all raw
-    subscriptions on a node of their own (`flexcart_rig_tap`) that no executor serves; a 10 ms
-    timer of this node takes them in batches (serialized, no message objects) and the run's end
-    decodes them in bulk with the bag decoders (flexcart_tools.bags). Taken one callback each in
-    the executor they cost a quarter of a run's wall time (measured: a 5 s run's plant 1.13-1.41 s
-    with them, 0.85-0.94 s without). MotorCommand, the user's message (any header, one a tick),
-    keeps its callback. The watch sees each encoder sample when its batch is taken (at most
-    TAKE_PERIOD late, against answer timeouts of seconds)."""
+    Every message of a tick (PlantState, EncoderCounts, MotorCommand) is read by a keep-all raw
+    subscription on a node of its own (`flexcart_rig_tap`) that no executor serves; a 10 ms
+    timer of this node takes them in batches (serialized, no message objects). Taken one
+    callback each in the executor they cost a quarter of a run's wall time (measured: a 5 s
+    run's plant 1.13-1.41 s with them, 0.85-0.94 s without). PlantState and EncoderCounts are
+    decoded in bulk at the run's end with the bag decoders (flexcart_tools.bags); a MotorCommand
+    (the user's message: its header's frame_id, the command source, may be any string, so its
+    size too) is read at its take, its field offsets cached by size. The watch sees each encoder sample and each answer
+    when their batch is taken (at most TAKE_PERIOD late, against answer timeouts of seconds)."""
 
     def __init__(self, context, watch_box):
         super().__init__('flexcart_rig_recorder', context=context, start_parameter_services=False)
@@ -154,8 +155,10 @@ class _Recorder(Node):
         self._raw = [(self.tap.create_subscription(cls, topic, lambda _raw: None, TAP_QOS, raw=True), cls, raws)
                      for topic, cls, raws in (('plant_state', PlantState, self.state_raws),
                                               ('encoder', EncoderCounts, self.encoder_raws))]
+        self._command_raw = self.tap.create_subscription(MotorCommand, 'motor_command', lambda _raw: None,
+                                                         TAP_QOS, raw=True)
         self._sample_offset = {}       # EncoderCounts size -> offset of its sample (CDR, bags.encoder_layout)
-        self.create_subscription(MotorCommand, 'motor_command', self._on_command, RECORD_QOS)
+        self._command_offsets = {}     # MotorCommand size -> offsets of (sample, voltage) (bags.command_layout)
         self.create_timer(TAKE_PERIOD, self.take)
 
     def reset(self):
@@ -172,16 +175,32 @@ class _Recorder(Node):
             with sub.handle:
                 while (got := sub.handle.take_message(cls, True)) is not None:
                     raws.append(got[0])
+        answered = len(self.commands)
+        sub = self._command_raw
+        with sub.handle:
+            while (got := sub.handle.take_message(MotorCommand, True)) is not None:
+                self.commands.append(self._command(got[0]))
         w = self.watch_box[0]
         if w is not None:
             for raw in self.encoder_raws[seen:]:
                 w.seen_encoder(self._encoder_sample(raw), now)
+            for sample, _ in self.commands[answered:]:   # after the encoders: an answer of this batch
+                w.answered(sample)                       # is to a sample of this batch or before
 
     def _encoder_sample(self, raw: bytes) -> int:
         off = self._sample_offset.get(len(raw))
         if off is None:
             off = self._sample_offset[len(raw)] = 4 + encoder_layout(raw)['sample']
         return int.from_bytes(raw[off:off + 8], 'little')
+
+    def _command(self, raw: bytes) -> tuple[int, float]:
+        """(sample, voltage) of a serialized MotorCommand."""
+        offsets = self._command_offsets.get(len(raw))
+        if offsets is None:
+            lay = command_layout(raw)
+            offsets = self._command_offsets[len(raw)] = (4 + lay['sample'], 4 + lay['voltage'])
+        return (int.from_bytes(raw[offsets[0]:offsets[0] + 8], 'little'),
+                struct.unpack_from('<d', raw, offsets[1])[0])
 
     def states(self) -> list[tuple]:
         """(sample, position, velocity, voltage, current, commanded, timed_out) per PlantState."""
@@ -198,12 +217,6 @@ class _Recorder(Node):
             return []
         d = decode_encoder(self.encoder_raws)
         return list(zip(d['sample'].tolist(), map(tuple, d['counts'].tolist())))
-
-    def _on_command(self, m):
-        self.commands.append((m.sample, m.voltage))
-        w = self.watch_box[0]
-        if w is not None:
-            w.answered(m.sample)
 
     def destroy_node(self):
         self.tap.destroy_node()
