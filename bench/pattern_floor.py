@@ -10,8 +10,8 @@ topics. Here stub nodes send exactly that, with the topics, message types, QoS a
 profile of the graph (keep-all lockstep writers, flexcart_runtime.data_qos; the controller's
 depth-100 encoder reader; the recorder's raw keep-all readers, polled every 20 ms at
 SCHED_BATCH, as flexcart_recorder takes them), and do nothing else: no rig step, no PD, no
-bag, messages built once. The plant stub sends a tick's messages in the plant's order
-(the tick's encoder sample first) and waits for the command answering it.
+bag. The plant stub sends a tick's messages as the plant does, serialized by flexcart_plant.wire,
+in the plant's order (the tick's encoder sample first), and waits for the command answering it.
 
   separate: three processes (plant, controller, recorder), the plant and the controller on the
             nodes' lockstep fast path (flexcart_runtime.direct_wait), as `flexcart run` runs them;
@@ -55,6 +55,7 @@ class PlantStub:
     def __init__(self, node, qos, readers: int):
         from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
         from rosgraph_msgs.msg import Clock
+        from flexcart_plant import wire
         self.readers = readers
         self.pub_enc = node.create_publisher(EncoderCounts, 'encoder', qos['data'])
         self.pub_state = node.create_publisher(PlantState, 'plant_state', qos['data'])
@@ -62,14 +63,9 @@ class PlantStub:
         # Through a lambda: the composed run replaces on_command.
         self.sub = node.create_subscription(MotorCommand, 'motor_command', lambda m: self.on_command(m),
                                             qos['command_reader'])
-        self.enc = [EncoderCounts(), EncoderCounts()]
-        self.state = [PlantState(), PlantState()]
-        for e, s in zip(self.enc, self.state):
-            e.header.frame_id = '/flexcart_plant#12345-0123abcd'
-            e.counts = [1234, -567]
-            s.position, s.velocity, s.at_end_stop = [0.01, 0.02], [0.1, 0.2], [False, False]
-            s.current, s.voltage, s.power, s.commanded_voltage = 0.1, 1.0, 0.1, 1.0
-        self.clock = Clock()
+        self.enc_wire = wire.EncoderCountsWire(2, '/flexcart_plant#12345-0123abcd')
+        self.state_wire = wire.PlantStateWire(2)
+        self.clock = wire.clock
         self.tick = 0            # the tick sample awaiting its answer
         self.sent_at = 0.0
 
@@ -82,28 +78,29 @@ class PlantStub:
     def send(self, tick: int) -> None:
         """The messages of samples tick - 1 and tick, the tick's encoder sample first."""
         self.tick = tick
-        for j, k in enumerate((tick, tick - 1)):
-            e, s = self.enc[j], self.state[j]
-            e.sample = s.sample = k
-            e.header.stamp.sec, e.header.stamp.nanosec = divmod(max(k, 0) * 1_000_000, 1_000_000_000)
-            s.header.stamp = e.header.stamp
-        self.pub_enc.publish(self.enc[0])
+        stamps = [divmod(max(k, 0) * 1_000_000, 1_000_000_000) for k in (tick, tick - 1)]
+        self.pub_enc.publish(self._encoder(tick, stamps[0]))
         if tick > 0:
-            self.pub_enc.publish(self.enc[1])
-        self.clock.clock = self.enc[0].header.stamp
-        self.pub_clock.publish(self.clock)
+            self.pub_enc.publish(self._encoder(tick - 1, stamps[1]))
+        self.pub_clock.publish(self.clock(*stamps[0]))
         if tick > 0:
-            self.pub_state.publish(self.state[1])
-        self.pub_state.publish(self.state[0])
+            self.pub_state.publish(self._state(tick - 1, stamps[1]))
+        self.pub_state.publish(self._state(tick, stamps[0]))
         self.sent_at = time.monotonic()
+
+    def _encoder(self, k: int, stamp) -> bytes:
+        return self.enc_wire.pack(*stamp, k, (1234, -567))
+
+    def _state(self, k: int, stamp) -> bytes:
+        return self.state_wire.pack(*stamp, max(k, 0), (0.01, 0.02), (0.1, 0.2), 0.1, 1.0, 0.1, 1.0,
+                                    (False, False), False, 0, 0, 0, k - 2, 0.002)
 
     def on_command(self, msg) -> None:
         """The composed run's handler replaces this; the separate run takes commands itself."""
 
     def stop(self) -> None:
         from rclpy.duration import Duration
-        self.enc[0].sample = STOP_SAMPLE
-        self.pub_enc.publish(self.enc[0])
+        self.pub_enc.publish(self._encoder(STOP_SAMPLE, (0, 0)))
         for pub in (self.pub_enc, self.pub_state, self.pub_clock):
             pub.wait_for_all_acked(Duration(seconds=5.0))
 

@@ -61,6 +61,7 @@ from flexcart_runtime.data_qos import LOCKSTEP_BLOCKING_S, data_qos
 from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
 from flexcart_runtime.node_main import run_node
 from flexcart_runtime.node_params import NodeConfigError
+from . import wire
 from .command_checks import implausible_command
 from .parameters import declare_plant_parameters
 from flexcart_core.params import ParamsError
@@ -111,16 +112,9 @@ class PlantNode(Node):
         Rig(p, dt=self.dt, initial_position=initial).step(1.0)
         self.n_steps_total = int(round(self.duration * self.rate)) if self.duration > 0 else 0
 
-        # Lockstep: a batch's messages made once, filled anew per batch (publish() serializes at
-        # once; constructing them cost ~10 us a sample), one per place in the batch; the last
-        # place's encoder message is also the one re-published while its answer is due. Realtime:
-        # new ones every sample, as before (it has the time; one interleaved comparison had stalls
-        # in 3 of 4 runs with them reused, 0 of 4 without, though the same stalls came later with
-        # the previous plant too: the link is not established, and realtime stays as measured).
-        size = self.decimation if self.mode == 'lockstep' else 0
-        self._state_msgs = [PlantState() for _ in range(size)]
-        self._encoder_msgs = [EncoderCounts() for _ in range(size)]
-        self._clock_msg = Clock()
+        # The sample's messages are published as their serialized images (wire.py: one struct
+        # pack each, no message objects to fill and convert); the encoder's in _init_run_state.
+        self._state_wire = wire.PlantStateWire(p.n_carts)
         # The end-stop solver's import (~0.2 s), beside discovery, off the start-up path. Sample 0
         # waits for it (_start): the import holds the interpreter, and in realtime a stall of the
         # first samples (measured: 90 ms, 94 samples skipped) would be the run's worst deadline miss.
@@ -186,6 +180,7 @@ class PlantNode(Node):
         self.start_ns = time.time_ns()     # realtime: commands stamped before this are refused
         # Source token in EncoderCounts.header.frame_id: a controller follows one plant.
         self.source_id = f'{self.get_fully_qualified_name()}#{os.getpid()}-{uuid.uuid4().hex[:8]}'
+        self._encoder_wire = wire.EncoderCountsWire(self.rig_params.n_carts, self.source_id)
         self._applied_stamp_ns = None      # command applied over the last step (PlantState)
         self._applied_sample = -1
         self.dropped = 0                   # encoder samples not published (drop_probability)
@@ -314,11 +309,11 @@ class PlantNode(Node):
                 and self.pub_state.get_subscription_count() >= w - 1
                 and (self.pub_clock is None or self.pub_clock.get_subscription_count() >= w - 1))
 
-    def _sample_messages(self, *, controller_tick: bool, slot: int = 0):
-        """(PlantState, EncoderCounts or None) of the current sample."""
+    def _sample_messages(self, *, controller_tick: bool):
+        """(PlantState, EncoderCounts or None) of the current sample, serialized."""
         stamp_ns = self._sample_stamp_ns()
-        enc = self._encoder_message(stamp_ns, controller_tick=controller_tick, slot=slot)
-        return self._state_message(stamp_ns, slot), enc
+        enc = self._encoder_message(stamp_ns, controller_tick=controller_tick)
+        return self._state_message(stamp_ns), enc
 
     def _sample_stamp_ns(self) -> int:
         if self.mode == 'lockstep':
@@ -327,34 +322,25 @@ class PlantNode(Node):
         # System time (use_sim_time is refused in realtime): what command stamps are judged by.
         return self._step_ns if self._step_ns is not None else time.time_ns()
 
-    def _state_message(self, stamp_ns: int, slot: int = 0) -> PlantState:
-        """PlantState (ground truth) of the current sample, in its `slot`'s object (every field set)."""
+    def _state_message(self, stamp_ns: int) -> bytes:
+        """PlantState (ground truth) of the current sample, serialized (every field set)."""
         s = self.rig.state()
-        st = self._state_msgs[slot] if self._state_msgs else PlantState()
-        st.header.stamp.sec, st.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
-        st.sample = int(s.sample)
-        st.position = s.position.tolist()
-        st.velocity = s.velocity.tolist()
-        st.current = float(s.current)
-        st.voltage = float(s.voltage)
-        st.power = float(s.power)
-        st.commanded_voltage = float(s.commanded_voltage)
-        st.at_end_stop = s.at_end_stop.tolist()
-        st.command_timed_out = bool(self.timed_out)
         if self.timed_out and self.command_stamp_ns is not None and s.sample > 0:
             self.timed_out_samples += 1    # (not before the first command: nothing was late yet)
-        st.rejected_commands = int(self.rejected)
-        st.foreign_commands = int(self.foreign)
-        st.implausible_commands = int(self.implausible)
         if self._applied_stamp_ns is None or s.sample == 0:
-            st.command_sample, st.command_age = -1, math.nan
+            command_sample, command_age = -1, math.nan
         else:
-            st.command_sample = int(self._applied_sample)
-            st.command_age = (stamp_ns - self._applied_stamp_ns) * 1e-9
-        return st
+            command_sample = int(self._applied_sample)
+            command_age = (stamp_ns - self._applied_stamp_ns) * 1e-9
+        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+        return self._state_wire.pack(
+            sec, nanosec, int(s.sample), s.position.tolist(), s.velocity.tolist(), float(s.current),
+            float(s.voltage), float(s.power), float(s.commanded_voltage), s.at_end_stop.tolist(),
+            bool(self.timed_out), int(self.rejected), int(self.foreign), int(self.implausible),
+            command_sample, command_age)
 
-    def _encoder_message(self, stamp_ns: int, *, controller_tick: bool, slot: int = 0) -> EncoderCounts | None:
-        """EncoderCounts of the current sample (in its `slot`'s object), None when it is dropped
+    def _encoder_message(self, stamp_ns: int, *, controller_tick: bool) -> bytes | None:
+        """EncoderCounts of the current sample, serialized; None when it is dropped
         (drop_probability); in lockstep a dropped controller-tick sample is still sent, as the
         handshake, with the counts the controller holds after a lost sample (the last it got)."""
         self.counts_history.append(self.rig.encoder_counts().tolist())
@@ -366,20 +352,16 @@ class PlantNode(Node):
                 return None
             if self.last_published_counts is not None:
                 counts = self.last_published_counts
-        enc = self._encoder_msgs[slot] if self._encoder_msgs else EncoderCounts()
-        enc.header.stamp.sec, enc.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
-        enc.header.frame_id = self.source_id
-        enc.sample = int(self.rig.sample)
-        enc.counts = counts
+        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+        enc = self._encoder_wire.pack(sec, nanosec, int(self.rig.sample), counts)
         self.last_published_counts = counts
         self._last_encoder_msg = enc
         return enc
 
-    def _publish_states(self, states) -> None:
+    def _publish_states(self, states, stamp_ns: int) -> None:
+        """/clock at `stamp_ns` (lockstep), then the PlantStates."""
         if self.pub_clock is not None:
-            clk = self._clock_msg
-            clk.clock.sec, clk.clock.nanosec = states[-1].header.stamp.sec, states[-1].header.stamp.nanosec
-            self.pub_clock.publish(clk)
+            self.pub_clock.publish(wire.clock(*divmod(stamp_ns, 1_000_000_000)))
         for st in states:
             self.pub_state.publish(st)
 
@@ -487,7 +469,7 @@ class PlantNode(Node):
             if last or tick:
                 self._publish_batch_end(batch, controller_tick=tick)
             else:
-                batch.append(self._sample_messages(controller_tick=False, slot=j))
+                batch.append(self._sample_messages(controller_tick=False))
             if last:
                 if tick:
                     # A last sample on a controller tick is answered like every other (the bag
@@ -511,14 +493,13 @@ class PlantNode(Node):
         last sample: sim time in steps of the controller period, all a reader of /clock can act
         on (the plant is stepped by the handshake), half the messages of one per sample."""
         stamp_ns = self._sample_stamp_ns()
-        slot = len(batch)
-        enc = self._encoder_message(stamp_ns, controller_tick=controller_tick, slot=slot)
+        enc = self._encoder_message(stamp_ns, controller_tick=controller_tick)
         if enc is not None:
             self.pub_encoder.publish(enc)
         for _, earlier in batch[::-1]:
             if earlier is not None:
                 self.pub_encoder.publish(earlier)
-        self._publish_states([st for st, _ in batch] + [self._state_message(stamp_ns, slot)])
+        self._publish_states([st for st, _ in batch] + [self._state_message(stamp_ns)], stamp_ns)
 
     # ---------------------------------------------------------------- realtime
     def _on_realtime_tick(self) -> None:
