@@ -133,4 +133,10 @@ if ! command -v ip >/dev/null 2>&1; then
   apt_install apt-iproute2.log iproute2
   command -v ip >/dev/null 2>&1 || fail "ip still missing after apt-get"
 fi
+step="byte-compile the project's sources"
+# As pip does for the wheels: each node process then loads bytecode instead of compiling our
+# modules at every start (with PYTHONDONTWRITEBYTECODE set, Python would never cache them;
+# measured: importing the three nodes' modules 0.34-0.37 s without, 0.28-0.31 s with).
+"$PY" -m compileall -q ros2_ws/src tools/flexcart_tools bench >/dev/null \
+  || fail "python -m compileall failed"
 say "ready (.venv $(du -sh "$VENV" 2>/dev/null | cut -f1))"
