@@ -12,6 +12,7 @@ Two ways a node is started:
 import os
 import signal
 import subprocess
+import sys
 import time
 
 import pytest
@@ -79,3 +80,36 @@ def test_a_node_started_by_hand_stops_cleanly_on_ctrl_c_from_its_first_line_on(n
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
         _finish(proc, f'{name}, SIGINT {delay} s after its handlers were in')
+
+
+HUNG_CHILD = '''
+import signal, sys, time
+signal.signal(signal.SIGINT, signal.SIG_IGN)     # a node hung in its teardown: stops are not heard
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+def stuck_in_teardown():
+    print('up', flush=True)
+    while True:
+        time.sleep(0.05)
+stuck_in_teardown()
+'''
+
+
+def test_a_child_that_ignores_sigint_and_sigterm_leaves_its_stacks_in_its_log(tmp_path, monkeypatch):
+    """processes.NodeProcess.stop(): SIGINT, SIGTERM, then SIGABRT, which faulthandler (on in every
+    child) answers with each thread's Python stack in the child's log, then SIGKILL if needed.
+    (A stop that went straight to SIGKILL left nothing to say where a node hung; fresh-clone
+    `make test` s9a: "controller: killed by SIGKILL" after 8 s, its log silent.)"""
+    from flexcart_tools.graph import processes
+    monkeypatch.setattr(processes, 'STOP_TIMEOUTS', (0.3, 0.3))
+    child = processes.NodeProcess('hung', [sys.executable, '-X', 'faulthandler', '-c', HUNG_CHILD],
+                                  env=dict(os.environ), log_dir=tmp_path)
+    t0 = time.monotonic()
+    while 'up' not in (tmp_path / 'hung.log').read_text():
+        assert time.monotonic() - t0 < 30, 'the child never started'
+        time.sleep(0.01)
+    code = child.stop()
+    log = (tmp_path / 'hung.log').read_text()
+    assert code == -signal.SIGABRT, log
+    assert 'Fatal Python error: Aborted' in log and 'in stuck_in_teardown' in log, log
+    said = child.how_it_ended(code)
+    assert 'did not stop on SIGINT or SIGTERM' in said and str(tmp_path / 'hung.log') in said, said

@@ -1,5 +1,6 @@
 """The launcher's child processes: started with their output in a log file, stopped with
-SIGINT, then SIGTERM, then SIGKILL, their CPU time sampled, their end described."""
+SIGINT, then SIGTERM, then SIGABRT (the stacks of a hung process), then SIGKILL, their CPU time
+sampled, their end described."""
 from __future__ import annotations
 
 import signal
@@ -8,7 +9,11 @@ import threading
 import time
 from pathlib import Path
 
-STOP_TIMEOUTS = (5.0, 3.0)     # s after SIGINT, then after SIGTERM, before SIGKILL
+STOP_TIMEOUTS = (5.0, 3.0)     # s after SIGINT, then after SIGTERM, before SIGABRT
+# s after SIGABRT before SIGKILL. Every child runs with faulthandler on (node_entry, or -X
+# faulthandler), which on SIGABRT writes every thread's Python stack to the child's log before
+# the process ends: a node that hangs in its teardown then says where (a SIGKILL says nothing).
+ABORT_TIMEOUT = 3.0
 NODE_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
@@ -50,6 +55,7 @@ class NodeProcess:
             self.thread.start()
         self.cpu = 0.0
         self.interrupted = False
+        self.aborted = False           # stop() had to send SIGABRT
         try:
             import psutil
             self._ps = psutil.Process(self.popen.pid)
@@ -80,14 +86,16 @@ class NodeProcess:
             self.popen.send_signal(signal.SIGINT)
 
     def stop(self) -> int:
-        """SIGINT, then SIGTERM, then SIGKILL; the exit status (negative: killed by a signal)."""
+        """SIGINT, then SIGTERM, then SIGABRT, then SIGKILL; the exit status (negative: killed by a
+        signal)."""
         for sig, timeout in ((signal.SIGINT, STOP_TIMEOUTS[0]), (signal.SIGTERM, STOP_TIMEOUTS[1]),
-                             (signal.SIGKILL, 5.0)):
+                             (signal.SIGABRT, ABORT_TIMEOUT), (signal.SIGKILL, 5.0)):
             if self.popen.poll() is not None:
                 break
             try:
                 if not (sig == signal.SIGINT and self.interrupted):   # one SIGINT only
                     self.popen.send_signal(sig)
+                self.aborted = self.aborted or sig == signal.SIGABRT
             except ProcessLookupError:
                 break
             try:
@@ -118,6 +126,9 @@ class NodeProcess:
     def how_it_ended(self, code: int | None = None) -> str:
         """'killed by SIGKILL', 'exited with status 2: <its error line>'."""
         code = self.popen.poll() if code is None else code
+        if self.aborted and code is not None and code < 0:
+            return (f'did not stop on SIGINT or SIGTERM (hung); ended with SIGABRT, '
+                    f'{"then SIGKILL, " if code == -signal.SIGKILL else ""}its threads\' stacks are in {self.log_path}')
         return describe_exit(code, self.last_line())
 
 
