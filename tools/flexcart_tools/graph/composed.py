@@ -4,7 +4,7 @@ child process and one executor (composed_graph.py), followed and stopped by the 
 Why a child process and not the launcher's own: the launcher keeps ROS out of its process
 (several run_graph calls in threads of one process, each on its domain; the live scope beside
 it), and the child is stopped as every node process is (processes.NodeProcess: SIGINT, then
-SIGTERM, then SIGKILL), so Ctrl-C of `flexcart run` ends it with a clean bag exactly as it ends
+SIGTERM, then SIGABRT and SIGKILL), so Ctrl-C of `flexcart run` ends it with a clean bag exactly as it ends
 the separate processes. The child is its own watcher: it reports the plant's progress and the
 recorder's matches as watcher.Watch's JSON lines on its stdout (its logs go to composed.log), so
 the launcher's progress line, summary, RunResult and exit codes are those of the separate run.

@@ -19,7 +19,7 @@ machine, and a realtime run would otherwise miss its first commands in the bag).
 The plant ends the run itself after `duration` (lockstep and realtime); at its last sample
 (PlantProgress.finished, in lockstep after the controller's answer to it) the controller gets
 SIGINT, and the recorder once the plant and the controller are gone (each then SIGTERM, then
-SIGKILL if it does not go). Writers before their reader: the plant and the controller wait at
+SIGABRT, for its threads' stacks in its log, then SIGKILL, while it does not go). Writers before their reader: the plant and the controller wait at
 their end until their readers acknowledged what they sent, and a recorder that is behind (a
 loaded machine) gets what it still lacks only from writers that still exist (issue 17).
 A node that dies mid-run: safe_stop.py.
