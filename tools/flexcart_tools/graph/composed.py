@@ -85,6 +85,12 @@ class ComposedRun(_GraphRun):
                 last_print = self.print_progress(now, t_start, last_print)
             time.sleep(0.02)
         now = time.monotonic()
+        # The span by the watch's own event times (the loop above sees them up to a poll late): the
+        # plant followed, its last sample out. By the poll's times a run whose first sample comes
+        # at once after the gate had a wall time shorter than its first-to-last sample span.
+        t_start = watch.events.get('watcher: following the plant', t_start)
+        if watch.finished.is_set() and watch.last_progress is not None:
+            t_end = watch.last_progress
         self.wall_time = (t_end or now) - (t_start or now)
         self.sim_time = watch.time
         if self.progress:
