@@ -12,8 +12,8 @@ default, made at the first run and kept; `executor='single'` for the SingleThrea
 spun in a thread of its own; they talk over the real topics (`encoder`, `plant_state`, `/clock`,
 `motor_command`). The nodes share the executor, so neither node's direct_wait fast path is used. The plant publishes each controller-tick sample k
 and waits for the MotorCommand with sample == k, so the run is deterministic whatever the wall
-clock does. The recorder takes what went over the wire (PlantState and EncoderCounts raw, in
-batches, decoded at the end); `rig_run.assemble_run` turns it into numpy arrays (`rig_run.RigRun`).
+clock does. The recorder takes what went over the wire (every message raw, in batches);
+`rig_run.assemble_run` turns it into numpy arrays (`rig_run.RigRun`).
 
 Failures are RigError with one line, never a hang:
 - a controller that does not answer a controller-tick sample within `answer_timeout` s wall
@@ -144,8 +144,9 @@ class _Recorder(Node):
     run's plant 1.13-1.41 s with them, 0.85-0.94 s without). PlantState and EncoderCounts are
     decoded in bulk at the run's end with the bag decoders (flexcart_tools.bags); a MotorCommand
     (the user's message: its header's frame_id, the command source, may be any string, so its
-    size too) is read at its take, its field offsets cached by size. The watch sees each encoder sample and each answer
-    when their batch is taken (at most TAKE_PERIOD late, against answer timeouts of seconds)."""
+    size too) is read at its take, its field offsets cached by size. The watch sees each encoder
+    sample and each answer when their batch is taken (at most TAKE_PERIOD late, against answer
+    timeouts of seconds)."""
 
     def __init__(self, context, watch_box):
         super().__init__('flexcart_rig_recorder', context=context, start_parameter_services=False)
@@ -168,7 +169,7 @@ class _Recorder(Node):
         self.commands = []
 
     def take(self) -> None:
-        """Everything the tap's queues hold; each new encoder sample to the watch."""
+        """Everything the tap's queues hold; each new encoder sample and answer to the watch."""
         now = time.monotonic()
         seen = len(self.encoder_raws)
         for sub, cls, raws in self._raw:
