@@ -161,12 +161,14 @@ def _dedup(sample: np.ndarray) -> np.ndarray:
     return first
 
 
-def decode_encoder(raws: list[bytes]) -> dict:
+def decode_encoder(raws: list[bytes], *, in_order: bool = False) -> dict:
+    """Columns of EncoderCounts messages: by sample with repeats dropped, or with in_order
+    as they came (repeats kept: a live reader's batch, which may span a plant's restart)."""
     raws, lay, odd = _by_layout(raws, encoder_layout)
     m = _matrix(raws, lay['size'])
     sample = _field(m, lay['sample'], '<u8').astype(np.int64)
     counts = _field(m, lay['counts'], '<i4', lay['n']).reshape(len(raws), lay['n']).astype(np.int64)
-    idx = _dedup(sample)
+    idx = slice(None) if in_order else _dedup(sample)
     return {'stamp': _stamps(m)[idx], 'sample': sample[idx], 'counts': counts[idx], 'odd': odd}
 
 
@@ -180,7 +182,8 @@ def decode_command(raws: list[bytes]) -> dict:
     return {'stamp': stamp[order], 'sample': sample[order], 'voltage': voltage[order], 'odd': odd}
 
 
-def decode_state(raws: list[bytes]) -> dict:
+def decode_state(raws: list[bytes], *, in_order: bool = False) -> dict:
+    """Columns of PlantState messages (in_order: as for decode_encoder)."""
     raws, lay, odd = _by_layout(raws, state_layout)
     m = _matrix(raws, lay['size'])
     T, n = len(raws), lay['n']
@@ -197,7 +200,7 @@ def decode_state(raws: list[bytes]) -> dict:
     out['implausible'] = _field(m, lay['implausible_commands'], '<u4').astype(np.int64)
     out['command_sample'] = _field(m, lay['command_sample'], '<i8')
     out['command_age'] = _field(m, lay['command_age'], '<f8')
-    idx = _dedup(sample)
+    idx = slice(None) if in_order else _dedup(sample)
     out = {k: v[idx] for k, v in out.items()}
     out['odd'] = odd
     return out

@@ -29,6 +29,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from flexcart_msgs.msg import EncoderCounts, PlantState
 
+from ..bags import decode_encoder, decode_state
 from .data import Limits, ScopeData
 
 CONTROLLER_NODE = 'flexcart_pd_controller'
@@ -56,11 +57,16 @@ class ScopeNode(Node):
         self.plant: dict = {}
         self.events_seen = 0
         self.taken = {'encoder': 0, 'plant_state': 0}
+        # Messages of a batch whose layout differs from its first message's (a plant restarted
+        # with another number of carts or frame_id within one 40 ms batch): not shown.
+        self.dropped = {'encoder': 0, 'plant_state': 0}
         # The 1 kHz subscriptions: on a node no executor serves; _take polls them.
         self.sample_node = Node('flexcart_scope_samples', namespace=namespace or None, context=context,
                                 start_parameter_services=False)
-        self.sub_encoder = self.sample_node.create_subscription(EncoderCounts, 'encoder', _never, SAMPLE_QOS)
-        self.sub_state = self.sample_node.create_subscription(PlantState, 'plant_state', _never, SAMPLE_QOS)
+        self.sub_encoder = self.sample_node.create_subscription(EncoderCounts, 'encoder', _never, SAMPLE_QOS,
+                                                                raw=True)
+        self.sub_state = self.sample_node.create_subscription(PlantState, 'plant_state', _never, SAMPLE_QOS,
+                                                              raw=True)
         self.get_client = self.create_client(GetParameters, f'{CONTROLLER_NODE}/get_parameters')
         self.set_client = self.create_client(SetParameters, f'{CONTROLLER_NODE}/set_parameters')
         self.plant_get_client = self.create_client(GetParameters, f'{PLANT_NODE}/get_parameters')
@@ -86,21 +92,34 @@ class ScopeNode(Node):
             self._take_lock.release()
 
     def _take_all(self) -> None:
+        # Raw CDR, decoded per batch with the bag decoders (numpy views at each field's offset):
+        # making 2,000 Python message objects a second was ~36 % of the scope's CPU.
         data = self.data
-        for sub, key in ((self.sub_encoder, 'encoder'), (self.sub_state, 'plant_state')):
-            with sub.handle:
-                while True:
-                    got = sub.handle.take_message(sub.msg_type, False)
-                    if got is None:
-                        break
-                    msg = got[0]
-                    stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-                    if key == 'encoder':
-                        data.on_encoder(int(msg.sample), stamp, msg.counts)
-                    else:
-                        data.on_state(int(msg.sample), stamp, msg.commanded_voltage, msg.voltage,
-                                      msg.current, any(msg.at_end_stop))
-                    self.taken[key] += 1
+        encoders, states = self._take_raw(self.sub_encoder), self._take_raw(self.sub_state)
+        if encoders:
+            e = decode_encoder(encoders, in_order=True)
+            stamps = (e['stamp'] * 1e-9).tolist()
+            for sample, stamp, counts in zip(e['sample'].tolist(), stamps, e['counts'].tolist()):
+                data.on_encoder(sample, stamp, counts)
+            self.taken['encoder'] += len(stamps)
+            self.dropped['encoder'] += e['odd']
+        if states:
+            s = decode_state(states, in_order=True)
+            stamps = (s['stamp'] * 1e-9).tolist()
+            for sample, stamp, commanded, voltage, current, stop in zip(
+                    s['sample'].tolist(), stamps, s['commanded_voltage'].tolist(), s['voltage'].tolist(),
+                    s['current'].tolist(), s['at_end_stop'].any(axis=1).tolist()):
+                data.on_state(sample, stamp, commanded, voltage, current, stop)
+            self.taken['plant_state'] += len(stamps)
+            self.dropped['plant_state'] += s['odd']
+
+    @staticmethod
+    def _take_raw(sub) -> list[bytes]:
+        out = []
+        with sub.handle:
+            while (got := sub.handle.take_message(sub.msg_type, True)) is not None:
+                out.append(got[0])
+        return out
 
     # ------------------------------------------------------------------ parameters
     def _on_event(self, msg: ParameterEvent) -> None:
