@@ -58,7 +58,7 @@ class ScopeNode(Node):
         self.events_seen = 0
         self.taken = {'encoder': 0, 'plant_state': 0}
         # Messages of a batch whose layout differs from its first message's (a plant restarted
-        # with another number of carts or frame_id within one 40 ms batch): not shown.
+        # with another number of carts or frame_id within one batch): not shown.
         self.dropped = {'encoder': 0, 'plant_state': 0}
         # The 1 kHz subscriptions: on a node no executor serves; _take polls them.
         self.sample_node = Node('flexcart_scope_samples', namespace=namespace or None, context=context,
