@@ -5,6 +5,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
@@ -12,3 +14,13 @@ os.environ.setdefault('ROS_LOG_DIR', tempfile.mkdtemp(prefix='flexcart-test-rosl
 for p in (ROOT / 'tools', ROOT / 'ros2_ws' / 'src' / 'flexcart_plant', ROOT / 'ros2_ws' / 'src' / 'flexcart_controller'):
     if str(p) not in sys.path:
         sys.path.append(str(p))
+
+
+@pytest.fixture
+def ros_context():
+    """An rclpy Context of the test's own (on the domain above), shut down after the test."""
+    import rclpy      # here, not at the top: the environment above is set first
+    context = rclpy.context.Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.shutdown(context=context)

@@ -37,18 +37,10 @@ QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 SIM = Parameter('use_sim_time', Parameter.Type.BOOL, True)
 
 
-@pytest.fixture
-def ctx():
-    c = rclpy.context.Context()
-    rclpy.init(context=c)
-    yield c
-    rclpy.shutdown(context=c)
-
-
-def test_sim_time_timers_are_detected_and_get_the_single_threaded_executor(ctx):
-    sim = Node('sim', context=ctx, parameter_overrides=[SIM])
-    steady = Node('steady', context=ctx, parameter_overrides=[SIM])
-    plain = Node('plain', context=ctx)
+def test_sim_time_timers_are_detected_and_get_the_single_threaded_executor(ros_context):
+    sim = Node('sim', context=ros_context, parameter_overrides=[SIM])
+    steady = Node('steady', context=ros_context, parameter_overrides=[SIM])
+    plain = Node('plain', context=ros_context)
     try:
         sim.create_timer(0.01, lambda: None)
         steady.create_timer(0.01, lambda: None, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -68,12 +60,12 @@ def test_sim_time_timers_are_detected_and_get_the_single_threaded_executor(ctx):
 
 
 @pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
-def test_project_nodes_have_no_sim_time_timers(ctx, mode):
+def test_project_nodes_have_no_sim_time_timers(ros_context, mode):
     # The launcher runs the lockstep controller with use_sim_time (it reads /clock); in realtime
     # the controller refuses use_sim_time (its ticks follow the wall clock).
-    ctl = PDControllerNode(context=ctx, parameter_overrides=[Parameter('mode', value=mode)]
+    ctl = PDControllerNode(context=ros_context, parameter_overrides=[Parameter('mode', value=mode)]
                            + ([SIM] if mode == 'lockstep' else []))
-    plant = PlantNode(context=ctx, parameter_overrides=[Parameter('mode', value=mode)])
+    plant = PlantNode(context=ros_context, parameter_overrides=[Parameter('mode', value=mode)])
     try:
         assert list(ctl.timers) and list(plant.timers)
         assert not sim_time_timers(ctl)
@@ -87,7 +79,7 @@ def _double(name, value):
     return ParameterMsg(name=name, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value))
 
 
-def test_running_controller_executable_takes_kp_at_run_time_under_the_events_executor(ctx):
+def test_running_controller_executable_takes_kp_at_run_time_under_the_events_executor(ros_context):
     env = dict(os.environ, ROS_DOMAIN_ID=str(pick_domain_id()), FLEXCART_EXECUTOR='events')
     env.pop('_ROS_WHEELS_BOOTSTRAP_COMPLETE', None)
     proc = subprocess.Popen([str(CONTROLLER_EXE), '--ros-args', '-p', 'mode:=lockstep', '-p', 'kp:=20.0',

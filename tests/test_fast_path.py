@@ -31,17 +31,9 @@ def P(name, value):
     return Parameter(name, value=value)
 
 
-@pytest.fixture
-def ctx():
-    context = rclpy.context.Context()
-    rclpy.init(context=context)
-    yield context
-    rclpy.shutdown(context=context)
-
-
-def test_direct_path_only_for_a_node_alone_in_its_executor(ctx):
-    a, b = Node('a', context=ctx), Node('b', context=ctx)
-    executor = SingleThreadedExecutor(context=ctx)
+def test_direct_path_only_for_a_node_alone_in_its_executor(ros_context):
+    a, b = Node('a', context=ros_context), Node('b', context=ros_context)
+    executor = SingleThreadedExecutor(context=ros_context)
     try:
         assert not alone_in_executor(a)            # in no executor
         executor.add_node(a)
@@ -54,15 +46,15 @@ def test_direct_path_only_for_a_node_alone_in_its_executor(ctx):
         b.destroy_node()
 
 
-def test_lockstep_with_direct_waits_in_both_nodes_equals_offline_rig(ctx):
+def test_lockstep_with_direct_waits_in_both_nodes_equals_offline_rig(ros_context):
     """Plant and controller each alone in an executor of its own (both take the fast path):
     the run equals the offline rig sample for sample."""
     kp, kd, step, duration = 20.0, 1.0, 0.01, 0.3
-    plant = PlantNode(context=ctx, parameter_overrides=[P('mode', 'lockstep'), P('duration', duration),
+    plant = PlantNode(context=ros_context, parameter_overrides=[P('mode', 'lockstep'), P('duration', duration),
                                                          P('wait_subscribers', 2)])
-    controller = PDControllerNode(context=ctx, parameter_overrides=[
+    controller = PDControllerNode(context=ros_context, parameter_overrides=[
         P('mode', 'lockstep'), P('kp', kp), P('kd', kd), P('setpoint', step)])
-    probe = Node('probe', context=ctx)     # plays the recorder: the plant waits for it
+    probe = Node('probe', context=ros_context)     # plays the recorder: the plant waits for it
     qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     states = []
     probe.create_subscription(PlantState, 'plant_state', states.append, qos)
@@ -70,7 +62,7 @@ def test_lockstep_with_direct_waits_in_both_nodes_equals_offline_rig(ctx):
     probe.create_subscription(Clock, '/clock', lambda m: None, qos)
     executors, threads = [], []
     for node in (probe, controller, plant):
-        ex = SingleThreadedExecutor(context=ctx)
+        ex = SingleThreadedExecutor(context=ros_context)
         ex.add_node(node)
         executors.append(ex)
         threads.append(threading.Thread(target=ex.spin, daemon=True))
@@ -97,8 +89,8 @@ def test_lockstep_with_direct_waits_in_both_nodes_equals_offline_rig(ctx):
 
 
 @pytest.fixture
-def realtime_controller(ctx):
-    node = PDControllerNode(context=ctx, parameter_overrides=[P('mode', 'realtime'), P('rate', 500.0)])
+def realtime_controller(ros_context):
+    node = PDControllerNode(context=ros_context, parameter_overrides=[P('mode', 'realtime'), P('rate', 500.0)])
     yield node
     node.destroy_node()
 

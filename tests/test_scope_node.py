@@ -37,14 +37,6 @@ STATES = [(0, 0.5, 0.4921875, 0.125, [False, False]), (1, -5.0, -5.0, -1.75, [Fa
           (0, 2.5, 2.4990234375, 0.8125, [False, False])]
 
 
-@pytest.fixture
-def ros_context():
-    ctx = rclpy.context.Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.shutdown(context=ctx)
-
-
 def test_the_scope_takes_every_sample_in_order_with_its_values(ros_context):
     data = Recorded()
     scope = ScopeNode(data, context=ros_context)
