@@ -287,17 +287,19 @@ def interleaved(pairs: int, window: float, settle: float, browser: bool, port: i
         print(f'the scope schedule failed: {schedule.error}')
         return 1
     d = load_run(bag)
-    rows = []
+    rows, page = [], []        # the graph's figures per window; B's page and scope figures
     for w in schedule.windows:
         f = window_figures(d, int(w['from'] * 1e9), int(w['to'] * 1e9))
-        f.update({k: v for k, v in w.items() if k not in ('cond', 'pair', 'from', 'to')})
+        extra = {k: v for k, v in w.items() if k not in ('cond', 'pair', 'from', 'to')}
         rows.append((w['cond'], w['pair'], f))
+        if w['cond'] == 'B':
+            page.append(extra)
         print(f'pair {w["pair"] + 1} {w["cond"]} ({w["to"] - w["from"]:.1f} s): '
-              + ', '.join(f'{k} {v:.3g}' for k, v in f.items()), flush=True)
+              + ', '.join(f'{k} {v:.3g}' for k, v in {**f, **extra}.items()), flush=True)
     what = 'scope + headless Chromium page' if browser else 'scope, no page'
     print(f'\nrealtime graph, one run, {pairs} pairs of {window:g} s windows, median over the windows; '
           f'A = without the scope, B = {what}')
-    keys = list(window_figures(d, int(schedule.windows[0]['from'] * 1e9), int(schedule.windows[0]['to'] * 1e9)))
+    keys = list(rows[0][2])
     by = {c: [f for cc, _, f in rows if cc == c] for c in 'AB'}
     pair_of = {(c, p): f for c, p, f in rows}
     a_even = [f for c, p, f in rows if c == 'A' and p % 2 == 0]
@@ -313,10 +315,9 @@ def interleaved(pairs: int, window: float, settle: float, browser: bool, port: i
         q = (f'{np.percentile(ratios, 50):.3f} [{np.percentile(ratios, 25):.3f}-{np.percentile(ratios, 75):.3f}]'
              if ratios else '-')
         print(f'  {k:36s} {a:9.3f} {b:9.3f} {(f"{b / a:.3f}" if a else "-"):>7s} {q:>26s} {aa:11.3f}')
-    for k in by['B'][0]:
-        if k not in keys:
-            vals = [f[k] for f in by['B'] if k in f]
-            print(f'  {k:36s} {"":9s} {statistics.median(vals):9.1f}   (windows: {min(vals):.0f}-{max(vals):.0f})')
+    for k in page[0]:
+        vals = [x[k] for x in page if k in x]
+        print(f'  {k:36s} {"":9s} {statistics.median(vals):9.1f}   (windows: {min(vals):.0f}-{max(vals):.0f})')
     print(f'  machine load average (1 min) at the end: {os.getloadavg()[0]:.1f} (2 cores)')
     return 0
 
