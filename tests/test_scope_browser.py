@@ -80,6 +80,48 @@ class ControllerProbe:
         self.rclpy.shutdown(context=self.ctx)
 
 
+# Installed in the page: counts getComputedStyle calls, and rewrites of a <style> element with
+# the text it had (a textContent write is one childList record: removed text == added text).
+_PAINT_PROBE_JS = """
+const p = window.flexcartPaintProbe = {style_reads: 0, same_rewrites: 0, rewrites: 0,
+                                       updates0: window.flexcartScope.updates};
+const read = window.getComputedStyle;
+window.getComputedStyle = function (...args) { p.style_reads += 1; return read.apply(window, args); };
+const text = nodes => Array.from(nodes).map(n => n.textContent).join('');
+const observer = new MutationObserver(records => {
+  for (const r of records) {
+    if (r.type !== 'childList' || r.target.nodeName !== 'STYLE') continue;
+    p.rewrites += 1;
+    if (text(r.removedNodes) === text(r.addedNodes)) p.same_rewrites += 1;
+  }
+});
+(function watch(root) {
+  observer.observe(root, {childList: true, subtree: true});
+  for (const el of root.querySelectorAll('*')) if (el.shadowRoot) watch(el.shadowRoot);
+})(document);
+"""
+
+
+def check_paints_leave_the_style_alone(page, updates=25):
+    """The page's repaints neither read the CSS cascade nor rewrite stylesheets unchanged.
+
+    BokehJS 3.5+ does both at every paint (bokeh/bokeh#15286): ~50 getComputedStyle calls and
+    ~12 same-text stylesheet rewrites per page update on this page, each forcing a style
+    recalculation, which kept the headless renderer 90 % busy and the page's lag over 100 ms in
+    its tail. The scope's page script keeps the answers of the static CSS; the bound below (under
+    one per update) leaves room for an element that appears while the test watches."""
+    page.js(_PAINT_PROBE_JS)
+    wait_for(lambda: page.js('return window.flexcartScope.updates - window.flexcartPaintProbe.updates0') >= updates,
+             f'{updates} page updates')
+    probe = page.js('const p = window.flexcartPaintProbe;'
+                    'return Object.assign({updates: window.flexcartScope.updates - p.updates0}, p)')
+    assert probe['style_reads'] < probe['updates'], probe
+    assert probe['same_rewrites'] < probe['updates'], probe
+    hooks = page.js('return window.flexcartScope.cssCache')
+    assert hooks == ['VisualProperties._get_css_value', 'PlotView.base_font_size', 'InlineStyleSheet._update'], \
+        f'the page script found only {hooks} of its BokehJS hooks (a BokehJS upgrade moved them?)'
+
+
 @pytest.fixture
 def live_run(tmp_path):
     missing = scope_browser.available()
@@ -140,6 +182,7 @@ def test_scope_page_shows_the_running_graph_and_retunes_the_controller(live_run)
             t1 = wait_for(lambda: last_t() > 0.5 and last_t(), 'samples on the page')
             wait_for(lambda: last_t() > t1 + 0.5, 'the traces to advance')
             assert len(page.column('electric', 'commanded')) > 0
+            check_paints_leave_the_style_alone(page)
             wait_for(lambda: 'kp = <b>40</b>' in (page.model('kp_actual', 'text') or ''), 'the read-back of kp')
 
             # Refused values: the node's reason is shown, the controller keeps its gain.

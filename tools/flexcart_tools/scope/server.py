@@ -52,6 +52,61 @@ if (w.length) {
 """
 
 
+# BokehJS (3.5 and later) reads each visual property of each glyph, axis and grid (line colour,
+# width, alpha, ...) through getComputedStyle at every paint, so that --bk-* CSS variables can
+# theme the canvas (bokeh/bokeh#15286, open), reads each plot's font size the same way for every
+# axis label it measures and draws, and rewrites its annotations' stylesheets with the text they
+# already have. Each of these forces a style recalculation: together the headless renderer's
+# busiest part after painting on this page. The page's CSS does not change once its elements are
+# in the document, so each element's answers are read once and kept, and a stylesheet is written
+# only when its text changes. If a BokehJS upgrade moves a hook, the page warns in the console and
+# paints as before (window.flexcartScope.cssCache lists the hooks in place; the browser test
+# checks all three).
+CSS_CACHE_JS = """
+(function () {
+  const s = window.flexcartScope || (window.flexcartScope = {updates: 0, lags: [], transit: []});
+  s.cssCache = [];
+  const cache = new WeakMap();  // element -> Map(what -> value)
+  function kept(el, what, read) {
+    if (!el.isConnected) return read();  // not styled yet: ask again later
+    let values = cache.get(el);
+    if (values === undefined) cache.set(el, values = new Map());
+    let value = values.get(what);
+    if (value === undefined) values.set(what, value = read());
+    return value;
+  }
+  function prototype(module, cls) {
+    try { return Bokeh.require(module)[cls].prototype; } catch (e) { return null; }
+  }
+  const visual = prototype('core/visuals/visual', 'VisualProperties');
+  if (visual != null && typeof visual._get_css_value === 'function') {
+    const read = visual._get_css_value;
+    visual._get_css_value = function (name) {
+      return kept(this.obj.el, this.css_prefix + name, () => read.call(this, name));
+    };
+    s.cssCache.push('VisualProperties._get_css_value');
+  }
+  const plot = prototype('models/plots/plot_canvas', 'PlotView');
+  const font = plot && Object.getOwnPropertyDescriptor(plot, 'base_font_size');
+  if (font != null && typeof font.get === 'function') {
+    Object.defineProperty(plot, 'base_font_size', {configurable: true, get() {
+      return kept(this.el, 'font-size', () => font.get.call(this));
+    }});
+    s.cssCache.push('PlotView.base_font_size');
+  }
+  const sheet = prototype('core/dom', 'InlineStyleSheet');
+  if (sheet != null && typeof sheet._update === 'function') {
+    const update = sheet._update;
+    sheet._update = function (css) {
+      if (this.el.textContent !== css) update.call(this, css);
+    };
+    s.cssCache.push('InlineStyleSheet._update');
+  }
+  if (s.cssCache.length < 3) console.warn('flexcart scope: BokehJS style hooks in place only for', s.cssCache);
+})();
+"""
+
+
 def _page_template():
     from jinja2 import Template
     return Template('''{% extends base %}
@@ -63,7 +118,8 @@ def _page_template():
     <div style="flex: 0 0 360px">{{ embed(roots.controls) }}</div>
   </div>
 </div>
-{% endblock %}''')
+{% endblock %}
+{% block postamble %}<script>{{ css_cache_js }}</script>{% endblock %}''')
 
 
 def _fmt(v) -> str:
@@ -140,6 +196,7 @@ class ScopePage:
         doc.add_root(column(*(box for box, _ in controls), self._window_spinner(), texts['stepinfo'], texts['notes'],
                             texts['params'], name='controls', width=360))
         doc.template = _page_template()
+        doc.template_variables['css_cache_js'] = CSS_CACHE_JS
         doc.title = self.title
         self.update()
         self.refresh()
