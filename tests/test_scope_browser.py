@@ -105,11 +105,11 @@ const observer = new MutationObserver(records => {
 def check_paints_leave_the_style_alone(page, updates=25):
     """The page's repaints neither read the CSS cascade nor rewrite stylesheets unchanged.
 
-    BokehJS 3.5+ does both at every paint (bokeh/bokeh#15286): ~50 getComputedStyle calls and
-    ~12 same-text stylesheet rewrites per page update on this page, each forcing a style
-    recalculation, which kept the headless renderer 90 % busy and the page's lag over 100 ms in
-    its tail. The scope's page script keeps the answers of the static CSS; the bound below (under
-    one per update) leaves room for an element that appears while the test watches."""
+    BokehJS 3.5+ does both at every paint (bokeh/bokeh#15286): ~900 getComputedStyle calls and
+    ~22 same-text stylesheet rewrites per page update on this page (this test on the code before
+    the scope's page script), each forcing a style recalculation in a renderer that is busy most
+    of the time already. The script keeps the answers of the page's static CSS; the bound below
+    (under one per update) leaves room for an element that appears while the test watches."""
     page.js(_PAINT_PROBE_JS)
     wait_for(lambda: page.js('return window.flexcartScope.updates - window.flexcartPaintProbe.updates0') >= updates,
              f'{updates} page updates')
@@ -117,7 +117,7 @@ def check_paints_leave_the_style_alone(page, updates=25):
                     'return Object.assign({updates: window.flexcartScope.updates - p.updates0}, p)')
     assert probe['style_reads'] < probe['updates'], probe
     assert probe['same_rewrites'] < probe['updates'], probe
-    hooks = page.js('return window.flexcartScope.cssCache')
+    hooks = page.js('return window.flexcartScope.styleHooks')
     assert hooks == ['VisualProperties._get_css_value', 'PlotView.base_font_size', 'InlineStyleSheet._update'], \
         f'the page script found only {hooks} of its BokehJS hooks (a BokehJS upgrade moved them?)'
 

@@ -60,12 +60,12 @@ if (w.length) {
 # busiest part after painting on this page. The page's CSS does not change once its elements are
 # in the document, so each element's answers are read once and kept, and a stylesheet is written
 # only when its text changes. If a BokehJS upgrade moves a hook, the page warns in the console and
-# paints as before (window.flexcartScope.cssCache lists the hooks in place; the browser test
+# paints as before (window.flexcartScope.styleHooks lists the hooks in place; the browser test
 # checks all three).
-CSS_CACHE_JS = """
+STYLE_HOOKS_JS = """
 (function () {
   const s = window.flexcartScope || (window.flexcartScope = {updates: 0, lags: [], transit: []});
-  s.cssCache = [];
+  s.styleHooks = [];
   const cache = new WeakMap();  // element -> Map(what -> value)
   function kept(el, what, read) {
     if (!el.isConnected) return read();  // not styled yet: ask again later
@@ -84,7 +84,7 @@ CSS_CACHE_JS = """
     visual._get_css_value = function (name) {
       return kept(this.obj.el, this.css_prefix + name, () => read.call(this, name));
     };
-    s.cssCache.push('VisualProperties._get_css_value');
+    s.styleHooks.push('VisualProperties._get_css_value');
   }
   const plot = prototype('models/plots/plot_canvas', 'PlotView');
   const font = plot && Object.getOwnPropertyDescriptor(plot, 'base_font_size');
@@ -92,7 +92,7 @@ CSS_CACHE_JS = """
     Object.defineProperty(plot, 'base_font_size', {configurable: true, get() {
       return kept(this.el, 'font-size', () => font.get.call(this));
     }});
-    s.cssCache.push('PlotView.base_font_size');
+    s.styleHooks.push('PlotView.base_font_size');
   }
   const sheet = prototype('core/dom', 'InlineStyleSheet');
   if (sheet != null && typeof sheet._update === 'function') {
@@ -100,9 +100,9 @@ CSS_CACHE_JS = """
     sheet._update = function (css) {
       if (this.el.textContent !== css) update.call(this, css);
     };
-    s.cssCache.push('InlineStyleSheet._update');
+    s.styleHooks.push('InlineStyleSheet._update');
   }
-  if (s.cssCache.length < 3) console.warn('flexcart scope: BokehJS style hooks in place only for', s.cssCache);
+  if (s.styleHooks.length < 3) console.warn('flexcart scope: BokehJS style hooks in place only for', s.styleHooks);
 })();
 """
 
@@ -119,7 +119,7 @@ def _page_template():
   </div>
 </div>
 {% endblock %}
-{% block postamble %}<script>{{ css_cache_js }}</script>{% endblock %}''')
+{% block postamble %}<script>{{ style_hooks_js }}</script>{% endblock %}''')
 
 
 def _fmt(v) -> str:
@@ -196,7 +196,7 @@ class ScopePage:
         doc.add_root(column(*(box for box, _ in controls), self._window_spinner(), texts['stepinfo'], texts['notes'],
                             texts['params'], name='controls', width=360))
         doc.template = _page_template()
-        doc.template_variables['css_cache_js'] = CSS_CACHE_JS
+        doc.template_variables['style_hooks_js'] = STYLE_HOOKS_JS
         doc.title = self.title
         self.update()
         self.refresh()
