@@ -37,10 +37,11 @@ DEFAULT_WINDOW = 10.0
 WINDOW_RANGE = (1.0, 60.0)
 ANSWER_TIMEOUT_S = 5.0      # s before the page says a parameter call got no answer
 
+# The page-wide object both page scripts write to (whichever runs first makes it), as `s`.
+_SCOPE_STATE_JS = "const s = window.flexcartScope || (window.flexcartScope = {updates: 0, lags: [], transit: []});"
 # Counts the page's stream updates and the age of the newest point (realtime stamps are the
 # system clock): window.flexcartScope, read by the browser test and the benchmark.
-_COUNT_JS = """
-const s = window.flexcartScope || (window.flexcartScope = {updates: 0, lags: [], transit: []});
+_COUNT_JS = _SCOPE_STATE_JS + """
 s.updates += 1;
 const w = source.data['wall'], sent = source.data['sent'];
 if (w.length) {
@@ -64,7 +65,7 @@ if (w.length) {
 # checks all three).
 STYLE_HOOKS_JS = """
 (function () {
-  const s = window.flexcartScope || (window.flexcartScope = {updates: 0, lags: [], transit: []});
+  """ + _SCOPE_STATE_JS + """
   s.styleHooks = [];
   const cache = new WeakMap();  // element -> Map(what -> value)
   function kept(el, what, read) {
