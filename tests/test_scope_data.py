@@ -130,6 +130,39 @@ def test_every_reader_gets_every_point_with_its_own_cursor():
     assert a2['passive'] == pytest.approx([(1000 + 10 * i) * data.limits.encoder_resolution for i in range(10)])
 
 
+def test_a_page_trace_ends_with_the_newest_sample_and_stays_in_order():
+    # 1 kHz samples, one decimated point per 10 ms (the first of each bucket). Before, a page got
+    # only those: the trace ended up to 9 samples (9 ms) behind the rig.
+    data = ScopeData(limits=Limits(encoder_resolution=RES))
+    data.set_setpoint(0.01)
+    feed(data, 0, 17, lambda k: k, lambda k: (k / 100, k / 200, k / 1000, False))
+    pos, cur = data.page_points('positions')
+    assert pos['t'] == pytest.approx([0.0, 0.010, 0.016])       # buckets 0 and 10, then sample 16
+    assert pos['passive'][-1] == pytest.approx(16 * RES) and pos['wall'][-1] == pytest.approx(100.016)
+    assert pos['setpoint'] == [0.01, 0.01, 0.01]
+    el, ecur = data.page_points('electric')
+    assert el['t'] == pytest.approx([0.0, 0.010, 0.016]) and el['commanded'][-1] == pytest.approx(0.16)
+    assert el['voltage'][-1] == pytest.approx(0.08) and el['current'][-1] == pytest.approx(0.016)
+    feed(data, 17, 35, lambda k: k)
+    pos, cur = data.page_points('positions', cur)
+    assert pos['t'] == pytest.approx([0.020, 0.030, 0.034])
+    assert data.page_points('positions', cur)[0]['t'] == []     # nothing new: nothing twice
+    feed(data, 35, 37, lambda k: k)                             # no new bucket: the newest only
+    pos, cur = data.page_points('positions', cur)
+    assert pos['t'] == pytest.approx([0.036])
+    feed(data, 37, 41, lambda k: k)                             # sample 40 opens a bucket: once
+    pos, cur = data.page_points('positions', cur)
+    assert pos['t'] == pytest.approx([0.040])
+    # The decimated history (what a page opened later starts from) has no newest-sample points.
+    assert data.points_since('positions', 0)[0]['t'] == pytest.approx([0.0, 0.01, 0.02, 0.03, 0.04])
+    # A new plant run: its points are newer than nothing, though their run time starts again.
+    feed(data, 0, 5, lambda k: 0)
+    pos, cur = data.page_points('positions', cur)
+    assert pos['t'] == pytest.approx([0.0, 0.004])
+    # A page opened now gets the kept points and the newest sample.
+    assert data.page_points('positions')[0]['t'] == pytest.approx([0.0, 0.004])
+
+
 def test_notes_report_saturation_over_current_and_end_stops_seen_in_any_sample():
     data = ScopeData(window=10.0)
 

@@ -4,7 +4,8 @@ The scope node takes every EncoderCounts and PlantState sample (1 kHz each) and 
 This module
 
 - decimates them for the page (`Decimator`: one point per `period` of run time, the first
-  sample of each bucket, forwarded at once),
+  sample of each bucket, forwarded at once), and gives each page the newest sample as well
+  (`ScopeData.page_points`), so a trace ends where the rig is now,
 - follows the latest step of the setpoint at the full rate (`LiveStep`: MATLAB stepinfo of the
   samples since the step, the SSE and the spec check of `spec.spec_checks`, recomputed
   whenever asked, so it updates as the response settles),
@@ -21,6 +22,7 @@ import collections
 import math
 import threading
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -117,6 +119,14 @@ class LiveStep:
         return out
 
 
+class PageCursor(NamedTuple):
+    """Where a page's reader stands (`ScopeData.page_points`): decimated points taken, the run
+    time of the last point it was given, and the run it belongs to (`ScopeData.resets`)."""
+    count: int = 0
+    last_t: float = -math.inf
+    resets: int = 0
+
+
 @dataclass
 class Limits:
     """What the notes compare with (the rig's parameters)."""
@@ -156,6 +166,8 @@ class ScopeData:
         self._rows = {'positions': collections.deque(maxlen=int(HISTORY / period) + 1),
                       'electric': collections.deque(maxlen=int(HISTORY / period) + 1)}
         self._count = {'positions': 0, 'electric': 0}
+        # The newest sample of each kind, decimated or not: a page's trace ends with it.
+        self._newest = {'positions': None, 'electric': None}
         self._flag_times = {f: -math.inf for f in NOTE_TEXT}   # run time a flag was last seen
         self.latest_t = -math.inf
         self.latest_wall = math.nan       # header stamp (s) of the latest sample
@@ -176,6 +188,7 @@ class ScopeData:
             self._flag_times = {f: -math.inf for f in NOTE_TEXT}
             for rows in self._rows.values():
                 rows.clear()
+            self._newest = {'positions': None, 'electric': None}
             self.first_sample = None
             self.latest_t = -math.inf
             self.resets += 1
@@ -205,6 +218,9 @@ class ScopeData:
             point = self.pos_dec.add(t, (active, passive, self._setpoint_at(t), stamp))
             if point is not None:
                 self._emit('positions', point)
+            newest = self._newest['positions']
+            if newest is None or t > newest[0]:
+                self._newest['positions'] = (t, active, passive, stamp)   # setpoint: when read
 
     def on_state(self, sample: int, stamp: float, commanded: float, voltage: float, current: float,
                  at_end_stop: bool) -> None:
@@ -226,6 +242,9 @@ class ScopeData:
             point = self.el_dec.add(t, (commanded, voltage, current))
             if point is not None:
                 self._emit('electric', point)
+            newest = self._newest['electric']
+            if newest is None or t > newest[0]:
+                self._newest['electric'] = (t, commanded, voltage, current)
 
     def set_setpoint(self, r: float, t_change: float | None = None) -> None:
         """The controller's setpoint is now r (m); t_change: run time of the change, if known.
@@ -284,6 +303,32 @@ class ScopeData:
             picked = [rows[-i] for i in range(new, 0, -1)] if new > 0 else []
         return {c: [r[j] for r in picked] for j, c in enumerate(columns)}, total
 
+    def page_points(self, kind: str, cursor: PageCursor = PageCursor()) -> tuple[dict, PageCursor]:
+        """What a page adds to its trace of `kind`: the decimated points after `cursor`, then the
+        newest sample if it is newer than those (so the trace ends where the rig is now, not
+        at the start of the current decimation period, up to `period` earlier), as columns in
+        increasing run time. A newest sample given to a page is not a decimated point: the
+        decimated points after it are the ones newer than it (a page's points stay in order,
+        none twice). Returns (columns, new cursor); PageCursor() gets everything still kept."""
+        columns = POSITION_COLUMNS if kind == 'positions' else ELECTRIC_COLUMNS
+        with self.lock:
+            last_t = cursor.last_t if cursor.resets == self.resets else -math.inf   # a new run
+            rows, total = self._rows[kind], self._count[kind]
+            new = min(total - cursor.count, len(rows))
+            picked = [r for r in (rows[-i] for i in range(new, 0, -1)) if r[0] > last_t] if new > 0 else []
+            if picked:
+                last_t = picked[-1][0]
+            newest = self._newest[kind]
+            if newest is not None and newest[0] > last_t:
+                if kind == 'positions':
+                    t, active, passive, stamp = newest
+                    newest = (t, active, passive, self._setpoint_at(t), stamp)
+                picked.append(tuple(float(v) for v in newest))
+                last_t = newest[0]
+            resets = self.resets
+        return ({c: [r[j] for r in picked] for j, c in enumerate(columns)},
+                PageCursor(total, last_t, resets))
+
     def step_info(self) -> dict:
         with self.lock:
             return self.step.info()
@@ -320,5 +365,5 @@ def format_step_info(info: dict) -> list[tuple[str, str]]:
     ]
 
 
-__all__ = ['Decimator', 'LiveStep', 'ScopeData', 'Limits', 'format_step_info', 'FIELDS',
+__all__ = ['Decimator', 'LiveStep', 'ScopeData', 'PageCursor', 'Limits', 'format_step_info', 'FIELDS',
            'POSITION_COLUMNS', 'ELECTRIC_COLUMNS']

@@ -3,8 +3,9 @@
 `serve(...)` runs a Bokeh server (tornado, websockets) on `address:port` with one page at `/`.
 BokehJS comes from the bokeh wheel and is served by the server itself (`/static/...`): nothing
 is loaded from the network, so the page works offline. Each open page gets the decimated
-points from `ScopeData` every UPDATE_PERIOD (its own cursor, so two tabs both see everything)
-and streams them into its plots (`ColumnDataSource.stream` with a rollover of the window).
+points and the newest sample from `ScopeData` every UPDATE_PERIOD (its own cursor, so two tabs
+both see everything) and streams them into its plots (`ColumnDataSource.stream` with a
+rollover of the window).
 
 Controls call the controller's parameter services through `ScopeNode.set_parameter`; the
 answer (accepted, or the node's reason for refusing) and the parameters read back from the
@@ -25,7 +26,7 @@ import signal
 import sys
 import time
 
-from .data import ELECTRIC_COLUMNS, POSITION_COLUMNS, ScopeData, format_step_info
+from .data import ELECTRIC_COLUMNS, POSITION_COLUMNS, PageCursor, ScopeData, format_step_info
 
 UPDATE_PERIOD_MS = int(os.environ.get('FLEXCART_SCOPE_UPDATE_MS', 40))       # page updates: 25 a second
 INFO_EVERY = 5              # stepinfo, notes, parameters: every 5th update (5 a second)
@@ -173,7 +174,7 @@ class ScopePage:
     def __init__(self, doc, node, data: ScopeData, window: float, title: str):
         from bokeh.models import ColumnDataSource, CustomJS, DataRange1d
         self.doc, self.node, self.data, self.title = doc, node, data, title
-        self.state = {'cursor': {'positions': 0, 'electric': 0}, 'ticks': 0, 'resets': data.resets,
+        self.state = {'cursor': {'positions': PageCursor(), 'electric': PageCursor()}, 'ticks': 0, 'resets': data.resets,
                       'window': float(window), 'refreshes': 0}
         self.pos_cols = POSITION_COLUMNS + ('sent',)
         self.pos_src = ColumnDataSource({k: [] for k in self.pos_cols}, name='positions')
@@ -296,7 +297,8 @@ class ScopePage:
 
     def update(self) -> None:
         # What the middleware holds is taken first, so the newest point sent is the newest sample
-        # (the periodic take alone left it up to TAKE_PERIOD old at each update, ~10 ms on average).
+        # (the periodic take alone left it up to TAKE_PERIOD old at each update, ~10 ms on average;
+        # and page_points adds that sample to the decimated points, each up to POINT_PERIOD old).
         self.node.take()
         # One websocket message per update: the streams (and the 5 Hz text) combined.
         self.doc.hold('combine')
@@ -311,9 +313,10 @@ class ScopePage:
             state['resets'] = data.resets
             self.pos_src.data = {k: [] for k in self.pos_cols}
             self.el_src.data = {k: [] for k in ELECTRIC_COLUMNS}
-        rollover = int(state['window'] / POINT_PERIOD * 1.1) + 10
+        # Points a second: the decimated ones and, at each update, the newest sample.
+        rollover = int(state['window'] * (1 / POINT_PERIOD + 1000 / UPDATE_PERIOD_MS) * 1.1) + 10
         for kind, src in (('positions', self.pos_src), ('electric', self.el_src)):
-            cols, state['cursor'][kind] = data.points_since(kind, state['cursor'][kind])
+            cols, state['cursor'][kind] = data.page_points(kind, state['cursor'][kind])
             if cols['t']:
                 if kind == 'positions':     # when the server sent it (the page's lag split)
                     cols['sent'] = [time.time()] * len(cols['t'])
