@@ -53,6 +53,34 @@ def test_live_step_of_a_first_order_response_matches_the_analytic_figures():
     assert info['settled'] and info['spec_met']
 
 
+def test_live_step_figures_are_computed_once_per_new_sample_and_hold_for_a_ten_minute_step(monkeypatch):
+    # The page asks 5 times a second; between two samples the figures cannot change, so they are
+    # not computed again (before, every call converted and scanned every sample since the step:
+    # 63 ms after 10 min at 1 kHz). The figures of a step at the 10 min cap are the analytic ones.
+    import flexcart_tools.scope.data as scope_data
+    calls = []
+    real = scope_data.sampled_stepinfo
+    monkeypatch.setattr(scope_data, 'sampled_stepinfo', lambda *a, **kw: calls.append(1) or real(*a, **kw))
+    T, r = 0.2, 0.01
+    t, y = first_order(T, r, n=scope_data.MAX_STEP_SAMPLES + 1000)
+    step = LiveStep()
+    step.start(0.0, 0.0, r)
+    for tk, yk in zip(t[:4000].tolist(), y[:4000].tolist()):
+        step.add(tk, yk)
+    first = step.info()
+    assert step.info() == first and len(calls) == 1
+    for tk, yk in zip(t[4000:].tolist(), y[4000:].tolist()):
+        step.add(tk, yk)
+    info = step.info()
+    assert len(calls) == 2 and info['samples'] == scope_data.MAX_STEP_SAMPLES   # the cap: 10 min
+    assert info['elapsed'] == pytest.approx((scope_data.MAX_STEP_SAMPLES - 1) * 1e-3)
+    assert info['stepinfo']['RiseTime'] == pytest.approx(T * math.log(9), abs=2e-6)
+    assert info['stepinfo']['SettlingTime'] == pytest.approx(T * math.log(50), abs=2e-6)
+    assert info['stepinfo']['Overshoot'] == 0.0 and info['settled'] and info['spec_met']
+    step.add(t[-1] + 1.0, r)                    # past the cap: not added, nothing to compute
+    assert step.info() is info and len(calls) == 2
+
+
 def test_live_step_is_provisional_until_it_has_settled_and_updates_as_it_settles():
     T, r = 0.2, 0.01
     t, y = first_order(T, r)
