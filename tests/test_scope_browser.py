@@ -82,17 +82,24 @@ class ControllerProbe:
 
 # Installed in the page: counts getComputedStyle calls, and rewrites of a <style> element with
 # the text it had (a textContent write is one childList record: removed text == added text).
-_PAINT_PROBE_JS = """
-const p = window.flexcartPaintProbe = {style_reads: 0, same_rewrites: 0, rewrites: 0,
-                                       updates0: window.flexcartScope.updates};
+_PAINT_PROBE_JS = r"""
+const p = window.flexcartPaintProbe = {style_reads: 0, same_rewrites: 0, empty_placements: 0,
+                                       rewrites: 0, updates0: window.flexcartScope.updates};
 const read = window.getComputedStyle;
 window.getComputedStyle = function (...args) { p.style_reads += 1; return read.apply(window, args); };
 const text = nodes => Array.from(nodes).map(n => n.textContent).join('');
+// A renderer's element placed over its bounds, in a shadow root that holds only stylesheets
+// (a line, an axis, a grid, a span: drawn on the canvas, nothing in the element to place).
+const PLACED = /^\s*:host\s*{\s*position:\s*absolute;\s*left:[^;]*;\s*top:[^;]*;\s*width:[^;]*;\s*height:[^;]*;\s*}\s*$/;
+const onlyStyles = root => Array.from(root.children).every(c => c.nodeName === 'STYLE');
 const observer = new MutationObserver(records => {
   for (const r of records) {
     if (r.type !== 'childList' || r.target.nodeName !== 'STYLE') continue;
     p.rewrites += 1;
-    if (text(r.removedNodes) === text(r.addedNodes)) p.same_rewrites += 1;
+    const before = text(r.removedNodes), after = text(r.addedNodes);
+    if (before === after) p.same_rewrites += 1;
+    const root = r.target.getRootNode();
+    if (PLACED.test(after) && root.host && onlyStyles(root)) p.empty_placements += 1;
   }
 });
 (function watch(root) {
@@ -108,8 +115,13 @@ def check_paints_leave_the_style_alone(page, updates=25):
     BokehJS 3.5+ does both at every paint (bokeh/bokeh#15286): ~900 getComputedStyle calls and
     ~22 same-text stylesheet rewrites per page update on this page (this test on the code before
     the scope's page script), each forcing a style recalculation in a renderer that is busy most
-    of the time already. The script keeps the answers of the page's static CSS; the bound below
-    (under one per update) leaves room for an element that appears while the test watches."""
+    of the time already; and it places each renderer's element over the renderer's bounds at
+    every paint, though a line's, an axis' or a grid's holds nothing (1.4-1.7 such writes per
+    update in this test on the code before; floating-point noise alone changes their text). The script keeps the
+    answers of the page's static CSS, skips same-text writes and leaves an empty element where it
+    was placed first; the expectation is 0 of each, and the bounds below (under one per update,
+    a quarter of the updates for the placements) leave room for an element that appears while the
+    test watches."""
     page.js(_PAINT_PROBE_JS)
     wait_for(lambda: page.js('return window.flexcartScope.updates - window.flexcartPaintProbe.updates0') >= updates,
              f'{updates} page updates')
@@ -117,8 +129,10 @@ def check_paints_leave_the_style_alone(page, updates=25):
                     'return Object.assign({updates: window.flexcartScope.updates - p.updates0}, p)')
     assert probe['style_reads'] < probe['updates'], probe
     assert probe['same_rewrites'] < probe['updates'], probe
+    assert probe['empty_placements'] <= probe['updates'] // 4, probe
     hooks = page.js('return window.flexcartScope.styleHooks')
-    assert hooks == ['VisualProperties._get_css_value', 'PlotView.base_font_size', 'InlineStyleSheet._update'], \
+    assert hooks == ['VisualProperties._get_css_value', 'PlotView.base_font_size', 'InlineStyleSheet._update',
+                     'RendererView.update_position'], \
         f'the page script found only {hooks} of its BokehJS hooks (a BokehJS upgrade moved them?)'
 
 

@@ -60,10 +60,11 @@ if (w.length) {
 # axis label it measures and draws, and rewrites its annotations' stylesheets with the text they
 # already have. Each of these forces a style recalculation: together the headless renderer's
 # busiest part after painting on this page. The page's CSS does not change once its elements are
-# in the document, so each element's answers are read once and kept, and a stylesheet is written
-# only when its text changes. If a BokehJS upgrade moves a hook, the page warns in the console and
+# in the document, so each element's answers are read once and kept, a stylesheet is written
+# only when its text changes, and an empty element of a renderer drawn on the canvas is placed
+# once. If a BokehJS upgrade moves a hook, the page warns in the console and
 # paints as before (window.flexcartScope.styleHooks lists the hooks in place; the browser test
-# checks all three).
+# checks all four).
 STYLE_HOOKS_JS = """
 (function () {
   """ + _SCOPE_STATE_JS + """
@@ -104,7 +105,22 @@ STYLE_HOOKS_JS = """
     };
     s.styleHooks.push('InlineStyleSheet._update');
   }
-  if (s.styleHooks.length < 3) console.warn('flexcart scope: BokehJS style hooks in place only for', s.styleHooks);
+  // Each renderer's element is placed over its bounds at every paint (a stylesheet written when
+  // the data's edge moves, or by floating-point noise alone: 71.00000000000011px, then
+  // 70.99999999999989px). Lines, axes, grids and spans are drawn on the canvas: their elements
+  // hold nothing but stylesheets, so once placed they are left where they are.
+  const renderer = prototype('models/renderers/renderer', 'RendererView');
+  if (renderer != null && typeof renderer.update_position === 'function') {
+    const place = renderer.update_position;
+    const empty = root => root != null && Array.prototype.every.call(root.children, c => c.nodeName === 'STYLE');
+    renderer.update_position = function () {
+      if (this.flexcartPlaced && empty(this.shadow_el)) return;
+      place.call(this);
+      this.flexcartPlaced = true;
+    };
+    s.styleHooks.push('RendererView.update_position');
+  }
+  if (s.styleHooks.length < 4) console.warn('flexcart scope: BokehJS style hooks in place only for', s.styleHooks);
 })();
 """
 
