@@ -62,9 +62,8 @@ if (w.length) {
 # busiest part after painting on this page. The page's CSS does not change once its elements are
 # in the document, so each element's answers are read once and kept, a stylesheet is written
 # only when its text changes, and an empty element of a renderer drawn on the canvas is placed
-# once. If a BokehJS upgrade moves a hook, the page warns in the console and
-# paints as before (window.flexcartScope.styleHooks lists the hooks in place; the browser test
-# checks all four).
+# once. If a BokehJS upgrade moves a hook, the page warns in the console and paints as before
+# (window.flexcartScope.styleHooks lists the hooks in place; the browser test checks all four).
 STYLE_HOOKS_JS = """
 (function () {
   """ + _SCOPE_STATE_JS + """
