@@ -80,8 +80,9 @@ class ControllerProbe:
         self.rclpy.shutdown(context=self.ctx)
 
 
-# Installed in the page: counts getComputedStyle calls, and rewrites of a <style> element with
-# the text it had (a textContent write is one childList record: removed text == added text).
+# Installed in the page: counts getComputedStyle calls, rewrites of a <style> element with the
+# text it had (a textContent write is one childList record: removed text == added text), and
+# placements of renderers' elements that hold nothing but stylesheets.
 _PAINT_PROBE_JS = r"""
 const p = window.flexcartPaintProbe = {style_reads: 0, same_rewrites: 0, empty_placements: 0,
                                        rewrites: 0, updates0: window.flexcartScope.updates};
@@ -117,11 +118,11 @@ def check_paints_leave_the_style_alone(page, updates=25):
     the scope's page script), each forcing a style recalculation in a renderer that is busy most
     of the time already; and it places each renderer's element over the renderer's bounds at
     every paint, though a line's, an axis' or a grid's holds nothing (1.4-1.7 such writes per
-    update in this test on the code before; floating-point noise alone changes their text). The script keeps the
-    answers of the page's static CSS, skips same-text writes and leaves an empty element where it
-    was placed first; the expectation is 0 of each, and the bounds below (under one per update,
-    a quarter of the updates for the placements) leave room for an element that appears while the
-    test watches."""
+    update in this test on the code before; floating-point noise alone changes their text).
+    The script keeps the answers of the page's static CSS, skips same-text writes and leaves an
+    empty element where it was placed first; the expectation is 0 of each, and the bounds below
+    (under one per update, a quarter of the updates for the placements) leave room for an
+    element that appears while the test watches."""
     page.js(_PAINT_PROBE_JS)
     wait_for(lambda: page.js('return window.flexcartScope.updates - window.flexcartPaintProbe.updates0') >= updates,
              f'{updates} page updates')

@@ -56,7 +56,7 @@ def test_live_step_of_a_first_order_response_matches_the_analytic_figures():
 def test_live_step_figures_are_computed_once_per_new_sample_and_hold_for_a_ten_minute_step(monkeypatch):
     # The page asks 5 times a second; between two samples the figures cannot change, so they are
     # not computed again (before, every call converted and scanned every sample since the step:
-    # 63 ms after 10 min at 1 kHz). The figures of a step at the 10 min cap are the analytic ones.
+    # 45-84 ms after 10 min at 1 kHz). The figures of a step at the 10 min cap are the analytic ones.
     import flexcart_tools.scope.data as scope_data
     calls = []
     real = scope_data.sampled_stepinfo
