@@ -314,12 +314,15 @@ class ScopeData:
         """The decimated points of `kind` ('positions' | 'electric') after `cursor`, as columns.
 
         Returns (columns, new cursor); cursor 0 gets everything still kept (HISTORY s)."""
-        columns = POSITION_COLUMNS if kind == 'positions' else ELECTRIC_COLUMNS
         with self.lock:
-            rows, total = self._rows[kind], self._count[kind]
-            new = min(total - cursor, len(rows))
-            picked = [rows[-i] for i in range(new, 0, -1)] if new > 0 else []
-        return {c: [r[j] for r in picked] for j, c in enumerate(columns)}, total
+            picked, total = self._rows_after(kind, cursor)
+        return _columns(kind, picked), total
+
+    def _rows_after(self, kind: str, count: int) -> tuple[list, int]:
+        # The decimated rows of `kind` after the first `count` ever emitted (those still kept).
+        rows, total = self._rows[kind], self._count[kind]
+        new = min(total - count, len(rows))
+        return ([rows[-i] for i in range(new, 0, -1)] if new > 0 else []), total
 
     def page_points(self, kind: str, cursor: PageCursor = PageCursor()) -> tuple[dict, PageCursor]:
         """What a page adds to its trace of `kind`: the decimated points after `cursor`, then the
@@ -328,12 +331,10 @@ class ScopeData:
         increasing run time. A newest sample given to a page is not a decimated point: the
         decimated points after it are the ones newer than it (a page's points stay in order,
         none twice). Returns (columns, new cursor); PageCursor() gets everything still kept."""
-        columns = POSITION_COLUMNS if kind == 'positions' else ELECTRIC_COLUMNS
         with self.lock:
             last_t = cursor.last_t if cursor.resets == self.resets else -math.inf   # a new run
-            rows, total = self._rows[kind], self._count[kind]
-            new = min(total - cursor.count, len(rows))
-            picked = [r for r in (rows[-i] for i in range(new, 0, -1)) if r[0] > last_t] if new > 0 else []
+            rows, total = self._rows_after(kind, cursor.count)
+            picked = [r for r in rows if r[0] > last_t]
             if picked:
                 last_t = picked[-1][0]
             newest = self._newest[kind]
@@ -344,8 +345,7 @@ class ScopeData:
                 picked.append(tuple(float(v) for v in newest))
                 last_t = newest[0]
             resets = self.resets
-        return ({c: [r[j] for r in picked] for j, c in enumerate(columns)},
-                PageCursor(total, last_t, resets))
+        return _columns(kind, picked), PageCursor(total, last_t, resets)
 
     def step_info(self) -> dict:
         with self.lock:
@@ -362,6 +362,12 @@ class ScopeData:
                     out.append(text.format(v=self.limits.voltage_limit, i=self.limits.max_current)
                                + f' (last at t = {seen:.1f} s)')
             return out
+
+
+def _columns(kind: str, rows: list) -> dict:
+    """Rows of `kind` as the page's columns (name -> list)."""
+    names = POSITION_COLUMNS if kind == 'positions' else ELECTRIC_COLUMNS
+    return {c: [r[j] for r in rows] for j, c in enumerate(names)}
 
 
 def format_step_info(info: dict) -> list[tuple[str, str]]:
