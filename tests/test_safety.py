@@ -260,6 +260,40 @@ def test_row13_use_sim_time_is_refused_in_realtime(h):
     assert node.get_parameter('use_sim_time').value is False
 
 
+def test_bytes_that_are_no_motor_command_are_refused_counted_and_never_reach_the_dac(h):
+    """A writer on motor_command whose bytes are no MotorCommand (a truncated or foreign message):
+    refused, counted as implausible in PlantState, logged; the last valid command stays applied.
+    (rmw drops such bytes silently when a message object is taken: no count, no trace.)"""
+    node, pub, states = realtime_plant(h, command_timeout=0.5)
+    feed(pub, lambda: cmd(2.0), 0.1)
+    for data in (b'junk', b'\x00\x01\x00\x00\xff\xff', b'\x00\x01\x00\x00' + b'\x00' * 4 + b'\xff\xff\xff\x7f'):
+        pub.publish(data)                                     # rclpy sends bytes as they are
+    assert h.wait_for(lambda: states[-1].implausible_commands == 3)
+    time.sleep(0.05)
+    assert states[-1].rejected_commands == 3 and states[-1].foreign_commands == 0
+    assert all(s.commanded_voltage == 2.0 for s in states if not s.command_timed_out)
+    assert states[-1].voltage == 410 * LSB                    # 2 V on the Q4's D/A: code 410
+
+
+def test_bytes_that_are_no_encoder_counts_are_refused_and_counted_by_the_controller(h):
+    node = h.add(PDControllerNode(context=h.ctx, parameter_overrides=[P('mode', 'lockstep'), P('kd', 0.0),
+                                                                      P('setpoint', 0.01)]))
+    commands = h.listen(MotorCommand, 'motor_command')
+    pub = h.publisher(EncoderCounts, 'encoder')
+    h.start()
+    assert h.wait_for(lambda: pub.get_subscription_count() >= 1 and node.pub.get_subscription_count() >= 1)
+    pub.publish(encoder_msg(0, [0, 0]))
+    assert h.wait_for(lambda: len(commands) == 1)
+    pub.publish(b'\x00\x01\x00\x00\x00\x00')
+    pub.publish(b'\x00\x01\x00\x00' + b'\x00' * 8 + b'\xff\xff\xff\x7f')   # a frame_id 2 GB long
+    assert h.wait_for(lambda: node.implausible == 2)
+    assert node.rejected == 2
+    pub.publish(encoder_msg(2, [0, 100]))
+    assert h.wait_for(lambda: len(commands) == 2)
+    assert [c.sample for c in commands] == [0, 2]
+    assert commands[1].voltage == pytest.approx(20.0 * (0.01 - 100 * RES), rel=1e-12)
+
+
 def test_row9_encoder_counts_2_31_are_refused_by_the_controller(h):
     node = h.add(PDControllerNode(context=h.ctx, parameter_overrides=[P('mode', 'lockstep'), P('kd', 0.0),
                                                                       P('setpoint', 0.01)]))

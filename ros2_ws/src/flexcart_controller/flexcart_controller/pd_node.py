@@ -45,6 +45,7 @@ from flexcart_runtime.node_main import run_node
 from flexcart_runtime.node_params import (NodeConfigError, accept_integers_for_doubles, declare_checked,
                                           declare_realtime_parameters)
 from flexcart_runtime.ratelog import RateLimitedLog
+from flexcart_runtime.wire import EncoderSample, MotorCommandWire, read_encoder_counts
 
 from flexcart_core.params import load_params
 from flexcart_core.pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper, controller_divisor
@@ -88,7 +89,10 @@ class PDControllerNode(Node):
                                      dt=1.0 / self.rate)
 
         self.pub = self.create_publisher(MotorCommand, 'motor_command', data_qos(self.mode, COMMAND_DEPTH))
-        self.sub = self.create_subscription(EncoderCounts, 'encoder', self._on_encoder, ENCODER_QOS)
+        # Samples are taken as the bytes that arrived and read by wire.read_encoder_counts, and
+        # commands sent as wire images (cheaper than rclpy's conversions of message objects, and
+        # on the loop's critical path in lockstep).
+        self.sub = self.create_subscription(EncoderCounts, 'encoder', self._on_encoder, ENCODER_QOS, raw=True)
         self.direct_encoder = DirectWait(self, self.sub)
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
 
@@ -119,6 +123,7 @@ class PDControllerNode(Node):
         self.max_sample_age_s = self.max_sample_age if self.max_sample_age > 0 else 1.0 / self.rate
         # Source token in MotorCommand.header.frame_id: the plant gives the motor to one source.
         self.source_id = f'{self.get_fully_qualified_name()}#{os.getpid()}-{uuid.uuid4().hex[:8]}'
+        self.command_wire = MotorCommandWire(self.source_id)
         self.answered_sample = None        # lockstep: last sample answered, and its command
         self.answered_voltage = 0.0
         self.answered_stamp_ns = 0         # ... and its stamp (sim time)
@@ -271,7 +276,7 @@ class PDControllerNode(Node):
         return SetParametersResult(successful=True)
 
     # ---------------------------------------------------------------- encoder samples
-    def _accept(self, msg: EncoderCounts) -> bool:
+    def _accept(self, msg: EncoderSample) -> bool:
         if len(msg.counts) != self.n_carts:
             self.rejected += 1
             self.refusals.refuse('EncoderCounts with the wrong number of carts',
@@ -280,7 +285,7 @@ class PDControllerNode(Node):
         # One plant: the first source heard (EncoderCounts.header.frame_id, a token unique to
         # the plant process); another's samples are refused (a second plant, a graph on the same
         # domain) until the followed one has been silent for encoder_timeout.
-        source = msg.header.frame_id
+        source = msg.frame_id
         now = time.monotonic()
         if source != self.plant_source:
             if self.plant_source is None or now - self.plant_heard > self.encoder_timeout:
@@ -304,10 +309,10 @@ class PDControllerNode(Node):
         self.plant_heard = now
         return True
 
-    def _implausible(self, msg: EncoderCounts):
+    def _implausible(self, msg: EncoderSample):
         """(kind, detail) when the sample cannot be the rig's, else None. Accepted samples become
         the reference of the jump check; sample 0 (a new plant run) starts it afresh."""
-        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        stamp_ns = msg.stamp_ns
         if stamp_ns < 0:
             return 'EncoderCounts stamped before the run', f'stamp {stamp_ns * 1e-9:.9g} s is negative'
         if self.mode == 'realtime':
@@ -336,8 +341,8 @@ class PDControllerNode(Node):
             self.last_accepted = (k, counts)
         return None
 
-    def _on_encoder(self, msg: EncoderCounts) -> None:
-        self._handle_encoder(msg)
+    def _on_encoder(self, data: bytes) -> None:
+        self._handle_encoder(data)
         if self.mode == 'realtime' or not alone_in_executor(self):
             self._drain_encoder()
             return
@@ -355,11 +360,18 @@ class PDControllerNode(Node):
                 break
             self._handle_encoder(got)
 
-    def _handle_encoder(self, msg: EncoderCounts) -> None:
+    def _handle_encoder(self, data: bytes) -> None:
+        try:
+            msg = read_encoder_counts(data)
+        except ValueError as exc:
+            self.rejected += 1
+            self.implausible += 1
+            self.refusals.refuse('EncoderCounts that cannot be read', str(exc))
+            return
         if not self._accept(msg):
             return
         if self.mode == 'realtime':
-            stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            stamp_ns = msg.stamp_ns
             if self.latest_wall is not None and stamp_ns < self.latest_stamp_ns and msg.sample != 0:
                 return                     # older than the one held: the newest wins
             self.latest_counts = msg.counts
@@ -372,7 +384,7 @@ class PDControllerNode(Node):
             return
         if self.answered_sample is not None and k <= self.answered_sample:
             if k == self.answered_sample:
-                self._send(k, self.answered_voltage, msg.header.stamp)   # duplicate: same answer
+                self._send(k, self.answered_voltage, msg)   # duplicate: same answer
                 return
             if k != 0:
                 return                                                    # stale duplicate
@@ -381,18 +393,15 @@ class PDControllerNode(Node):
             self.get_logger().info('sample 0 again: a new plant run, controller reset')
         u = self.pd.update(self._reference(), position_from_counts(msg.counts[-1], self.encoder_resolution))
         self.answered_sample, self.answered_voltage = k, u
-        self.answered_stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        self._send(k, u, msg.header.stamp)
+        self.answered_stamp_ns = msg.stamp_ns
+        self._send(k, u, msg)
 
     def _reference(self) -> float:
         return self.shaper.update(self.setpoint) if self.shaper.active else self.setpoint
 
-    def _send(self, sample: int, voltage: float, stamp) -> None:
-        cmd = MotorCommand()
-        cmd.header.stamp = stamp
-        cmd.header.frame_id = self.source_id
-        cmd.voltage = float(voltage)
-        cmd.sample = int(sample)
+    def _send(self, sample: int, voltage: float, answered: EncoderSample) -> None:
+        """The command for `sample`, stamped with the stamp of the sample it answers."""
+        cmd = self.command_wire.pack(answered.sec, answered.nanosec, float(voltage), int(sample))
         if self.deferred or (self.wait_subscribers > 0
                              and self.pub.get_subscription_count() < self.wait_subscribers):
             self.deferred.append(cmd)
@@ -486,14 +495,9 @@ class PDControllerNode(Node):
             self.used_stamp_ns = self.latest_stamp_ns
             self.used_y = y
             u = self.pd.update(r, y)
-        cmd = MotorCommand()
         # Stamped with the tick's time, the one the sample's age was judged at (system time:
         # use_sim_time is refused in realtime), so stamp - sample stamp <= max_sample_age.
-        cmd.header.stamp.sec, cmd.header.stamp.nanosec = divmod(now_ns, 1_000_000_000)
-        cmd.header.frame_id = self.source_id
-        cmd.voltage = float(u)
-        cmd.sample = int(self.latest_sample)
-        self.pub.publish(cmd)
+        self.pub.publish(self.command_wire.pack(*divmod(now_ns, 1_000_000_000), float(u), int(self.latest_sample)))
         self.commands_sent += 1
         if not stale:
             self._track_phase(now_ns)

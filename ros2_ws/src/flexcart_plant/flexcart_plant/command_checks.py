@@ -7,13 +7,14 @@ import time
 
 
 def implausible_command(msg, dac_range: float, realtime_window=None):
+    # msg: a flexcart_runtime.wire.CommandSample (voltage, sample, stamp_ns)
     """(kind, detail) when the MotorCommand cannot be a plausible one, else None.
 
     Refused: a non-finite voltage, one beyond the D/A range (+-dac_range V: not clipped), a
     negative stamp; in realtime (realtime_window = (plant start, system ns; command_timeout, s))
     also a stamp from before the plant started or from the future, by more than command_timeout."""
     v = msg.voltage
-    stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    stamp_ns = msg.stamp_ns
     if not math.isfinite(v):
         return 'MotorCommand with a non-finite voltage', f'voltage {v!r} (sample {msg.sample})'
     if abs(v) > dac_range:

@@ -61,7 +61,7 @@ from flexcart_runtime.data_qos import LOCKSTEP_BLOCKING_S, data_qos
 from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
 from flexcart_runtime.node_main import run_node
 from flexcart_runtime.node_params import NodeConfigError
-from . import wire
+from flexcart_runtime import wire
 from .command_checks import implausible_command
 from .parameters import declare_plant_parameters
 from flexcart_core.params import ParamsError
@@ -165,8 +165,10 @@ class PlantNode(Node):
                           if self.mode == 'lockstep' else None)
         self.pub_progress = (self.create_publisher(PlantProgress, 'plant_progress', PROGRESS_QOS)
                              if self.progress else None)
+        # Taken as the bytes that arrived and read by wire.read_motor_command (cheaper than rclpy's
+        # conversion to a message object, and on the loop's critical path in lockstep).
         self.sub_command = self.create_subscription(MotorCommand, 'motor_command', self._on_command,
-                                                    COMMAND_QOS)
+                                                    COMMAND_QOS, raw=True)
         self.direct_command = DirectWait(self, self.sub_command)
 
     def _init_run_state(self) -> None:
@@ -223,8 +225,8 @@ class PlantNode(Node):
                                    reason='plant parameters are fixed at start-up; restart the plant')
 
     # ---------------------------------------------------------------- commands
-    def _on_command(self, msg: MotorCommand) -> None:
-        self._handle_command(msg)
+    def _on_command(self, data: bytes) -> None:
+        self._handle_command(data)
         if self.mode != 'lockstep' or not alone_in_executor(self):
             return
         # Lockstep fast path: wait for the next answers right here, for one slice of wall time,
@@ -245,7 +247,7 @@ class PlantNode(Node):
         """MotorCommands refused so far, for any reason."""
         return self.foreign + self.implausible
 
-    def _check_command(self, msg: MotorCommand) -> bool:
+    def _check_command(self, msg: wire.CommandSample) -> bool:
         """True when the command may drive the motor: plausible, and from the source owning it.
 
         Ownership: the first source heard (MotorCommand.header.frame_id, which the PD controller
@@ -260,7 +262,7 @@ class PlantNode(Node):
             self.implausible += 1
             self.refusals.refuse(*bad)
             return False
-        source = msg.header.frame_id
+        source = msg.frame_id
         now = time.monotonic()
         if source != self.owner:
             if self.owner is None or now - self.owner_heard > self.owner_timeout:
@@ -279,11 +281,17 @@ class PlantNode(Node):
         self.owner_heard = now
         return True
 
-    def _handle_command(self, msg: MotorCommand) -> None:
+    def _handle_command(self, data: bytes) -> None:
+        try:
+            msg = wire.read_motor_command(data)
+        except ValueError as exc:
+            self.implausible += 1
+            self.refusals.refuse('MotorCommand that cannot be read', str(exc))
+            return
         if not self._check_command(msg):
             return
         v = msg.voltage
-        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        stamp_ns = msg.stamp_ns
         if self.mode == 'realtime':
             # The newest command wins, by its stamp: a backlog read late (the plant ran behind)
             # is skipped, not worked through oldest first.
@@ -534,10 +542,10 @@ class PlantNode(Node):
         """Take every command already queued (the newest by stamp wins, _handle_command), so a
         plant that ran behind applies the latest command, not the oldest of a backlog."""
         for _ in range(10 * COMMAND_QOS.depth):
-            msg = self.direct_command.take(0.0)
-            if msg is None:
+            data = self.direct_command.take(0.0)
+            if data is None:
                 return
-            self._handle_command(msg)
+            self._handle_command(data)
 
     def _step_due(self, now: float) -> None:
         # The rig's time follows the wall clock: a late timer (rclpy skips late periods) is made
