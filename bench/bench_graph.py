@@ -54,6 +54,9 @@ KP, KD, STEP = 20.0, 1.0, 0.01
 # answers each at once. Reliable QoS depth 10, `spin_once` loops, in the Fast DDS profile and
 # environment the graph runs in (each case in a process of its own, started like the nodes).
 FLOOR_ROUND_TRIPS, FLOOR_WARMUP = 3000, 300
+# A ping-pong whose answer does not come for this long is given up and run again once, with new
+# processes (seen once: a two-process SingleThreadedExecutor run silent until a 300 s timeout).
+FLOOR_SILENCE_S, FLOOR_ATTEMPTS = 10.0, 2
 FLOOR_EXECUTORS = ('single', 'events', 'direct')
 _STOP_SAMPLE = 2**63
 
@@ -134,12 +137,15 @@ def _floor_worker(role: str, kind: str, n: int, warmup: int, cpu_latency_us: int
                 t0 = time.perf_counter()
             enc.sample = k
             pub_e.publish(enc)
-            sent = time.monotonic()
+            sent = first = time.monotonic()
             while done['last'] != k:
                 step()
                 if time.monotonic() - sent > 0.5:   # lost to a late match in the warm-up: again
                     pub_e.publish(enc)
                     sent = time.monotonic()
+                    if sent - first > FLOOR_SILENCE_S:
+                        print(f'floor: no answer to sample {k} for {FLOOR_SILENCE_S:g} s', flush=True)
+                        return 1
         print(f'floor {(time.perf_counter() - t0) / n!r}', flush=True)
         enc.sample = _STOP_SAMPLE
         pub_e.publish(enc)
@@ -161,6 +167,16 @@ CPU_LATENCY_US = 0      # --cpu-latency-us: the nodes' default request (-1: none
 
 def floor_once(kind: str, processes: int, shared_memory: bool, n: int, warmup: int) -> float:
     """s per round trip of one ping-pong run (processes 1 or 2), in the graph's environment."""
+    for attempt in range(1, FLOOR_ATTEMPTS + 1):
+        try:
+            return _floor_attempt(kind, processes, shared_memory, n, warmup)
+        except RuntimeError as exc:
+            if attempt == FLOOR_ATTEMPTS:
+                raise
+            print(f'  {exc} -- once more', flush=True)
+
+
+def _floor_attempt(kind: str, processes: int, shared_memory: bool, n: int, warmup: int) -> float:
     with tempfile.TemporaryDirectory(prefix='flexcart-floor-') as d:
         env = pattern_floor.graph_environment(Path(d), shared_memory)
         argv = [sys.executable, str(Path(__file__).resolve()), '--floor-worker']
@@ -169,15 +185,19 @@ def floor_once(kind: str, processes: int, shared_memory: bool, n: int, warmup: i
         if processes == 2:
             pong = subprocess.Popen(argv + ['pong'] + common, env=env, stdout=subprocess.DEVNULL)
         try:
-            out = subprocess.run(argv + ['ping' if pong else 'both'] + common, env=env, capture_output=True,
-                                 text=True, timeout=300)
+            try:
+                out = subprocess.run(argv + ['ping' if pong else 'both'] + common, env=env, capture_output=True,
+                                     text=True, timeout=300)
+            except subprocess.TimeoutExpired:
+                raise RuntimeError(f'floor run failed ({kind}, {processes} proc): no end within 300 s') from None
         finally:
             if pong is not None:
                 pattern_floor.stop_process(pong, 5)
         for line in out.stdout.splitlines():
             if line.startswith('floor '):
                 return float(line.split()[1])
-        raise RuntimeError(f'floor run failed ({kind}, {processes} proc): {out.stdout[-500:]} {out.stderr[-2000:]}')
+        raise RuntimeError(f'floor run failed ({kind}, {processes} proc): {out.stdout[-500:].strip()} '
+                           f'{out.stderr[-2000:].strip()}')
 
 
 FLOOR_CASES = [(k, 2, 'udp') for k in FLOOR_EXECUTORS] + [(k, 2, 'shm') for k in ('single', 'events')] \
