@@ -10,8 +10,10 @@ topics. Here stub nodes send exactly that, with the topics, message types, QoS a
 profile of the graph (keep-all lockstep writers, flexcart_runtime.data_qos; the controller's
 depth-100 encoder reader; the recorder's raw keep-all readers, polled every 20 ms at
 SCHED_BATCH, as flexcart_recorder takes them), and do nothing else: no rig step, no PD, no
-bag. The plant stub sends a tick's messages as the plant does, serialized by flexcart_plant.wire,
-in the plant's order (the tick's encoder sample first), and waits for the command answering it.
+bag. The plant stub sends a tick's messages as the plant does, serialized by flexcart_runtime.wire,
+in the plant's order (the tick's encoder sample first), and waits for the command answering it;
+as the nodes, the stubs take EncoderCounts and MotorCommand as the bytes that arrived and read
+them with flexcart_runtime.wire, and the controller stub sends its command as a wire image.
 
   separate: three processes (plant, controller, recorder), the plant and the controller on the
             nodes' lockstep fast path (flexcart_runtime.direct_wait), as `flexcart run` runs them;
@@ -55,14 +57,16 @@ class PlantStub:
     def __init__(self, node, qos, readers: int):
         from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
         from rosgraph_msgs.msg import Clock
-        from flexcart_plant import wire
+        from flexcart_runtime import wire
         self.readers = readers
         self.pub_enc = node.create_publisher(EncoderCounts, 'encoder', qos['data'])
         self.pub_state = node.create_publisher(PlantState, 'plant_state', qos['data'])
         self.pub_clock = node.create_publisher(Clock, '/clock', qos['data'])
         # Through a lambda: the composed run replaces on_command.
-        self.sub = node.create_subscription(MotorCommand, 'motor_command', lambda m: self.on_command(m),
-                                            qos['command_reader'])
+        self.sub = node.create_subscription(MotorCommand, 'motor_command',
+                                            lambda data: self.on_command(wire.read_motor_command(data)),
+                                            qos['command_reader'], raw=True)
+        self.read = wire.read_motor_command
         self.enc_wire = wire.EncoderCountsWire(2, '/flexcart_plant#12345-0123abcd')
         self.state_wire = wire.PlantStateWire(2)
         self.clock = wire.clock
@@ -111,21 +115,22 @@ class ControllerStub:
     def __init__(self, node, qos):
         from flexcart_msgs.msg import EncoderCounts, MotorCommand
         from rosgraph_msgs.msg import Clock
+        from flexcart_runtime import wire
         self.pub = node.create_publisher(MotorCommand, 'motor_command', qos['data'])
-        self.sub = node.create_subscription(EncoderCounts, 'encoder', self.on_encoder, qos['encoder_reader'])
+        self.sub = node.create_subscription(EncoderCounts, 'encoder', self.on_encoder, qos['encoder_reader'],
+                                            raw=True)
+        # (use_sim_time's reader in the nodes is rclpy's TimeSource: message objects)
         self.clock_sub = node.create_subscription(Clock, '/clock', lambda _m: None, qos['clock_reader'])
-        self.cmd = MotorCommand()
-        self.cmd.header.frame_id = '/flexcart_pd_controller#12345-0123abcd'
+        self.read = wire.read_encoder_counts
+        self.cmd_wire = wire.MotorCommandWire('/flexcart_pd_controller#12345-0123abcd')
         self.stopped = False
 
-    def on_encoder(self, msg) -> None:
+    def on_encoder(self, data: bytes) -> None:
+        msg = self.read(data)
         if msg.sample == STOP_SAMPLE:
             self.stopped = True
         elif msg.sample % 2 == 0:
-            self.cmd.sample = msg.sample
-            self.cmd.header.stamp = msg.header.stamp
-            self.cmd.voltage = 1.0
-            self.pub.publish(self.cmd)
+            self.pub.publish(self.cmd_wire.pack(msg.sec, msg.nanosec, 1.0, msg.sample))
 
 
 class RecorderStub:
@@ -189,10 +194,10 @@ def _run_plant_separate(node, qos, ticks: int, warmup: int, readers: int) -> int
                 t0 = time.perf_counter()
             plant.send(2 * i)
             while True:
-                msg = waiter.take(0.5)
-                if msg is not None and msg.sample == plant.tick:
+                data = waiter.take(0.5)
+                if data is not None and plant.read(data).sample == plant.tick:
                     break
-                if msg is None:          # lost to a late match in the warm-up: again
+                if data is None:         # lost to a late match in the warm-up: again
                     plant.send(2 * i)
         print(f'pattern {(time.perf_counter() - t0) / ticks!r}', flush=True)
         plant.stop()
