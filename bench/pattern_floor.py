@@ -64,9 +64,9 @@ class PlantStub:
         self.pub_clock = node.create_publisher(Clock, '/clock', qos['data'])
         # Through a lambda: the composed run replaces on_command.
         self.sub = node.create_subscription(MotorCommand, 'motor_command',
-                                            lambda data: self.on_command(wire.read_motor_command(data)),
+                                            lambda data: self.on_command(wire.read_motor_command(data, MotorCommand)),
                                             qos['command_reader'], raw=True)
-        self.read = wire.read_motor_command
+        self.read = lambda data: wire.read_motor_command(data, MotorCommand)
         self.enc_wire = wire.EncoderCountsWire(2, '/flexcart_plant#12345-0123abcd')
         self.state_wire = wire.PlantStateWire(2)
         self.clock = wire.clock
@@ -121,7 +121,7 @@ class ControllerStub:
                                             raw=True)
         # (use_sim_time's reader in the nodes is rclpy's TimeSource: message objects)
         self.clock_sub = node.create_subscription(Clock, '/clock', lambda _m: None, qos['clock_reader'])
-        self.read = wire.read_encoder_counts
+        self.read = lambda data: wire.read_encoder_counts(data, EncoderCounts)
         self.cmd_wire = wire.MotorCommandWire('/flexcart_pd_controller#12345-0123abcd')
         self.stopped = False
 

@@ -118,7 +118,7 @@ def test_encoder_counts_read_gives_every_field_rclpy_serialized(n_carts, frame_i
         counts = [rng.randint(-2**31, 2**31 - 1) for _ in range(n_carts)]
         msg = EncoderCounts(sample=sample, counts=counts)
         msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id = sec, nsec, frame_id
-        got = read_encoder_counts(serialize_message(msg))
+        got = read_encoder_counts(serialize_message(msg), EncoderCounts)
         assert (got.sec, got.nanosec, got.frame_id, got.sample, got.counts) == (sec, nsec, frame_id, sample, tuple(counts))
         assert got.stamp_ns == sec * 1_000_000_000 + nsec
 
@@ -130,7 +130,7 @@ def test_motor_command_read_gives_every_field_rclpy_serialized(frame_id):
         voltage, sample = rng.uniform(-30, 30), rng.randint(0, 2**64 - 1)
         msg = MotorCommand(voltage=voltage, sample=sample)
         msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id = sec, nsec, frame_id
-        got = read_motor_command(serialize_message(msg))
+        got = read_motor_command(serialize_message(msg), MotorCommand)
         assert (got.sec, got.nanosec, got.frame_id, got.voltage, got.sample) == (sec, nsec, frame_id, voltage, sample)
 
 
@@ -144,10 +144,10 @@ def _big_endian_header(sec, nsec, frame_id):
 def test_big_endian_messages_are_read_through_rclpys_deserializer():
     # A sender of the other byte order (CDR allows either; the reader follows the encapsulation).
     enc = _big_endian_header(12, 345_678_901, 'be-plant') + struct.pack('>QI2i', 77, 2, -5, 2**31 - 1)
-    got = read_encoder_counts(enc)
+    got = read_encoder_counts(enc, EncoderCounts)
     assert (got.sec, got.nanosec, got.frame_id, got.sample, got.counts) == (12, 345_678_901, 'be-plant', 77, (-5, 2**31 - 1))
     cmd = _big_endian_header(-3, 5, 'be-ctl') + struct.pack('>dQ', -2.5, 9)
-    got = read_motor_command(cmd)
+    got = read_motor_command(cmd, MotorCommand)
     assert (got.sec, got.nanosec, got.frame_id, got.voltage, got.sample) == (-3, 5, 'be-ctl', -2.5, 9)
 
 
@@ -157,7 +157,7 @@ def test_bytes_that_are_no_message_raise_value_error():
     for bad in (b'', b'junk', b'\x00\x01\x00\x00', good_enc[:-4], good_enc[:10],
                 good_enc[:4] + struct.pack('<iII', 0, 0, 2**31) + b'x' * 20):   # a length far past the end
         with pytest.raises(ValueError):
-            read_encoder_counts(bad)
+            read_encoder_counts(bad, EncoderCounts)
     for bad in (b'', b'junk', good_cmd[:-8], good_cmd[:4] + struct.pack('<iII', 0, 0, 10**6)):
         with pytest.raises(ValueError):
-            read_motor_command(bad)
+            read_motor_command(bad, MotorCommand)

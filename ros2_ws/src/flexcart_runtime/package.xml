@@ -10,7 +10,6 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
-  <exec_depend>flexcart_msgs</exec_depend>
   <test_depend>python3-pytest</test_depend>
 
   <export>

@@ -362,7 +362,7 @@ class PDControllerNode(Node):
 
     def _handle_encoder(self, data: bytes) -> None:
         try:
-            msg = read_encoder_counts(data)
+            msg = read_encoder_counts(data, EncoderCounts)
         except ValueError as exc:
             self.rejected += 1
             self.implausible += 1

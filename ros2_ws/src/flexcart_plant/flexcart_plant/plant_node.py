@@ -283,7 +283,7 @@ class PlantNode(Node):
 
     def _handle_command(self, data: bytes) -> None:
         try:
-            msg = wire.read_motor_command(data)
+            msg = wire.read_motor_command(data, MotorCommand)
         except ValueError as exc:
             self.implausible += 1
             self.refusals.refuse('MotorCommand that cannot be read', str(exc))

@@ -196,8 +196,9 @@ def _deserialized(data: bytes, msg_type):
                          f'({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})') from None
 
 
-def read_encoder_counts(data: bytes) -> EncoderSample:
-    """The EncoderCounts in `data` (serialized); ValueError when it is none."""
+def read_encoder_counts(data: bytes, msg_type) -> EncoderSample:
+    """The EncoderCounts in `data` (serialized); ValueError when it is none. msg_type:
+    flexcart_msgs.msg.EncoderCounts, for rclpy's deserializer (this package imports no messages)."""
     head = _header_of(data)
     if head is not None:
         sec, nanosec, frame_id, at = head
@@ -206,20 +207,19 @@ def read_encoder_counts(data: bytes) -> EncoderSample:
             if len(data) == at + 12 + 4 * n:
                 counts = _COUNTS.get(n) or _COUNTS.setdefault(n, struct.Struct(f'<{n}i'))
                 return EncoderSample(sec, nanosec, frame_id, sample, counts.unpack_from(data, at + 12))
-    from flexcart_msgs.msg import EncoderCounts
-    m = _deserialized(data, EncoderCounts)
+    m = _deserialized(data, msg_type)
     return EncoderSample(m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id, m.sample,
                          tuple(int(c) for c in m.counts))
 
 
-def read_motor_command(data: bytes) -> CommandSample:
-    """The MotorCommand in `data` (serialized); ValueError when it is none."""
+def read_motor_command(data: bytes, msg_type) -> CommandSample:
+    """The MotorCommand in `data` (serialized); ValueError when it is none. msg_type:
+    flexcart_msgs.msg.MotorCommand, for rclpy's deserializer."""
     head = _header_of(data)
     if head is not None:
         sec, nanosec, frame_id, at = head
         if len(data) == at + 16:
             voltage, sample = _VOLTAGE_AND_SAMPLE.unpack_from(data, at)
             return CommandSample(sec, nanosec, frame_id, voltage, sample)
-    from flexcart_msgs.msg import MotorCommand
-    m = _deserialized(data, MotorCommand)
+    m = _deserialized(data, msg_type)
     return CommandSample(m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id, m.voltage, m.sample)
