@@ -8,15 +8,48 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 from .graph import rosenv
+from .graph.processes import hold_stop
 
 # The command modules (flexcart_tools.commands.<name>) in the order `flexcart --help` lists them.
 COMMAND_MODULES = (
     'env', 'model', 'closed_loop', 'scan', 'simulate', 'report', 'run', 'analyze', 'demo', 'design',
     'robust', 'ladder', 'scope', 'bag',
 )
+
+
+# A supervisor's stop (SIGTERM: `timeout`, systemd, `docker stop`) and a closed terminal (SIGHUP)
+# end a command as Ctrl-C does, so its clean-up runs: run_graph stops the nodes in order and the
+# recorder closes the bag. Python's default for both ends the process at once, which left a run's
+# plant, controller and recorder running with nobody to stop them. Any of the three that comes
+# while the launcher stops its processes waits until they are stopped (processes.stops_held).
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
+class Stopped(KeyboardInterrupt):
+    """A command ended by SIGTERM or SIGHUP (handled as a Ctrl-C, exit 128 + the signal)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _stop_as_ctrl_c(signum, frame):
+    if hold_stop(signum):
+        return
+    # Once: a second stop must not cut the clean-up short (its own waits are bounded:
+    # graph.processes.STOP_TIMEOUTS, then SIGKILL).
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
+    raise Stopped(signum)
+
+
+def _interrupt(signum, frame):
+    if not hold_stop(signum):
+        raise KeyboardInterrupt
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,6 +75,10 @@ def main(argv: list[str] | None = None) -> int:
                 import os
                 os.environ['FLEXCART_DISCOVERY_RANGE'] = raw[i + 1]
         rosenv.ensure_environment()
+        for s, handler in ((signal.SIGTERM, _stop_as_ctrl_c), (signal.SIGHUP, _stop_as_ctrl_c),
+                           (signal.SIGINT, _interrupt)):
+            if signal.getsignal(s) is not signal.SIG_IGN:    # ignored by whoever started us: kept so
+                signal.signal(s, handler)
     # Only now is the workspace (flexcart_core among it) on the path.
     from flexcart_core.errors import FlexcartError
     from flexcart_core.params import ParamsError
@@ -63,6 +100,9 @@ def main(argv: list[str] | None = None) -> int:
         import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except Stopped as exc:
+        print(f'flexcart: stopped by {signal.Signals(exc.signum).name}', file=sys.stderr)
+        return 128 + exc.signum
     except KeyboardInterrupt:
         print('flexcart: interrupted', file=sys.stderr)
         return 130

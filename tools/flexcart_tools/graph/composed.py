@@ -22,7 +22,7 @@ import time
 from flexcart_core.errors import FlexcartError
 
 from .launcher import _GraphRun
-from .processes import NodeProcess
+from .processes import NodeProcess, stops_held
 
 MODULE = 'flexcart_tools.graph.composed'
 EXECUTORS = ('events', 'single')
@@ -64,7 +64,8 @@ class ComposedRun(_GraphRun):
         finally:
             if self.printed:
                 print(file=sys.stderr)
-            self._stop_composed()
+            with stops_held():
+                self._stop_composed()
         return self._result(time.monotonic())
 
     def _follow_composed(self) -> None:

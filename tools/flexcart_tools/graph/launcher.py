@@ -41,7 +41,7 @@ from pathlib import Path
 from flexcart_core.errors import FlexcartError
 
 from . import node_args, rosenv
-from .processes import NodeProcess, describe_exit
+from .processes import NodeProcess, describe_exit, stops_held
 from .rosenv import fastdds_profiles_file
 from .safe_stop import safe_stop, write_fault
 from .watcher import Watch, watcher_argv
@@ -271,7 +271,8 @@ class _GraphRun:
         finally:
             if self.printed:
                 print(file=sys.stderr)
-            self._stop_all()
+            with stops_held():
+                self._stop_all()
         return self._result(time.monotonic())
 
     def _start(self, argvs: dict, envs: dict, wrappers: dict) -> int:

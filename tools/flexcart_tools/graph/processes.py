@@ -7,6 +7,7 @@ import signal
 import subprocess
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 STOP_TIMEOUTS = (5.0, 3.0)     # s after SIGINT, then after SIGTERM, before SIGABRT
@@ -15,6 +16,36 @@ STOP_TIMEOUTS = (5.0, 3.0)     # s after SIGINT, then after SIGTERM, before SIGA
 # the process ends: a node that hangs in its teardown then says where (a SIGKILL says nothing).
 ABORT_TIMEOUT = 3.0
 NODE_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+# A stop (Ctrl-C, SIGTERM, SIGHUP: the `flexcart` command's handlers, cli.py) that comes while the
+# launcher is stopping its processes waits until they are stopped, then is raised again: an
+# exception in the middle of the ordered stop would leave the rest running with nobody to stop them.
+_held_stops: list[int] | None = None
+
+
+@contextmanager
+def stops_held():
+    """Hold the command's stop signals for the block (hold_stop), then raise the first again."""
+    global _held_stops
+    if _held_stops is not None:        # nested: the outer block raises
+        yield
+        return
+    _held_stops = []
+    try:
+        yield
+    finally:
+        held, _held_stops = _held_stops, None
+        if held:
+            signal.raise_signal(held[0])
+
+
+def hold_stop(signum: int) -> bool:
+    """For a signal handler: True when the signal is held (a stops_held block is running)."""
+    if _held_stops is None:
+        return False
+    _held_stops.append(signum)
+    return True
 
 
 def popen_holding_stop_signals(argv: list[str], **kwargs) -> subprocess.Popen:
