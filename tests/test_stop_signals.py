@@ -97,3 +97,33 @@ def test_a_stop_during_the_ordered_stop_waits_for_its_end_then_comes_again():
         assert seen[-1] == ('delivered', signal.SIGUSR1) and len(seen) == 3
     finally:
         signal.signal(signal.SIGUSR1, old)
+
+
+def test_run_whose_launcher_is_sigkilled_stops_its_nodes_and_closes_the_bag(tmp_path):
+    """SIGKILL cannot be handled: the nodes get SIGTERM from the kernel when the launcher dies
+    (Linux's parent-death signal) and stop as on any SIGTERM."""
+    bag = tmp_path / 'orphaned'
+    proc = subprocess.Popen([str(ROOT / 'tools' / 'flexcart'), 'run', '--kp', '20', '--kd', '1', '--setpoint', '0.01',
+                             '--duration', '300', '--bag', str(bag)],
+                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.monotonic()
+        while _encoder_count(bag) < 1000 and proc.poll() is None and time.monotonic() - t0 < 120:
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.communicate()
+        proc.kill()
+        _, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    log_dir = Path(re.search(r'logs in (\S+)', err).group(1))
+    t0 = time.monotonic()
+    while (left := _processes_with_files_in(log_dir)) and time.monotonic() - t0 < 30:
+        time.sleep(0.1)
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert left == [], f'processes of the run still running 30 s after the launcher was killed: {left}'
+    data = load_run(bag)
+    assert data.complete, data.meta
+    assert data.encoder['sample'].size >= 1000

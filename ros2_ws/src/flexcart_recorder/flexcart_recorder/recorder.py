@@ -267,6 +267,8 @@ def run(bag: Path, topics, flush_interval: float, custom_data: dict[str, str], n
         stop['flag'] = True
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    from flexcart_runtime.node_entry import stop_with_launcher
+    stop_with_launcher()           # a SIGKILLed launcher: SIGTERM, then drain and close as above
 
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = Node('flexcart_recorder', namespace=namespace or None)

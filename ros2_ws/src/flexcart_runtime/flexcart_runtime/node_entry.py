@@ -59,12 +59,34 @@ def exit_now(code) -> None:
     os._exit(int(code or 0))
 
 
+LAUNCHER_PID = 'FLEXCART_LAUNCHER_PID'   # set by the launcher (flexcart_tools.graph.processes)
+PR_SET_PDEATHSIG = 1                     # linux/prctl.h
+
+
+def stop_with_launcher() -> None:
+    """Started by the launcher: get a SIGTERM when it dies, even by SIGKILL (Linux's parent-death
+    signal), and stop as on any SIGTERM; a launcher already gone sends it at once. Without this a
+    SIGKILLed `flexcart run` left its nodes running (a realtime plant driving the motor to the end
+    of its duration, a controller and a recorder waiting for ever) with nobody to stop them."""
+    launcher = os.environ.get(LAUNCHER_PID)
+    if not launcher or not sys.platform.startswith('linux'):
+        return
+    import ctypes
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if str(os.getppid()) != launcher:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def run(module: str, args=None) -> int:
     """Import `module` under the start-up handler, run its main(args), and end the process with
     its exit status (exit_now)."""
     faulthandler.enable()        # a crash in the middleware leaves the Python stack in the log
     for signum in HANDLED:
         signal.signal(signum, _exit_at_once)
+    stop_with_launcher()
     signal.pthread_sigmask(signal.SIG_UNBLOCK, HANDLED)   # a signal held by the launcher lands here
     node_module = importlib.import_module(module)
     record_signals()
