@@ -275,7 +275,9 @@ def test_bytes_that_are_no_motor_command_are_refused_counted_and_never_reach_the
     assert states[-1].voltage == 410 * LSB                    # 2 V on the Q4's D/A: code 410
 
 
-def test_bytes_that_are_no_encoder_counts_are_refused_and_counted_by_the_controller(h):
+def _p_controller_after_sample_0(h):
+    """A lockstep P controller (Kp 20 V/m, setpoint 0.01 m) that has answered sample 0:
+    (node, the commands heard, the encoder publisher)."""
     node = h.add(PDControllerNode(context=h.ctx, parameter_overrides=[P('mode', 'lockstep'), P('kd', 0.0),
                                                                       P('setpoint', 0.01)]))
     commands = h.listen(MotorCommand, 'motor_command')
@@ -284,6 +286,11 @@ def test_bytes_that_are_no_encoder_counts_are_refused_and_counted_by_the_control
     assert h.wait_for(lambda: pub.get_subscription_count() >= 1 and node.pub.get_subscription_count() >= 1)
     pub.publish(encoder_msg(0, [0, 0]))
     assert h.wait_for(lambda: len(commands) == 1)
+    return node, commands, pub
+
+
+def test_bytes_that_are_no_encoder_counts_are_refused_and_counted_by_the_controller(h):
+    node, commands, pub = _p_controller_after_sample_0(h)
     pub.publish(b'\x00\x01\x00\x00\x00\x00')
     pub.publish(b'\x00\x01\x00\x00' + b'\x00' * 8 + b'\xff\xff\xff\x7f')   # a frame_id 2 GB long
     assert h.wait_for(lambda: node.implausible == 2)
@@ -295,14 +302,7 @@ def test_bytes_that_are_no_encoder_counts_are_refused_and_counted_by_the_control
 
 
 def test_row9_encoder_counts_2_31_are_refused_by_the_controller(h):
-    node = h.add(PDControllerNode(context=h.ctx, parameter_overrides=[P('mode', 'lockstep'), P('kd', 0.0),
-                                                                      P('setpoint', 0.01)]))
-    commands = h.listen(MotorCommand, 'motor_command')
-    pub = h.publisher(EncoderCounts, 'encoder')
-    h.start()
-    assert h.wait_for(lambda: pub.get_subscription_count() >= 1 and node.pub.get_subscription_count() >= 1)
-    pub.publish(encoder_msg(0, [0, 0]))
-    assert h.wait_for(lambda: len(commands) == 1)
+    node, commands, pub = _p_controller_after_sample_0(h)
     pub.publish(encoder_msg(2, [2**31 - 1, -2**31]))          # beyond the travel
     pub.publish(encoder_msg(4, [0, 2000]))                     # 45.5 mm in 4 ms: 11 m/s
     assert h.wait_for(lambda: node.implausible == 2)

@@ -15,22 +15,13 @@ import pytest
 
 from flexcart_tools.bags import load_run
 
+from test_composed import _encoder_count
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _env():
     return {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
-
-
-def _encoder_count(bag: Path) -> int:
-    """Encoder messages the recorder has written so far (its flushed metadata)."""
-    import yaml
-    try:
-        info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
-    except (OSError, yaml.YAMLError, KeyError, TypeError):
-        return 0
-    return sum(t['message_count'] for t in info.get('topics_with_message_count') or ()
-               if t['topic_metadata']['name'] == '/encoder')
 
 
 def _processes_with_files_in(directory: Path) -> list[int]:
