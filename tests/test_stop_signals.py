@@ -7,6 +7,7 @@ running with nobody to stop them.)
 import os
 import re
 import signal
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -90,13 +91,20 @@ def test_a_stop_during_the_ordered_stop_waits_for_its_end_then_comes_again():
         signal.signal(signal.SIGUSR1, old)
 
 
-def test_run_whose_launcher_is_sigkilled_stops_its_nodes_and_closes_the_bag(tmp_path):
-    """SIGKILL cannot be handled: the nodes get SIGTERM from the kernel when the launcher dies
-    (Linux's parent-death signal) and stop as on any SIGTERM."""
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize('live', [False, True], ids=['run', 'run --live'])
+def test_run_whose_launcher_is_sigkilled_stops_its_nodes_and_closes_the_bag(tmp_path, live):
+    """SIGKILL cannot be handled: the nodes (and the live scope's server) get SIGTERM from the
+    kernel when the launcher dies (Linux's parent-death signal) and stop as on any SIGTERM."""
     bag = tmp_path / 'orphaned'
-    proc = subprocess.Popen([str(ROOT / 'tools' / 'flexcart'), 'run', '--kp', '20', '--kd', '1', '--setpoint', '0.01',
-                             '--duration', '300', '--bag', str(bag)],
-                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    argv = [str(ROOT / 'tools' / 'flexcart'), 'run', '--kp', '20', '--kd', '1', '--setpoint', '0.01',
+            '--duration', '300', '--bag', str(bag)] + (['--live', str(_free_port())] if live else [])
+    proc = subprocess.Popen(argv, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         t0 = time.monotonic()
         while _encoder_count(bag) < 1000 and proc.poll() is None and time.monotonic() - t0 < 120:
@@ -108,9 +116,11 @@ def test_run_whose_launcher_is_sigkilled_stops_its_nodes_and_closes_the_bag(tmp_
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    log_dir = Path(re.search(r'logs in (\S+)', err).group(1))
+    dirs = [Path(re.search(r'logs in (\S+)', err).group(1))]
+    if live:
+        dirs.append(Path(re.search(r'live scope on \S+ \(log (\S+)\)', err).group(1)).parent)
     t0 = time.monotonic()
-    while (left := _processes_with_files_in(log_dir)) and time.monotonic() - t0 < 30:
+    while (left := [p for d in dirs for p in _processes_with_files_in(d)]) and time.monotonic() - t0 < 30:
         time.sleep(0.1)
     for pid in left:
         os.kill(pid, signal.SIGKILL)

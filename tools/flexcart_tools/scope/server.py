@@ -414,6 +414,8 @@ def serve(node, data: ScopeData, *, port: int = DEFAULT_PORT, address: str = '12
     def stop(signum, frame):
         io_loop.add_callback_from_signal(io_loop.stop)
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    from flexcart_runtime.node_entry import stop_with_launcher
+    stop_with_launcher()       # started by `flexcart run --live`: a SIGTERM when that process dies
     try:
         if on_ready:
             on_ready(url)
@@ -500,7 +502,9 @@ class LiveScope:
         from ..graph import rosenv
         from flexcart_core.errors import FlexcartError
         log = open(self.log_path, 'w') if self.log_path else subprocess.DEVNULL
-        self.popen = subprocess.Popen(self.argv, env=rosenv.child_environment(PYTHONUNBUFFERED='1'),
+        # FLEXCART_LAUNCHER_PID: the scope stops when this process dies, even by SIGKILL (serve()).
+        env = rosenv.child_environment(PYTHONUNBUFFERED='1', FLEXCART_LAUNCHER_PID=str(os.getpid()))
+        self.popen = subprocess.Popen(self.argv, env=env,
                                       stdout=subprocess.PIPE, stderr=log, text=True, start_new_session=True)
         got = threading.Event()
 
