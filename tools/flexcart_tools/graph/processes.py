@@ -3,7 +3,6 @@ SIGINT, then SIGTERM, then SIGABRT (the stacks of a hung process), then SIGKILL,
 sampled, their end described."""
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import threading
@@ -78,8 +77,9 @@ class NodeProcess:
         self.log_path = log_dir / f'{name}.log'
         self.log = open(self.log_path, 'w')
         start = popen_holding_stop_signals if hold_signals else subprocess.Popen
-        # The launcher's pid: the child stops when the launcher dies (node_entry.stop_with_launcher).
-        env = dict(env, FLEXCART_LAUNCHER_PID=str(os.getpid()))
+        # The child stops when the launcher dies (node_entry.stop_with_launcher).
+        from flexcart_runtime.node_entry import stopping_with_this_process
+        env = stopping_with_this_process(env)
         self.popen = start(argv, env=env, stdout=self.log if on_line is None else subprocess.PIPE,
                            stderr=self.log if on_line is not None else subprocess.STDOUT, text=True,
                            bufsize=1, start_new_session=True, pass_fds=pass_fds, stdin=stdin)

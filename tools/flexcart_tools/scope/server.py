@@ -502,8 +502,9 @@ class LiveScope:
         from ..graph import rosenv
         from flexcart_core.errors import FlexcartError
         log = open(self.log_path, 'w') if self.log_path else subprocess.DEVNULL
-        # FLEXCART_LAUNCHER_PID: the scope stops when this process dies, even by SIGKILL (serve()).
-        env = rosenv.child_environment(PYTHONUNBUFFERED='1', FLEXCART_LAUNCHER_PID=str(os.getpid()))
+        # The scope stops when this process dies, even by SIGKILL (serve()).
+        from flexcart_runtime.node_entry import stopping_with_this_process
+        env = stopping_with_this_process(rosenv.child_environment(PYTHONUNBUFFERED='1'))
         self.popen = subprocess.Popen(self.argv, env=env,
                                       stdout=subprocess.PIPE, stderr=log, text=True, start_new_session=True)
         got = threading.Event()

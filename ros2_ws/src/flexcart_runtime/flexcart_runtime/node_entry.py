@@ -59,8 +59,13 @@ def exit_now(code) -> None:
     os._exit(int(code or 0))
 
 
-LAUNCHER_PID = 'FLEXCART_LAUNCHER_PID'   # set by the launcher (flexcart_tools.graph.processes)
+LAUNCHER_PID = 'FLEXCART_LAUNCHER_PID'   # this process's pid, in its children's environment
 PR_SET_PDEATHSIG = 1                     # linux/prctl.h
+
+
+def stopping_with_this_process(env: dict) -> dict:
+    """`env` for a child that is to stop when this process dies (its stop_with_launcher())."""
+    return dict(env, **{LAUNCHER_PID: str(os.getpid())})
 
 
 def stop_with_launcher() -> None:
