@@ -55,7 +55,8 @@ KP, KD, STEP = 20.0, 1.0, 0.01
 # environment the graph runs in (each case in a process of its own, started like the nodes).
 FLOOR_ROUND_TRIPS, FLOOR_WARMUP = 3000, 300
 # A ping-pong whose answer does not come for this long is given up and run again once, with new
-# processes (seen once: a two-process SingleThreadedExecutor run silent until a 300 s timeout).
+# processes. (The run that once ended in the 300 s timeout was not silent: its ping had printed its
+# figure and hung in its teardown, see pattern_floor.exit_without_teardown.)
 FLOOR_SILENCE_S, FLOOR_ATTEMPTS = 10.0, 2
 FLOOR_EXECUTORS = ('single', 'events', 'direct')
 _STOP_SAMPLE = 2**63
@@ -152,7 +153,10 @@ def _floor_worker(role: str, kind: str, n: int, warmup: int, cpu_latency_us: int
         from rclpy.duration import Duration
         pub_e.wait_for_all_acked(Duration(seconds=1.0))
         return 0
-    finally:
+    except BaseException:
+        # Torn down only on an error: a finished worker ends without it (main(), see
+        # pattern_floor.exit_without_teardown: ping and pong end together, and a participant
+        # destroyed while the other departs can livelock in Fast DDS).
         for waiter in waiters:
             waiter.destroy()
         for node in nodes:
@@ -160,6 +164,7 @@ def _floor_worker(role: str, kind: str, n: int, warmup: int, cpu_latency_us: int
             node.destroy_node()
         ex.shutdown()
         rclpy.try_shutdown()
+        raise
 
 
 CPU_LATENCY_US = 0      # --cpu-latency-us: the nodes' default request (-1: none), the floor's too
@@ -452,7 +457,7 @@ def realtime(seconds: float, bag: Path, floor_rt: float) -> None:
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == '--floor-worker':
         role, kind, n, warmup, latency = sys.argv[2:7]
-        return _floor_worker(role, kind, int(n), int(warmup), int(latency))
+        pattern_floor.exit_without_teardown(_floor_worker(role, kind, int(n), int(warmup), int(latency)))
     ap = argparse.ArgumentParser()
     ap.add_argument('--lockstep-seconds', type=float, default=10.0)
     ap.add_argument('--repeats', type=int, default=3)

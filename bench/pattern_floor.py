@@ -24,6 +24,7 @@ Each prints `pattern <s per controller tick>`; with `recorder=False` the recorde
 """
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import tempfile
@@ -284,6 +285,20 @@ def _run_composed(node_factory, qos, ticks: int, warmup: int, recorder: bool) ->
         ex.shutdown()
 
 
+def exit_without_teardown(code: int) -> None:
+    """End a bench worker once its figure is out, without destroying its node and participant.
+
+    Fast DDS 2.14 can livelock in a participant's destruction: rmw's destroy_participant calls
+    DomainParticipant::set_listener(nullptr), which spins at 100 % CPU (holding the GIL) while a
+    receive thread that is processing another participant's departure waits for the listener's
+    mutex (gdb of a ping-pong floor worker stuck for 267 s, 1 of 77 runs: its pong had exited at
+    the same moment). The two workers of a floor end together, so their teardowns race every
+    run; a worker's figure is printed by then, and its sockets go with the process."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 def worker(role: str, ticks: int, warmup: int, recorder: bool, stop_file: str) -> int:
     """role: plant, controller, recorder (one process each) or composed (all in one)."""
     if role == 'recorder':
@@ -307,10 +322,11 @@ def worker(role: str, ticks: int, warmup: int, recorder: bool, stop_file: str) -
         if role == 'controller':
             return _run_controller_separate(node, qos)
         return _run_recorder_separate(node, qos, Path(stop_file))
-    finally:
+    except BaseException:
         for n in made:
             n.destroy_node()
         rclpy.try_shutdown()
+        raise
 
 
 def graph_environment(directory: Path, shared_memory: bool = False) -> dict:
@@ -355,7 +371,7 @@ def main(argv: list[str]) -> int:
     if int(latency) >= 0:
         from flexcart_runtime import realtime
         realtime.apply(0, False, cpu_latency_us=int(latency))
-    return worker(role, int(ticks), int(warmup), recorder == '1', stop_file)
+    exit_without_teardown(worker(role, int(ticks), int(warmup), recorder == '1', stop_file))
 
 
 if __name__ == '__main__' and sys.argv[1:2] == ['--pattern-worker']:
