@@ -167,6 +167,33 @@ def test_mcap_bag_carries_rosbag2_jazzy_metadata(mcap_run):
     assert summary.statistics.message_count == meta['message_count']
 
 
+def test_the_recorder_has_its_type_hashes_before_any_message_comes(tmp_path):
+    """The type hashes come from rosbags' type store, 0.2-0.3 s of imports on this machine; worked
+    out at the first message, that CPU work fell into the start of the run. The recorder now works
+    them out in a thread as soon as it is up: with no publisher anywhere, it has every topic's hash,
+    the one the middleware reports for a live publisher, and no topic in the bag yet."""
+    import rclpy
+    from flexcart_recorder.bag import BagWriter
+    from flexcart_recorder.msgdefs import DEFAULT_TOPICS
+    from flexcart_recorder.recorder import Recorder
+    hashes = _type_hashes()
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('recorder_without_publishers', context=ctx)
+    writer = BagWriter(tmp_path / 'bag')
+    try:
+        Recorder(node, writer, DEFAULT_TOPICS)
+        end = time.monotonic() + 60.0
+        while len(writer.type_hashes) < len(TOPICS) and time.monotonic() < end:
+            time.sleep(0.01)
+        assert writer.type_hashes == {msgtype: hashes[msgtype.rsplit('/', 1)[1]] for msgtype in TOPICS.values()}
+        assert writer.topics == {} and writer.written == 0
+    finally:
+        writer.close()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
 def test_flexcart_reader_agrees_with_the_mcap_libraries(mcap_run):
     d = load_run(mcap_run)
     assert d.complete and d.problems == []

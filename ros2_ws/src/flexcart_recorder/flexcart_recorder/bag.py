@@ -4,6 +4,7 @@ profiles, type hash and counts, the run's custom data), kept true to what is on 
 flush (`recording: incomplete` until close)."""
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 from .mcap_storage import McapStorage
@@ -66,6 +67,8 @@ class BagWriter:
         self.custom['recording'] = 'incomplete'
         self.topics: dict[str, Topic] = {}
         self._ts = None
+        self._digests: dict[str, str] = {}      # msgtype -> RIHS01 type hash
+        self._types_lock = threading.Lock()
         self.written = 0
         self.min_ts = self.max_ts = None
         self.flushed_span = (None, None)
@@ -77,13 +80,30 @@ class BagWriter:
         self._write_metadata_yaml()
 
     # -- topics and messages
+    @property
+    def type_hashes(self) -> dict[str, str]:
+        """The type hashes worked out so far (message type -> RIHS01 hash)."""
+        with self._types_lock:
+            return dict(self._digests)
+
+    def prepare_types(self, msgtypes) -> None:
+        """Load the type store and work out the type hashes of `msgtypes` now. The store is
+        rosbags' Jazzy one, 0.2-0.3 s of imports here; the recorder has it done in a thread while
+        discovery runs, not at the first message, where that work fell into the start of the run.
+        Safe from several threads: a second caller waits for the first."""
+        with self._types_lock:
+            if self._ts is None:
+                self._ts = typestore()
+            for msgtype in msgtypes:
+                if msgtype not in self._digests:
+                    self._digests[msgtype] = type_hash(msgtype, self._ts)
+
     def topic(self, name: str, msgtype: str, qos: dict | None = None, digest: str | None = None) -> Topic:
         if name in self.topics:
             return self.topics[name]
         if digest is None:
-            if self._ts is None:
-                self._ts = typestore()
-            digest = type_hash(msgtype, self._ts)
+            self.prepare_types([msgtype])      # (waits for a preparation under way)
+            digest = self._digests[msgtype]
         t = Topic(len(self.topics) + 1, name, msgtype, message_definition(msgtype), digest, qos or {})
         t.handle = self._store.add_topic(t, qos_yaml(list(t.qos.values())))
         self.topics[name] = t

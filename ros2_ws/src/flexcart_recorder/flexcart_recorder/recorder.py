@@ -54,6 +54,7 @@ import os
 import signal
 import sqlite3
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -94,6 +95,11 @@ class Recorder:
         self.matched: list[str] = []
         self.publish_status()
         print('recorder: ready', flush=True)
+        # The type hashes for the bag (rosbags' type store: 0.2-0.3 s of imports) while discovery
+        # runs: done at the first message, that CPU work fell into the run's start (a recorded 2 s
+        # lockstep run was 1.14x slower; alternated pairs).
+        threading.Thread(target=writer.prepare_types, args=(sorted(set(self.orderer.msgtypes.values())),),
+                         name='recorder type store', daemon=True).start()
 
     def publishers(self, topic: str, wait: float = 0.0) -> dict:
         """Offered QoS of the topic's publishers by gid. wait: the graph cache can lag the first
