@@ -302,3 +302,50 @@ def test_recorder_threads_run_at_sched_batch_unless_asked_otherwise(tmp_path, po
     finally:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=20) == 0
+
+
+def test_an_older_encoder_sample_sent_during_a_round_of_takes_is_written_in_stamp_order(tmp_path):
+    """The recorder takes its queues one after another. In lockstep the plant sends a tick's
+    encoder sample k, then the sample between ticks, k - 1 (1 ms older), then the PlantStates: a
+    round can take /encoder before k - 1 is sent and /plant_state after k is. Judged by the stamps
+    after the round, k went into the bag before k - 1 (half of the recorded 2 s lockstep runs had
+    1-3 such messages); the watermark is now that of the round's start. Replayed here, round by
+    round, into a real bag that the mcap library reads back in file order."""
+    from mcap.reader import make_reader
+    from flexcart_recorder.bag import BagWriter
+    from flexcart_recorder.ordering import Orderer
+    from flexcart_runtime.wire import EncoderCountsWire, MotorCommandWire, PlantStateWire
+    enc, cmd, state = EncoderCountsWire(2, 'plant'), MotorCommandWire('pd'), PlantStateWire(2)
+
+    def e(ms):
+        return 0, '/encoder', enc.pack(0, ms * 10**6, ms, [ms, ms])
+
+    def c(ms):
+        return 1, '/motor_command', cmd.pack(0, ms * 10**6, 0.5, ms)
+
+    def s(ms):
+        return 2, '/plant_state', state.pack(0, ms * 10**6, ms, [0.0, 0.0], [0.0, 0.0], 0.0, 0.0, 0.0, 0.0,
+                                             [False, False], False, 0, 0, 0, ms - 1, 0.001)
+
+    writer = BagWriter(tmp_path / 'bag')
+    orderer = Orderer(writer, lambda topic, wait=0.0: {})
+    orderer.msgtypes = {'/encoder': 'flexcart_msgs/msg/EncoderCounts', '/motor_command': 'flexcart_msgs/msg/MotorCommand',
+                        '/plant_state': 'flexcart_msgs/msg/PlantState'}
+    # Each round in the recorder's order of topics: /encoder, /motor_command, /plant_state.
+    rounds = [[e(126), e(125), c(124), s(125), s(126)],
+              [e(128), c(126), c(128), s(127), s(128)],   # /encoder taken before the plant sent 127
+              [e(127), e(130), e(129), c(130), s(129), s(130)],
+              [e(132), e(131), c(132), s(131), s(132)]]
+    t = 100.0
+    for taken in rounds:
+        orderer.begin_round()
+        for sub, topic, raw in taken:
+            orderer.add(sub, topic, raw, {}, t)
+        t += 0.02
+        orderer.release(t)
+    orderer.release(t, final=True)
+    writer.close()
+    with open(tmp_path / 'bag' / 'bag_0.mcap', 'rb') as f:
+        written = [(m.log_time, ch.topic) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert [ns for ns, _ in written] == sorted(ns for ns, _ in written)
+    assert len(written) == sum(map(len, rounds)) and orderer.late == 0

@@ -21,7 +21,12 @@ class Orderer:
     writes each message once (a reliable writer's arrive on both subscriptions), sorted by stamp.
 
     A subscription is active while it received something in the last HOLD s; the watermark is
-    the least of the active subscriptions' latest stamps. A message taken at least HOLD before
+    the least of the active subscriptions' latest stamps as they were when the round of takes
+    began (begin_round), not after it: the queues are taken one after another, and a topic taken
+    early in a round can still get an older message sent after its take but before a later
+    topic's (the plant sends a tick's encoder sample, then the one between ticks, 1 ms older;
+    judged by the stamps after the round, the newer one was written first in about half of the
+    recorded 2 s lockstep runs). The next round takes it. A message taken at least HOLD before
     the start of the last complete pass over the queues is written anyway (a stalled topic holds
     nothing up for longer; HARD_HOLD bounds the wait in any case). A message of a reliable writer taken on both subscriptions
     of a topic is written once (the second copy is dropped).
@@ -33,6 +38,7 @@ class Orderer:
         self.pending = []                   # (stamp, n, topic name, raw, key, arrival)
         self.n = 0
         self.latest = {}                    # subscription -> (latest stamp, arrival time)
+        self.round_start = {}               # subscription -> its latest stamp when this round began
         self.seen: dict[tuple, float] = {}  # keys of messages written -> when
         self.last_written = None
         self.late = 0                       # written with a stamp before one already written
@@ -53,7 +59,16 @@ class Orderer:
         self._last_time = max(self._last_time, t)
         return t
 
+    def begin_round(self) -> None:
+        """A round of takes (every queue once) begins: what the watermark may vouch for is fixed."""
+        self.round_start = {sub: latest for sub, (latest, _) in self.latest.items()}
+
     def add(self, sub: int, topic: str, raw: bytes, info: dict, now: float) -> None:
+        if topic not in self.writer.topics:
+            # The topic's channel (with its publishers' QoS) at its first message taken, while its
+            # writer is surely there: released a round later, the last messages of a run were
+            # written after their writers had gone, with no QoS to record.
+            self.writer.topic(topic, self.msgtypes[topic], self.publishers(topic, 0.5))
         stamp = self._bag_time(stamp_ns(raw))
         key = ((topic, info.get('source_timestamp'), info.get('publication_sequence_number'), raw)
                if topic in self.dedup_topics else None)
@@ -69,7 +84,7 @@ class Orderer:
         if final:
             cut = len(self.pending)
         else:
-            active = [s for s, t in self.latest.values() if now - t < HOLD]
+            active = [self.round_start.get(sub, -math.inf) for sub, (_, t) in self.latest.items() if now - t < HOLD]
             watermark = min(active) if active else math.inf
             # Waited HOLD since it was taken, and the queues have been emptied since: the other
             # topics have nothing older on the way (a recorder behind its queues waits).
@@ -90,9 +105,7 @@ class Orderer:
                     self.duplicates += 1
                     continue
                 self.seen[key] = now
-            t = topics.get(topic)
-            if t is None:
-                t = w.topic(topic, self.msgtypes[topic], self.publishers(topic, 0.5))
+            t = topics[topic]
             if last is not None and stamp < last:
                 self.late += 1
             else:

@@ -164,6 +164,7 @@ class Recorder:
     def take_all(self) -> int:
         taken = 0
         orderer = self.orderer
+        orderer.begin_round()
         for index, (sub, cls, name, reliable) in enumerate(self.subs):
             now = time.monotonic()
             with sub.handle:
