@@ -39,6 +39,7 @@ class Orderer:
         self.n = 0
         self.latest = {}                    # subscription -> (latest stamp, arrival time)
         self.round_start = {}               # subscription -> its latest stamp when this round began
+        self.first_qos = {}                 # topic -> its publishers' QoS when its first message was taken
         self.seen: dict[tuple, float] = {}  # keys of messages written -> when
         self.last_written = None
         self.late = 0                       # written with a stamp before one already written
@@ -64,11 +65,12 @@ class Orderer:
         self.round_start = {sub: latest for sub, (latest, _) in self.latest.items()}
 
     def add(self, sub: int, topic: str, raw: bytes, info: dict, now: float) -> None:
-        if topic not in self.writer.topics:
-            # The topic's channel (with its publishers' QoS) at its first message taken, while its
-            # writer is surely there: released a round later, the last messages of a run were
-            # written after their writers had gone, with no QoS to record.
-            self.writer.topic(topic, self.msgtypes[topic], self.publishers(topic, 0.5))
+        if topic not in self.writer.topics and topic not in self.first_qos:
+            # The publishers' QoS at the topic's first message taken, while its writer is surely
+            # there: released a round later, the last messages of a run were written after their
+            # writers had gone, with no QoS to record. (The channel itself is registered when its
+            # first message is written, so that its record is in that message's chunk.)
+            self.first_qos[topic] = self.publishers(topic, 0.5)
         stamp = self._bag_time(stamp_ns(raw))
         key = ((topic, info.get('source_timestamp'), info.get('publication_sequence_number'), raw)
                if topic in self.dedup_topics else None)
@@ -105,7 +107,9 @@ class Orderer:
                     self.duplicates += 1
                     continue
                 self.seen[key] = now
-            t = topics[topic]
+            t = topics.get(topic)
+            if t is None:
+                t = w.topic(topic, self.msgtypes[topic], self.first_qos.pop(topic, None) or self.publishers(topic, 0.5))
             if last is not None and stamp < last:
                 self.late += 1
             else:
