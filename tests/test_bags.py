@@ -349,3 +349,34 @@ def test_an_older_encoder_sample_sent_during_a_round_of_takes_is_written_in_stam
         written = [(m.log_time, ch.topic) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
     assert [ns for ns, _ in written] == sorted(ns for ns, _ in written)
     assert len(written) == sum(map(len, rounds)) and orderer.late == 0
+
+
+@pytest.mark.parametrize('closed', [True, False])
+def test_a_channel_registered_in_a_chunk_without_its_messages_is_found(tmp_path, closed):
+    """A writer may register a channel in a chunk that holds none of its messages (rosbag2's MCAP
+    plugin registers a topic when it is created; the recorder did so for one version of this
+    change). flexcart's reader walks a chunk's records only for channels it has not met, so such a
+    channel's messages were counted under no topic. Built here with the mcap library: channel /b's
+    record sits in a chunk of /a's messages; its messages come in the next chunk. Read back from
+    the summary when the file is closed, else from the chunks' records."""
+    from mcap.writer import CompressionType, Writer
+    from flexcart_tools import mcapio
+    path = tmp_path / 'late_channel.mcap'
+    with open(path, 'wb') as f:
+        w = Writer(f, chunk_size=256, compression=CompressionType.NONE)
+        w.start(profile='ros2', library='test')
+        schema = w.register_schema('std_msgs/msg/String', 'ros2msg', b'string data')
+        a = w.register_channel('/a', 'cdr', schema)
+        w.add_message(a, log_time=1, data=b'a' * 300, publish_time=1)        # chunk 1: /a's record, its message
+        b = w.register_channel('/b', 'cdr', schema)
+        w.add_message(a, log_time=2, data=b'a' * 300, publish_time=2)        # chunk 2: /b's record, no /b message
+        for t in (3, 4, 5):
+            w.add_message(b, log_time=t, data=b'b' * 300, publish_time=t)    # chunks 3-5: /b's messages
+        w.add_message(a, log_time=6, data=b'a' * 300, publish_time=6)
+        if closed:
+            w.finish()
+        else:
+            f.flush()                  # a writer killed here: complete chunks, no summary
+    scanned = mcapio.scan(path)
+    topics = {ch.topic: scanned.count(cid) for cid, ch in scanned.channels.items()}
+    assert topics == {'/a': 3, '/b': 3} if closed else topics['/b'] == 3

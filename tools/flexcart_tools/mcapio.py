@@ -139,6 +139,7 @@ def scan(path) -> McapScan:
     s = McapScan(path, np.frombuffer(mm, dtype=np.uint8), size=size)
     pos = 8
     chunk = None                 # (records start, records end, channel ids indexed)
+    chunks = []                  # every chunk's (records start, records end, compression)
     while pos + 9 <= size:
         op = b[pos]
         length = struct.unpack_from('<Q', b, pos + 1)[0]
@@ -164,6 +165,7 @@ def scan(path) -> McapScan:
             if comp:
                 s.compressed = True
             chunk = [start, start + rec_len, set(), comp]
+            chunks.append((start, start + rec_len, comp))
             s.chunks += 1
         elif op == OP_MESSAGE_INDEX and chunk is not None:
             cid = struct.unpack_from('<H', b, body)[0]
@@ -189,9 +191,48 @@ def scan(path) -> McapScan:
         s.data_end = pos
     if chunk is not None:
         _finish_chunk(s, chunk, last=True)
+    if any(cid not in s.channels for cid in s.offsets):
+        _find_channels(s, chunks)
     if s.compressed:
         _read_compressed(s)
     return s
+
+
+def _records(b, pos: int, end: int):
+    """(opcode, body offset) of each whole record in b[pos:end]."""
+    while pos + 9 <= end:
+        length = struct.unpack_from('<Q', b, pos + 1)[0]
+        if pos + 9 + length > end:
+            return
+        yield b[pos], pos + 9
+        pos += 9 + length
+
+
+def _find_channels(s: McapScan, chunks) -> None:
+    """Channels whose messages were found but whose records were not: a writer may register a
+    channel in a chunk that holds none of its messages (rosbag2 registers a topic when it is
+    created). From the summary section when the file has one, else from every chunk's records."""
+    raw = memoryview(s.buf)
+    if s.complete:
+        for op, body in _records(raw, s.data_end, s.size):
+            if op == OP_FOOTER:
+                break
+            if op == OP_SCHEMA:
+                sc = _parse_schema(raw, body)
+                s.schemas.setdefault(sc.id, sc)
+            elif op == OP_CHANNEL:
+                ch = _parse_channel(raw, body)
+                s.channels.setdefault(ch.id, ch)
+    for start, end, comp in chunks:
+        if comp or all(cid in s.channels for cid in s.offsets):
+            continue
+        for op, body in _records(raw, start, end):
+            if op == OP_SCHEMA:
+                sc = _parse_schema(raw, body)
+                s.schemas.setdefault(sc.id, sc)
+            elif op == OP_CHANNEL:
+                ch = _parse_channel(raw, body)
+                s.channels.setdefault(ch.id, ch)
 
 
 def _finish_chunk(s: McapScan, chunk, last: bool = False) -> None:
