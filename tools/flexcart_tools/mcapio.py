@@ -214,25 +214,24 @@ def _find_channels(s: McapScan, chunks) -> None:
     created). From the summary section when the file has one, else from every chunk's records."""
     raw = memoryview(s.buf)
     if s.complete:
-        for op, body in _records(raw, s.data_end, s.size):
-            if op == OP_FOOTER:
-                break
-            if op == OP_SCHEMA:
-                sc = _parse_schema(raw, body)
-                s.schemas.setdefault(sc.id, sc)
-            elif op == OP_CHANNEL:
-                ch = _parse_channel(raw, body)
-                s.channels.setdefault(ch.id, ch)
+        _definitions(s, raw, s.data_end, s.size)
     for start, end, comp in chunks:
         if comp or all(cid in s.channels for cid in s.offsets):
             continue
-        for op, body in _records(raw, start, end):
-            if op == OP_SCHEMA:
-                sc = _parse_schema(raw, body)
-                s.schemas.setdefault(sc.id, sc)
-            elif op == OP_CHANNEL:
-                ch = _parse_channel(raw, body)
-                s.channels.setdefault(ch.id, ch)
+        _definitions(s, raw, start, end)
+
+
+def _definitions(s: McapScan, raw, pos: int, end: int) -> None:
+    """The schema and channel records in raw[pos:end] not known yet (up to a footer)."""
+    for op, body in _records(raw, pos, end):
+        if op == OP_FOOTER:
+            return
+        if op == OP_SCHEMA:
+            sc = _parse_schema(raw, body)
+            s.schemas.setdefault(sc.id, sc)
+        elif op == OP_CHANNEL:
+            ch = _parse_channel(raw, body)
+            s.channels.setdefault(ch.id, ch)
 
 
 def _finish_chunk(s: McapScan, chunk, last: bool = False) -> None:
