@@ -63,11 +63,10 @@ class PlantStub:
         self.pub_enc = node.create_publisher(EncoderCounts, 'encoder', qos['data'])
         self.pub_state = node.create_publisher(PlantState, 'plant_state', qos['data'])
         self.pub_clock = node.create_publisher(Clock, '/clock', qos['data'])
-        # Through a lambda: the composed run replaces on_command.
-        self.sub = node.create_subscription(MotorCommand, 'motor_command',
-                                            lambda data: self.on_command(wire.read_motor_command(data, MotorCommand)),
-                                            qos['command_reader'], raw=True)
         self.read = lambda data: wire.read_motor_command(data, MotorCommand)
+        # Through a lambda: the composed run replaces on_command.
+        self.sub = node.create_subscription(MotorCommand, 'motor_command', lambda data: self.on_command(self.read(data)),
+                                            qos['command_reader'], raw=True)
         self.enc_wire = wire.EncoderCountsWire(2, '/flexcart_plant#12345-0123abcd')
         self.state_wire = wire.PlantStateWire(2)
         self.clock = wire.clock

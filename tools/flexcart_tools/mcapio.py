@@ -244,13 +244,7 @@ def _finish_chunk(s: McapScan, chunk, last: bool = False) -> None:
     if comp or not (last or not indexed or any(c not in s.channels for c in indexed)):
         return
     raw = memoryview(s.buf)
-    p = start
-    while p + 9 <= end:
-        op = raw[p]
-        length = struct.unpack_from('<Q', raw, p + 1)[0]
-        body = p + 9
-        if body + length > end:
-            break
+    for op, body in _records(raw, start, end):
         if op == OP_SCHEMA:
             sc = _parse_schema(raw, body)
             s.schemas[sc.id] = sc
@@ -260,8 +254,7 @@ def _finish_chunk(s: McapScan, chunk, last: bool = False) -> None:
         elif op == OP_MESSAGE:
             cid = struct.unpack_from('<H', raw, body)[0]
             if cid not in indexed:
-                s.offsets.setdefault(cid, []).append(np.array([p], np.int64))
-        p = body + length
+                s.offsets.setdefault(cid, []).append(np.array([body - 9], np.int64))   # the record's start
 
 
 def _read_compressed(s: McapScan) -> None:
