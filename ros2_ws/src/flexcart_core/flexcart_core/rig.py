@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .matrix_exponential import expm
 from .model import plant_matrices
 from .params import RigParams
 from .quantizers import clip_code, dac_lsb, dac_unclipped_code, encoder_count, volts_from_code
@@ -79,15 +80,13 @@ def _constrained_matrices(params: RigParams, held: frozenset) -> tuple[np.ndarra
 def zoh_discretize(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold (Ad, Bd) over h seconds via expm of [[A, B], [0, 0]] h.
 
-    scipy.linalg is imported here, on first use, not with the module: it is half of the plant
-    node's imports (~0.2 s), and imported once the node exists its import overlaps the node's
-    discovery instead of delaying it (the plant was the last node of a graph to be discovered)."""
-    import scipy.linalg
+    The exponential is flexcart_core.matrix_exponential's, not scipy.linalg's: scipy.linalg's
+    import (~0.2 s) was on the plant node's path to its first sample."""
     n, m = B.shape
     M = np.zeros((n + m, n + m))
     M[:n, :n] = A
     M[:n, n:] = B
-    E = scipy.linalg.expm(M * h)
+    E = expm(M * h)
     return E[:n, :n].copy(), E[:n, n:].copy()
 
 

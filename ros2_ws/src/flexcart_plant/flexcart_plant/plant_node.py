@@ -95,9 +95,9 @@ class PlantNode(Node):
         except ParamsError as exc:
             raise NodeConfigError(str(exc)) from None
 
-        # The topics first, then the rig: its first use imports scipy.linalg (~0.2 s, see
-        # flexcart_core.rig.zoh_discretize), and with the endpoints already announced that import
-        # overlaps their discovery by the recorder and the controller.
+        # The topics first, then the rig: with the endpoints already announced, the rig's set-up
+        # (its exact step, flexcart_core.rig.zoh_discretize) overlaps their discovery by the
+        # recorder and the controller.
         self._create_endpoints()
 
         p = self.rig_params
