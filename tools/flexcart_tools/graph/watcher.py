@@ -146,8 +146,9 @@ def main(argv=None) -> int:
         signal.signal(signum, lambda s, f: stop.append(s))
     # The launcher starts the watcher with both blocked (processes.popen_holding_stop_signals):
     # a stop during the imports waits until here, then ends it cleanly.
-    from flexcart_runtime.node_entry import stop_with_launcher
+    from flexcart_runtime.node_entry import stop_with_launcher, without_code_generator
     stop_with_launcher()
+    without_code_generator()       # before follow() loads rclpy: see node_entry
     signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT, signal.SIGTERM))
     parser = argparse.ArgumentParser(prog='python -m flexcart_tools.graph.watcher', description=__doc__.splitlines()[0])
     parser.add_argument('--namespace', default='', help='namespace of the rig')

@@ -415,7 +415,8 @@ def exit_main() -> None:
     """The recorder's process: main(), then exit without the interpreter's finalization (the bag
     is closed by then; tearing rclpy and numpy down cost ~0.14 s of every recorder's stop, time
     the launcher waits for), as the node executables end."""
-    from flexcart_runtime.node_entry import exit_now
+    from flexcart_runtime.node_entry import exit_now, without_code_generator
+    without_code_generator()       # before rclpy loads (run() imports it): see node_entry
     exit_now(main())
 
 

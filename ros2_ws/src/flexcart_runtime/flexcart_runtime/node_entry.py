@@ -59,6 +59,19 @@ def exit_now(code) -> None:
     os._exit(int(code or 0))
 
 
+# rosidl_generator_py's package imports its Python code generator whenever it can (for build
+# tools), and every message's type support goes through that package: rosidl_parser, lark and
+# empy, ~60 ms of each node process's start-up (python -X importtime), code a node never runs.
+CODE_GENERATOR = 'rosidl_generator_py.generate_py_impl'
+
+
+def without_code_generator() -> None:
+    """Mark the generator's module absent before rclpy loads: upstream's package imports it in a
+    try/except ImportError (its runtime-only case), and a None in sys.modules makes that import
+    raise ModuleNotFoundError at once. Type support (import_type_support) is untouched."""
+    sys.modules.setdefault(CODE_GENERATOR, None)
+
+
 LAUNCHER_PID = 'FLEXCART_LAUNCHER_PID'   # this process's pid, in its children's environment
 PR_SET_PDEATHSIG = 1                     # linux/prctl.h
 
@@ -93,6 +106,7 @@ def run(module: str, args=None) -> int:
         signal.signal(signum, _exit_at_once)
     stop_with_launcher()
     signal.pthread_sigmask(signal.SIG_UNBLOCK, HANDLED)   # a signal held by the launcher lands here
+    without_code_generator()
     node_module = importlib.import_module(module)
     record_signals()
     exit_now(node_module.main(args))
