@@ -1,8 +1,8 @@
 """flexcart_core.matrix_exponential: e^A for the rig's exact step, without scipy.
 
 Expectations: closed forms (rotation, Jordan block, nilpotent, diagonal) and scipy.linalg.expm
-on the rig's own augmented ZOH matrices; and that the plant's path to its first sample no longer
-imports scipy (the reason the module exists)."""
+on the rig's own augmented ZOH matrices; and that the plant node, stepping and meeting an end
+stop, no longer imports scipy (the reason for this module and for root_finding)."""
 import math
 import subprocess
 import sys
@@ -81,20 +81,21 @@ def test_bad_matrix_is_refused(bad, why):
         expm(bad)
 
 
-def test_plant_node_reaches_its_first_step_without_importing_scipy():
-    # scipy.linalg's import (~0.2 s) was on the plant's path to sample 0; the end-stop solver
-    # (scipy.optimize) is imported only when a cart reaches a stop, or beside realtime start-up.
+def test_plant_node_steps_and_meets_an_end_stop_without_importing_scipy():
+    # scipy.linalg's import (~0.2 s) was on the plant's path to sample 0, and scipy.optimize's
+    # (~0.45 s, the end-stop root finder) on a realtime plant's; neither is needed now.
     code = ('import sys, rclpy\n'
             'from flexcart_plant.plant_node import PlantNode\n'
             'rclpy.init()\n'
             'node = PlantNode()\n'
-            'node.rig.step(1.0)\n'
-            'print(sorted(m for m in sys.modules if m == "scipy" or m.startswith("scipy.")))\n'
+            'for _ in range(1500):\n'
+            '    node.rig.step(6.0)\n'
+            'print(sorted(node.rig.held_carts), sorted(m for m in sys.modules if m == "scipy" or m.startswith("scipy.")))\n'
             'node.destroy_node()\n'
             'rclpy.shutdown()\n')
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.strip().splitlines()[-1] == '[]'
+    assert out.stdout.strip().splitlines()[-1] == '[0, 1] []'     # both carts held at the stop
 
 
 def test_zero_rows_give_identity_rows_to_the_bit():

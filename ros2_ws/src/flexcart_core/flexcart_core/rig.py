@@ -18,7 +18,7 @@ its degree of freedom is removed: its position is a constant, its velocity 0 (th
 position and velocity are zeroed in A, which keeps the rest of the chain exact). When cart 0 is
 held the motor shaft is stopped: no back-EMF, but the armature current still follows
 La i' = va - Ra i. A stop crossing or a release (the held cart's unconstrained acceleration
-turning away from the stop) inside a step is located by root finding (brentq) on the exact
+turning away from the stop) inside a step is located by root finding (Brent's method) on the exact
 solution, the step is split there and the remainder integrated with the new set of held carts.
 Limitation: only the sign at the end of each (sub)step is checked, so a cart that crosses a
 stop and comes back within one step (1 ms) would be missed; at the rig's speeds (< 1 m/s, a
@@ -38,8 +38,9 @@ from .matrix_exponential import expm
 from .model import plant_matrices
 from .params import RigParams
 from .quantizers import clip_code, dac_lsb, dac_unclipped_code, encoder_count, volts_from_code
+from .root_finding import brent_root
 
-# Bisection/brentq tolerance on the event time inside a step (s).
+# Tolerance of the root finder (root_finding.brent_root) on the event time inside a step (s).
 _EVENT_TIME_TOL = 1e-13
 # At most this many events (stop hits / releases) are resolved within one plant step; more
 # than that means chattering at a stop, and the rest of the step is integrated as is.
@@ -49,14 +50,6 @@ _MAX_EVENTS_PER_STEP = 8
 # ---------------------------------------------------------------------------------------------
 # Exact discretization (cached)
 # ---------------------------------------------------------------------------------------------
-
-def event_root_finder():
-    """scipy.optimize.brentq, imported on first use: the import costs ~0.2 s (a third of the
-    plant node's start-up) and only a cart meeting an end stop needs it. The plant node calls
-    this in a thread of its own at start-up, so the first contact never stalls a realtime sample."""
-    import scipy.optimize
-    return scipy.optimize.brentq
-
 
 @functools.lru_cache(maxsize=64)
 def _constrained_matrices(params: RigParams, held: frozenset) -> tuple[np.ndarray, np.ndarray]:
@@ -322,7 +315,7 @@ class Rig:
                 if g0 >= 0.0:
                     t_event = 0.0
                 else:
-                    t_event = event_root_finder()(g, 0.0, remaining, xtol=_EVENT_TIME_TOL)
+                    t_event = brent_root(g, 0.0, remaining, _EVENT_TIME_TOL)
                 if t_event < first_time or first is None:
                     first_time, first = t_event, (kind, k, side)
             kind, k, side = first

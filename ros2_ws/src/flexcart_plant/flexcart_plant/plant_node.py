@@ -40,7 +40,6 @@ import collections
 import math
 import os
 import sys
-import threading
 import time
 import uuid
 
@@ -66,7 +65,7 @@ from .command_checks import implausible_command
 from .parameters import declare_plant_parameters
 from flexcart_core.params import ParamsError
 from flexcart_runtime.ratelog import RateLimitedLog
-from flexcart_core.rig import Rig, event_root_finder
+from flexcart_core.rig import Rig
 
 # Realtime: reliable keep-last DATA_DEPTH; lockstep: keep-all (flexcart_runtime.data_qos).
 DATA_DEPTH = 1000
@@ -115,17 +114,6 @@ class PlantNode(Node):
         # The sample's messages are published as their serialized images (wire.py: one struct
         # pack each, no message objects to fill and convert); the encoder's in _init_run_state.
         self._state_wire = wire.PlantStateWire(p.n_carts)
-        # The end-stop solver's import (scipy.optimize, 0.2-0.5 s). Realtime: beside discovery,
-        # and sample 0 waits for it (_start): the import holds the interpreter, and a stall of the
-        # first samples (measured: 90 ms, 94 samples skipped) would be the run's worst deadline
-        # miss. Lockstep has no deadline: the solver is imported when a cart first reaches an end
-        # stop (most runs never do), not on the way to sample 0 (there it was the critical path
-        # under load: the start gate open at 0.9 s, sample 0 at 1.5-2.6 s).
-        self.solver_import = None
-        if self.mode == 'realtime':
-            self.solver_import = threading.Thread(target=event_root_finder, name='import end-stop solver',
-                                                  daemon=True)
-            self.solver_import.start()
 
         self._init_run_state()
         self._step_ns = None               # realtime: system time of the sample being stepped
@@ -415,7 +403,7 @@ class PlantNode(Node):
 
     def _start(self, now: float) -> bool:
         """Publish sample 0 once every expected reader is matched; True when it did."""
-        if not self._ready() or (self.solver_import is not None and self.solver_import.is_alive()):
+        if not self._ready():
             return False
         self.started = True
         self.wall_start = now
