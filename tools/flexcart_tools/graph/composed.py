@@ -112,7 +112,7 @@ class ComposedRun(_GraphRun):
 
 def main() -> int:
     # Started with SIGINT/SIGTERM blocked (processes.popen_holding_stop_signals): node_entry takes
-    # them over, unblocks them, imports the graph (rclpy, numpy, scipy), then runs it.
+    # them over, unblocks them, imports the graph (rclpy, numpy), then runs it.
     from flexcart_runtime.node_entry import run
     return run('flexcart_tools.graph.composed_graph', sys.argv[1:])
 

@@ -123,7 +123,7 @@ def run_node(factory, prog: str, args=None) -> int:
         executor.add_node(node)
         apply_realtime_scheduling(node)
         # Everything the imports and the set-up made is kept for good: a full collection of it
-        # costs ~14 ms (50,000 objects: rclpy, numpy, scipy), a stall of 14 plant samples each
+        # cost ~14 ms (50,000 objects: rclpy, numpy, scipy then), a stall of 14 plant samples each
         # time the interpreter decides to run one; frozen, the collector scans only new objects.
         gc.collect()
         gc.freeze()
