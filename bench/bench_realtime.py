@@ -12,8 +12,10 @@ each quiet and with two busy-loop processes (`while True: pass`, one per core, n
 loading both cores for the whole run. From each bag (the first 2 s skipped): the achieved rates
 and their error against the nominal 1000 / 500 Hz, period jitter p99, the encoder-to-command age
 p50/p99/max (MotorCommand stamp minus the stamp of the sample it used), samples lost, and the
-deadline misses the nodes published on `diagnostics` (their totals). Medians over the repeats,
-and the ratio of each condition to `normal, quiet` measured in the same run.
+deadline misses the nodes published on `diagnostics` (their totals), and the run's start-up
+(run_graph's call to the plant's first sample) and shutdown (its last sample to every process
+gone). Medians over the repeats, and the ratio of each condition to `normal, quiet` measured in
+the same run.
 
     python bench/bench_realtime.py [--seconds 60] [--repeats 3] [--conditions normal fifo rt] [--no-load]
 """
@@ -69,6 +71,9 @@ def one_run(seconds: float, bag: Path, scheduling: str, loaded: bool) -> dict:
     if not r.ok:
         raise SystemExit(f'run failed: {r.failed}: {r.message}')
     out = figures(bag)
+    # Item 5's start-up holds for realtime too: run_graph's call to the plant's first sample.
+    out['start-up (s)'] = r.startup_time
+    out['shutdown (s)'] = r.shutdown_time
     out['load average (1 min)'] = os.getloadavg()[0]
     return out
 
