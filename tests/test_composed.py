@@ -234,3 +234,22 @@ def test_a_bad_plant_parameter_fails_naming_the_plant_and_the_parameter(tmp_path
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith('flexcart:')]
     assert len(lines) == 1 and 'controller failed' in lines[0] and 'tau' in lines[0], proc.stderr
     assert 'Traceback' not in proc.stderr
+
+
+def test_the_composed_driver_says_following_before_the_first_progress(ros_context):
+    # The launcher's wall time of a composed run starts at "following" and sim_wall_time at the
+    # first progress line; the driver looked for the plant's progress writer only every poll
+    # period, so a first sample soon after the gate was reported before "following" (a fresh
+    # clone's suite: sim_wall_time 0.5557 s > wall_time 0.5554 s).
+    from rclpy.task import Future
+    from flexcart_msgs.msg import PlantProgress
+    from flexcart_tools.graph.composed_graph import _Driver
+    said = []
+    driver = _Driver(lambda **event: said.append(event['event']), [], Future(), None, 0.02, '',
+                     context=ros_context)
+    try:
+        driver._on_progress(PlantProgress(sample=0, time=0.0, finished=False))
+        driver._on_progress(PlantProgress(sample=2, time=0.002, finished=False))
+    finally:
+        driver.destroy_node()
+    assert said == ['following', 'progress', 'progress']

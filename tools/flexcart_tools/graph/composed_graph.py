@@ -71,8 +71,9 @@ class _Driver(Node):
     """The composed process's own node: the recorder's poll timer, the stop flag, and what the
     launcher follows (plant_progress, recorder_status) as event lines."""
 
-    def __init__(self, say, stop, done: Future, recorder, poll_period: float, namespace: str):
-        super().__init__('flexcart_composed', namespace=namespace or None, start_parameter_services=False)
+    def __init__(self, say, stop, done: Future, recorder, poll_period: float, namespace: str, context=None):
+        super().__init__('flexcart_composed', namespace=namespace or None, start_parameter_services=False,
+                         context=context)
         self.say, self.stop, self.done, self.recorder = say, stop, done, recorder
         self.write_error = None
         self.following = False
@@ -83,6 +84,11 @@ class _Driver(Node):
         self.timer = self.create_timer(poll_period, self._on_timer, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _on_progress(self, m) -> None:
+        if not self.following:
+            # A progress message proves the match; the timer may not have looked yet, and the
+            # launcher times the run from "following" (composed.py): it must come first.
+            self.following = True
+            self.say(event='following')
         self.finished_seen = self.finished_seen or bool(m.finished)
         self.say(event='progress', sample=int(m.sample), time=float(m.time), finished=bool(m.finished))
 
