@@ -74,9 +74,13 @@ def test_the_launcher_follows_the_run_through_the_graph_not_the_node_logs(lockst
 def test_a_run_without_a_bag_is_followed_by_the_watcher_process(tmp_path):
     """No recorder to host the watch: the launcher's watcher starts beside the plant, follows it
     from before the gate to the last sample, and is gone with the rest."""
-    result = run_graph(KP, KD, STEP, 1.0, mode='lockstep', progress=False, log_dir=tmp_path / 'logs')
+    # 5 s, not 1 s: the watcher reports a node when the ROS graph lists it (the node's
+    # ros_discovery_info, which can come a few hundred ms after its endpoints matched), and the
+    # gate does not wait for that; a 1 s lockstep run (~0.2 s wall once the plant no longer
+    # imports scipy) ended before the watcher had listed the controller in 1 of 5 suites.
+    result = run_graph(KP, KD, STEP, 5.0, mode='lockstep', progress=False, log_dir=tmp_path / 'logs')
     assert result.ok, f'{result.failed}: {result.message}'
-    assert result.bag_path is None and result.sim_time == 1.0
+    assert result.bag_path is None and result.sim_time == 5.0
     events = result.startup_events
     for key in ('watcher: started', 'plant: in the graph', 'controller: in the graph'):
         assert key in events, sorted(events)
