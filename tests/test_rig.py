@@ -276,3 +276,27 @@ def test_release_inside_a_step_is_located_exactly(params):
     held_to_boundary = solve_ivp(f_held, (0, 0.001), start, method='Radau', rtol=1e-12, atol=1e-15)
     late = solve_ivp(f_free, (0.001, 0.005), held_to_boundary.y[:, -1], method='Radau', rtol=1e-12, atol=1e-15)
     assert abs(late.y[0, -1] - free.y[0, -1]) > 100 * 1e-10
+
+
+def test_plain_state_values_and_counts_are_the_state_and_encoders_of_each_sample(params):
+    # The plant node packs its messages from Rig.state_values() and Rig.counts (plain Python
+    # values, no arrays); they must be the same numbers, of the same types a message takes,
+    # as state() and encoder_counts(), also while a cart is held at a stop.
+    rig = Rig(params, dt=0.001, initial_position=0.3)
+    held_seen = released = False
+    for k in range(900):
+        rig.step(5.0 if k < 600 else -0.5)
+        s, v = rig.state(), rig.state_values()
+        assert v.position == s.position.tolist() and v.velocity == s.velocity.tolist()
+        assert (v.current, v.voltage, v.power, v.commanded_voltage) == (
+            s.current, s.voltage, s.power, s.commanded_voltage)
+        assert v.at_end_stop == s.at_end_stop.tolist()
+        assert all(type(x) is float for x in v.position + v.velocity + [v.current, v.voltage, v.power])
+        assert all(type(b) is bool for b in v.at_end_stop)
+        assert list(rig.counts) == rig.encoder_counts().tolist()
+        assert all(type(c) is int for c in rig.counts)
+        # Counts from the position, by hand: floor(d / res + 1/2), zero at the start position.
+        assert list(rig.counts) == [math.floor((x - 0.3) / RES + 0.5) for x in v.position]
+        held_seen |= all(v.at_end_stop)
+        released |= held_seen and not any(v.at_end_stop)
+    assert held_seen and released   # both carts reached the stop (5 V from 0.3 m) and left it (-0.5 V)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -120,6 +121,18 @@ class RigState:
     dac_code: int = 0
 
 
+class RigStateValues(NamedTuple):
+    """RigState's per-sample fields as plain Python values (lists of floats and bools): what a
+    node packs into a message every sample, without numpy arrays to build and convert back."""
+    position: list
+    velocity: list
+    current: float
+    voltage: float
+    power: float
+    commanded_voltage: float
+    at_end_stop: list
+
+
 class Rig:
     """The discrete rig: exact ZOH steps of the linear chain with D/A, saturation, end stops, encoders.
 
@@ -150,6 +163,7 @@ class Rig:
         if not np.all(np.isfinite(start)) or np.any(np.abs(start) > self.stop):
             raise ValueError(f'initial_position must lie within +-travel/2 = +-{self.stop} m, got {start.tolist()}')
         self.initial_position = start
+        self._start_list = start.tolist()    # the encoders' zero, in floats (read every step)
         self.encoder_noise = float(encoder_noise)
         self.dac_quantization = bool(dac_quantization)
         self.saturation = bool(saturation)
@@ -200,7 +214,12 @@ class Rig:
 
     def encoder_counts(self) -> np.ndarray:
         """Encoder counts of every cart at the current sample (int64 array, a copy)."""
-        return self._counts.copy()
+        return np.array(self._counts, dtype=np.int64)
+
+    @property
+    def counts(self) -> tuple:
+        """Encoder counts of every cart at the current sample (a tuple of ints)."""
+        return self._counts
 
     def state(self) -> RigState:
         x = self._x
@@ -211,6 +230,15 @@ class Rig:
                         commanded_voltage=self._commanded,
                         at_end_stop=np.array([k in self._held for k in range(n)]), dac_code=self._code)
 
+    def state_values(self) -> RigStateValues:
+        """The fields of state() as plain Python values (the plant node's path: every sample)."""
+        x = self._x.tolist()
+        n = self.n_carts
+        current = x[2 * n]
+        held = self._held
+        return RigStateValues(x[:n], x[n:2 * n], current, self._voltage, self._voltage * current,
+                              self._commanded, [k in held for k in range(n)])
+
     @property
     def held_carts(self) -> frozenset:
         """Indices of the carts held at an end stop."""
@@ -218,13 +246,13 @@ class Rig:
 
     # -- internals -----------------------------------------------------------------------------
 
-    def _read_encoders(self) -> np.ndarray:
-        # encoder_count per cart in plain floats (this runs every plant step).
+    def _read_encoders(self) -> tuple:
+        # encoder_count per cart in plain floats and ints (this runs every plant step).
         n = self.n_carts
         res, bits = self.params.encoder_resolution, self.params.encoder_bits
         noise = self._rng.normal(0.0, self.encoder_noise, n).tolist() if self.encoder_noise > 0 else (0.0,) * n
-        x, x0 = self._x[:n].tolist(), self.initial_position.tolist()     # floats at once, not one by one
-        return np.array([encoder_count(x[k] - x0[k], res, bits, noise[k]) for k in range(n)], dtype=np.int64)
+        x, x0 = self._x[:n].tolist(), self._start_list     # floats at once, not one by one
+        return tuple([encoder_count(x[k] - x0[k], res, bits, noise[k]) for k in range(n)])
 
     def state_vector(self) -> np.ndarray:
         """A copy of the state x = [positions (m), velocities (m/s), current (A)] of this sample."""

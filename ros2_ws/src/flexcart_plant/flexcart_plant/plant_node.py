@@ -310,11 +310,12 @@ class PlantNode(Node):
                 and self.pub_state.get_subscription_count() >= w - 1
                 and (self.pub_clock is None or self.pub_clock.get_subscription_count() >= w - 1))
 
-    def _sample_messages(self, *, controller_tick: bool):
-        """(PlantState, EncoderCounts or None) of the current sample, serialized."""
+    def _earlier_sample(self):
+        """A sample inside a controller tick: its EncoderCounts, serialized (or None), and what
+        its PlantState is packed from once the tick's encoder message is out (_publish_batch_end)."""
         stamp_ns = self._sample_stamp_ns()
-        enc = self._encoder_message(stamp_ns, controller_tick=controller_tick)
-        return self._state_message(stamp_ns), enc
+        enc = self._encoder_message(stamp_ns, controller_tick=False)
+        return enc, (self.rig.sample, stamp_ns, self.rig.state_values())
 
     def _sample_stamp_ns(self) -> int:
         if self.mode == 'lockstep':
@@ -323,20 +324,23 @@ class PlantNode(Node):
         # System time (use_sim_time is refused in realtime): what command stamps are judged by.
         return self._step_ns if self._step_ns is not None else time.time_ns()
 
-    def _state_message(self, stamp_ns: int) -> bytes:
-        """PlantState (ground truth) of the current sample, serialized (every field set)."""
-        s = self.rig.state()
-        if self.timed_out and self.command_stamp_ns is not None and s.sample > 0:
+    def _state_message(self, stamp_ns: int, sample: int | None = None, s=None) -> bytes:
+        """PlantState (ground truth), serialized (every field set): of the current sample, or of
+        `sample` with its Rig.state_values() `s` (an earlier sample of this controller tick: the
+        command, its stamp and the counters are the same for every sample of a tick)."""
+        if s is None:
+            sample, s = self.rig.sample, self.rig.state_values()
+        if self.timed_out and self.command_stamp_ns is not None and sample > 0:
             self.timed_out_samples += 1    # (not before the first command: nothing was late yet)
-        if self._applied_stamp_ns is None or s.sample == 0:
+        if self._applied_stamp_ns is None or sample == 0:
             command_sample, command_age = -1, math.nan
         else:
             command_sample = int(self._applied_sample)
             command_age = (stamp_ns - self._applied_stamp_ns) * 1e-9
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
         return self._state_wire.pack(
-            sec, nanosec, int(s.sample), s.position.tolist(), s.velocity.tolist(), float(s.current),
-            float(s.voltage), float(s.power), float(s.commanded_voltage), s.at_end_stop.tolist(),
+            sec, nanosec, sample, s.position, s.velocity, s.current, s.voltage, s.power,
+            s.commanded_voltage, s.at_end_stop,
             bool(self.timed_out), int(self.rejected), int(self.foreign), int(self.implausible),
             command_sample, command_age)
 
@@ -344,7 +348,7 @@ class PlantNode(Node):
         """EncoderCounts of the current sample, serialized; None when it is dropped
         (drop_probability); in lockstep a dropped controller-tick sample is still sent, as the
         handshake, with the counts the controller holds after a lost sample (the last it got)."""
-        self.counts_history.append(self.rig.encoder_counts().tolist())
+        self.counts_history.append(self.rig.counts)
         counts = self.counts_history[0]    # sample k - d (sample 0 while k < d)
         drop = self.drop_probability > 0 and self.drop_rng.random() < self.drop_probability
         if drop:
@@ -470,7 +474,7 @@ class PlantNode(Node):
             if last or tick:
                 self._publish_batch_end(batch, controller_tick=tick)
             else:
-                batch.append(self._sample_messages(controller_tick=False))
+                batch.append(self._earlier_sample())
             if last:
                 if tick:
                     # A last sample on a controller tick is answered like every other (the bag
@@ -486,10 +490,10 @@ class PlantNode(Node):
         self._report_progress()
 
     def _publish_batch_end(self, batch, *, controller_tick: bool) -> None:
-        """Publish a batch of samples (one controller tick; `batch`: its earlier samples' messages,
-        the current sample is its last), the controller's critical path first: the encoder
-        message it answers is built and sent before anything else, so the controller computes
-        while the plant builds this sample's PlantState and publishes the rest. (Every message
+        """Publish a batch of samples (one controller tick; `batch`: its earlier samples, from
+        _earlier_sample; the current sample is its last), the controller's critical path first:
+        the encoder message it answers is built and sent before anything else, so the controller
+        computes while the plant packs the tick's PlantStates and publishes the rest. (Every message
         has its sample index and stamp: the order carries nothing.) /clock once per batch, at its
         last sample: sim time in steps of the controller period, all a reader of /clock can act
         on (the plant is stepped by the handshake), half the messages of one per sample."""
@@ -497,10 +501,11 @@ class PlantNode(Node):
         enc = self._encoder_message(stamp_ns, controller_tick=controller_tick)
         if enc is not None:
             self.pub_encoder.publish(enc)
-        for _, earlier in batch[::-1]:
+        for earlier, _ in batch[::-1]:
             if earlier is not None:
                 self.pub_encoder.publish(earlier)
-        self._publish_states([st for st, _ in batch] + [self._state_message(stamp_ns)], stamp_ns)
+        self._publish_states([self._state_message(t, k, v) for _, (k, t, v) in batch]
+                             + [self._state_message(stamp_ns)], stamp_ns)
 
     # ---------------------------------------------------------------- realtime
     def _on_realtime_tick(self) -> None:
