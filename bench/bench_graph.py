@@ -284,7 +284,7 @@ def compute_cost(ticks: int = 5000) -> float:
     pd = DiscretePD(KP, KD)
     t0 = time.perf_counter()
     for _ in range(ticks):
-        u = pd.update(STEP, rig.encoder_counts()[-1] * 2.275e-5)
+        u = pd.update(STEP, rig.counts[-1] * 2.275e-5)
         rig.step(u)
         rig.step(u)
     return (time.perf_counter() - t0) / ticks
@@ -305,7 +305,9 @@ def plant_side_costs(n: int = 3000) -> dict:
         out['rig step'] = (time.perf_counter() - t0) / n
         t0 = time.perf_counter()
         for _ in range(n):
-            st, enc = node._sample_messages(controller_tick=True)
+            stamp_ns = node._sample_stamp_ns()
+            enc = node._encoder_message(stamp_ns, controller_tick=True)
+            st = node._state_message(stamp_ns)
         out['build messages'] = (time.perf_counter() - t0) / n
         t0 = time.perf_counter()
         for _ in range(n):

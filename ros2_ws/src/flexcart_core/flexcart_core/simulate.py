@@ -375,7 +375,7 @@ class _RigTrace:
             self.stops[k] = [i in held for i in range(n)]
         else:
             self.stops[k] = self._no_stop
-        self.counts[k] = rig.encoder_counts()
+        self.counts[k] = rig.counts
         self.codes[k] = code
 
 
