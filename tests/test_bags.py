@@ -380,3 +380,41 @@ def test_a_channel_registered_in_a_chunk_without_its_messages_is_found(tmp_path,
     scanned = mcapio.scan(path)
     topics = {ch.topic: scanned.count(cid) for cid, ch in scanned.channels.items()}
     assert topics == {'/a': 3, '/b': 3} if closed else topics['/b'] == 3
+
+
+def test_the_orderer_writes_up_to_the_watermark_inclusive_and_equal_stamps_in_arrival_order():
+    """The ordering stage sorts what it holds by (stamp, arrival) and writes every message whose
+    stamp is at most the watermark (the least of the subscriptions' latest stamps when the round
+    began). Hand-made: /a brings 5 and 7 ms, /b brings 7 ms twice, then 5 and 9 ms; the
+    watermark is then min(7, 9) = 7 ms, so everything but /b's 9 ms is written, 5 ms before 7 ms,
+    and messages of one stamp in the order they were taken."""
+    import struct
+    from flexcart_recorder.ordering import Orderer
+
+    class Topic:
+        def __init__(self, name):
+            self.name = name
+
+    class Writer:
+        def __init__(self):
+            self.topics = {n: Topic(n) for n in ('/a', '/b')}
+            self.written = []
+
+        def write_many(self, items):
+            self.written += [raw[12:].decode() for _, _, raw in items]
+
+    def raw(ms, tag):      # CDR little endian: encapsulation, stamp (sec, nanosec), then a payload
+        return b'\x00\x01\x00\x00' + struct.pack('<iI', 0, ms * 10**6) + tag.encode()
+
+    writer = Writer()
+    orderer = Orderer(writer, lambda topic, wait=0.0: {})
+    orderer.begin_round()
+    for sub, topic, ms, tag in [(0, '/a', 5, 'a5'), (0, '/a', 7, 'a7'), (1, '/b', 7, 'b7 first'),
+                                (1, '/b', 7, 'b7 second'), (1, '/b', 5, 'b5'), (1, '/b', 9, 'b9')]:
+        orderer.add(sub, topic, raw(ms, tag), {}, 100.0)
+    orderer.caught_up = 100.0
+    orderer.begin_round()
+    assert orderer.release(100.01) == 5
+    assert writer.written == ['a5', 'b5', 'a7', 'b7 first', 'b7 second']
+    assert orderer.release(100.01, final=True) == 1
+    assert writer.written[-1] == 'b9' and orderer.late == 0

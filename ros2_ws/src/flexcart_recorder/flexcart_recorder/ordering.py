@@ -7,6 +7,7 @@ passed their stamp (at most `HOLD` s) and writes them sorted.
 """
 from __future__ import annotations
 
+import bisect
 import math
 
 from .msgdefs import stamp_ns
@@ -82,7 +83,9 @@ class Orderer:
     def release(self, now: float, final: bool = False) -> int:
         if not self.pending:
             return 0
-        self.pending.sort(key=lambda p: (p[0], p[1]))
+        # By (stamp, n): n is unique, so the tuples themselves sort in that order, compared in C
+        # (a key function was ~65 % of a release: called for every held message, ~5 per written).
+        self.pending.sort()
         if final:
             cut = len(self.pending)
         else:
@@ -93,9 +96,7 @@ class Orderer:
             horizon = max(min(now, self.caught_up) - HOLD, now - HARD_HOLD)
             old = [p[0] for p in self.pending if p[5] <= horizon]
             limit = max([watermark] + old) if old else watermark
-            cut = 0
-            while cut < len(self.pending) and self.pending[cut][0] <= limit:
-                cut += 1
+            cut = bisect.bisect_right(self.pending, (limit, math.inf))   # every stamp <= limit
         out, self.pending = self.pending[:cut], self.pending[cut:]
         w = self.writer
         batch = []
