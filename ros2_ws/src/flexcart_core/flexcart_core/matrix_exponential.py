@@ -9,7 +9,8 @@ plant node ~0.2 s before its first sample (scipy 1.17's array-API layer clones t
 namespace at import, which imports numpy.testing, numpy.f2py and numpy.ma), and that import was
 on the graph's start-up path. The rig's matrices are small (2 n_carts + 2 rows) and their exact
 step is computed once per configuration, so a dense [13/13] approximant costs nothing, and it
-agrees with scipy's expm to ~1e-15 of the largest element over the rig's steps (tests/test_rig.py).
+agrees with scipy's expm to within 1e-13 of the largest element over the rig's steps
+(tests/test_matrix_exponential.py).
 """
 from __future__ import annotations
 

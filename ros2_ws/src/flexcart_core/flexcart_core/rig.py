@@ -222,13 +222,11 @@ class Rig:
         return self._counts
 
     def state(self) -> RigState:
-        x = self._x
-        n = self.n_carts
-        current = float(x[2 * n])
-        return RigState(sample=self.sample, time=self.time, position=x[:n].copy(), velocity=x[n:2 * n].copy(),
-                        current=current, voltage=self._voltage, power=self._voltage * current,
-                        commanded_voltage=self._commanded,
-                        at_end_stop=np.array([k in self._held for k in range(n)]), dac_code=self._code)
+        v = self.state_values()
+        return RigState(sample=self.sample, time=self.time, position=np.array(v.position),
+                        velocity=np.array(v.velocity), current=v.current, voltage=v.voltage, power=v.power,
+                        commanded_voltage=v.commanded_voltage, at_end_stop=np.array(v.at_end_stop),
+                        dac_code=self._code)
 
     def state_values(self) -> RigStateValues:
         """The fields of state() as plain Python values (the plant node's path: every sample)."""
