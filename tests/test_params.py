@@ -98,6 +98,17 @@ def test_wrong_list_lengths_are_refused(tmp_path, shipped, key, value, words):
     expect_one_line_error(tmp_path, data, *words)
 
 
+def test_a_parameters_file_cannot_run_code(tmp_path):
+    """The file is untrusted input: a YAML tag that would build a Python object (and call
+    os.system on load with an unsafe loader) is refused with the one-line error, never run."""
+    marker = tmp_path / 'ran'
+    bad = tmp_path / 'tagged.yaml'
+    bad.write_text(f"masses: !!python/object/apply:os.system ['touch {marker}']\n")
+    with pytest.raises(ParamsError, match='not valid YAML'):
+        load_params(bad)
+    assert not marker.exists()
+
+
 def test_file_problems_are_one_line(tmp_path):
     with pytest.raises(ParamsError, match='does not exist'):
         load_params(tmp_path / 'absent.yaml')

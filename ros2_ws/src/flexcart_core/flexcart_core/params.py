@@ -157,7 +157,9 @@ def load_params(path: str | os.PathLike | None = None, n_carts: int | None = Non
     except OSError as exc:
         raise ParamsError(f'parameters file {path} cannot be read: {exc.strerror}') from None
     try:
-        data = yaml.safe_load(text)
+        # libyaml's loader when PyYAML has it (the PyPI wheels do): the same documents and errors,
+        # ~10x faster to parse (every node parses this file at start-up).
+        data = yaml.load(text, Loader=getattr(yaml, 'CSafeLoader', yaml.SafeLoader))
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
         where = f' at line {mark.line + 1}' if mark is not None else ''
