@@ -1,6 +1,7 @@
 """The set-up is real: custom messages import and cross a real rclpy publisher/subscriber pair,
 and the node executables are installed where `ros2 run` looks for them."""
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -123,6 +124,33 @@ def test_every_requirement_is_pinned_and_agrees_with_the_constraints():
     assert 'ros-jazzy-rclpy' in reqs and 'ros-jazzy-common-interfaces' in reqs
     for name, version in reqs.items():
         assert cons.get(name) == version, name
+
+
+def test_the_readme_says_why_each_requirement_is_there_with_its_pinned_version():
+    readme = (ROOT / 'README.md').read_text()
+    section = readme.split('### Dependencies, and why each is there', 1)[1].split('\n## ', 1)[0]
+    # A row's first cell names packages as `name` or a family as `prefix-*`, each followed by its
+    # version; its second cell says why they are there.
+    named = {}
+    for line in section.splitlines():
+        if line.startswith('| `'):
+            cell = line.split(' | ')[0]
+            waiting = []        # names before the next version ("`dask`, `distributed` 2026.11.0")
+            for name, version in re.findall(r'`([^`]+)`|(?<![\w.-])([0-9]+(?:\.[0-9]+)+)', cell):
+                if name:
+                    waiting.append(name.lower())
+                else:
+                    for n in waiting:
+                        named[n] = version
+                    waiting = []
+    for name, version in _pins(ROOT / 'requirements' / 'requirements.txt').items():
+        if name in named:
+            found = named[name]
+        else:
+            family = [p for p in named if p.endswith('-*') and name.startswith(p[:-1])]
+            assert family, f'README: no row says why {name} is there'
+            found = named[family[0]]
+        assert found == version, f'README: {name} is pinned to {version}, the README says {found}'
 
 
 def test_another_checkouts_flexcart_env_in_the_shell_is_replaced_not_mixed_in(tmp_path):
