@@ -193,3 +193,22 @@ def test_library_use_without_the_fixture_single_threaded_executor_gives_the_same
             rig.close()
     a, b = runs
     assert np.array_equal(a.positions, b.positions) and np.array_equal(a.commands, b.commands)
+
+
+def test_the_readme_example_passes_as_printed_from_a_directory_of_its_own(tmp_path):
+    """The README's complete example test, copied out of the README as a user would, run by a
+    pytest of its own in a folder outside the project (no conftest, no pytest.ini): the fixture
+    comes from the installed plugin's entry point alone."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+    readme = (Path(__file__).resolve().parents[1] / 'README.md').read_text()
+    section = readme.split('## Testing your own controller with pytest', 1)[1].split('\n## ', 1)[0]
+    blocks = re.findall(r'```python\n(.*?)```', section, re.S)
+    assert len(blocks) == 1, 'the section shows one complete test'
+    (tmp_path / 'test_my_controller.py').write_text(blocks[0])
+    out = subprocess.run([sys.executable, '-m', 'pytest', '-q', '-p', 'no:cacheprovider', 'test_my_controller.py'],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
+    assert re.search(r'\b1 passed\b', out.stdout), out.stdout[-2000:]
