@@ -1,7 +1,8 @@
-"""The README's *Parameters* sections say what the nodes declare: every parameter of the plant and
-of the PD controller is named there, and every default the README gives in its `name` (unit,
-value) form is the node's default. The nodes' parameters are read from nodes created here; the
-README is read as text."""
+"""The README's reference sections say what the code declares. *Parameters*: every parameter of
+the plant and of the PD controller is named there, every default the README gives in its `name`
+(unit, value) form is the node's default, the rig table is the shipped rig.yaml. *Topics and
+messages*: every field of the project's messages, with its type. The nodes' parameters are read
+from nodes created here, the messages from their .msg files; the README is read as text."""
 import ast
 import math
 import re
@@ -84,3 +85,22 @@ def test_the_rig_table_gives_the_shipped_rig_yaml(declared):
             assert shown == pytest.approx(actual, rel=1e-12), f'README: {key} = {value}, rig.yaml: {actual!r}'
             checked.add(key)
     assert len(checked) >= 20, sorted(checked)
+
+
+MSG_DIR = Path(__file__).resolve().parents[1] / 'ros2_ws' / 'src' / 'flexcart_msgs' / 'msg'
+
+
+@pytest.mark.parametrize('message', ['EncoderCounts', 'MotorCommand', 'PlantState'])
+def test_the_readme_names_every_field_of_the_message_with_its_type(message):
+    """*Topics and messages*: the message's bullet names each field of its .msg file, and a type
+    written beside a name (`int32[] counts`) is the field's type."""
+    text = README.read_text().split('\n## Topics and messages', 1)[1].split('\n## ', 1)[0]
+    bullet = ' '.join(text.split(f'- **{message}**:', 1)[1].split('\n- **', 1)[0].split())
+    fields = [line.split('#', 1)[0].split() for line in (MSG_DIR / f'{message}.msg').read_text().splitlines()]
+    fields = [f for f in fields if len(f) == 2]
+    assert fields
+    typed = dict((name, t) for t, name in re.findall(r'`([a-z0-9_/]+(?:\[\])?) ([a-z_]+)`', bullet))
+    for field_type, name in fields:
+        assert f'`{name}`' in bullet or name in typed, f'README, {message}: field {name} not named'
+        if name in typed:
+            assert typed[name] == field_type, f'README, {message}.{name}: {typed[name]}, the .msg: {field_type}'
