@@ -85,3 +85,16 @@ def test_the_common_options_paragraph_names_the_commands_that_take_them():
             taken = {s for a in subs[name]._actions for s in a.option_strings}
             missing = [o for o in opts if o not in taken]
             assert not missing, f'README: `flexcart {name}` takes {opts}; it has not {missing}'
+
+
+def test_every_benchmark_command_in_the_readme_names_a_bench_and_options_it_has():
+    """`python bench/NAME.py --option ...` anywhere in the README: the file exists and declares
+    each option (read from its source: the benchmarks are not run here)."""
+    root = README.parent
+    commands = re.findall(r'python (bench/[a-z_]+\.py)([^`\n]*)', README.read_text())
+    assert len({path for path, _ in commands}) >= 8, commands
+    for path, rest in commands:
+        assert (root / path).is_file(), f'README runs {path}: no such file'
+        source = (root / path).read_text()
+        for option in re.findall(r'(?<![\w-])(--[a-z][a-z-]*)', rest):
+            assert f"'{option}'" in source, f'README: {path} {option}, which it does not declare'
