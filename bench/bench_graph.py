@@ -307,7 +307,7 @@ def plant_side_costs(n: int = 3000) -> dict:
         for _ in range(n):
             stamp_ns = node._sample_stamp_ns()
             enc = node._encoder_message(stamp_ns, controller_tick=True)
-            st = node._state_message(stamp_ns)
+            st = node._state_message(stamp_ns, node.rig.sample, node.rig.state_values())
         out['build messages'] = (time.perf_counter() - t0) / n
         t0 = time.perf_counter()
         for _ in range(n):

@@ -364,3 +364,48 @@ def test_plant_lockstep_takes_silent_controller_as_lost_and_continues_at_zero_vo
     assert h.wait_for(lambda: len(states) == 101)
     assert states[1].voltage == 410 * LSB and not states[1].command_timed_out
     assert all(s.voltage == 0.0 and s.command_timed_out for s in states[3:])
+
+
+def test_plant_sample_observer_gets_each_samples_ground_truth_as_plant_state_carries_it(h):
+    """PlantNode(sample_observer=f): f gets (sample, stamp_ns, state values, timed_out) of every
+    sample once, in order, the values the PlantState of that sample carries."""
+    seen = []
+    node = h.add(PlantNode(context=h.ctx, sample_observer=lambda *a: seen.append(a),
+                           parameter_overrides=[P('mode', 'lockstep'), P('duration', 0.01)]))
+    states = h.listen(PlantState, 'plant_state')
+    encoders = h.listen(EncoderCounts, 'encoder')
+    pub = h.publisher(MotorCommand, 'motor_command')
+    h.start()
+    for k, volts in zip(range(0, 12, 2), (2.0, 2.0, -1.0, 0.5, 0.0, 0.0)):
+        assert h.wait_for(lambda: any(e.sample == k for e in encoders))
+        pub.publish(command_msg(volts, k))
+    assert h.wait_for(lambda: node.finished.done() and len(states) == 11)
+    assert [a[0] for a in seen] == list(range(11))
+    assert [a[1] for a in seen] == [k * 1_000_000 for k in range(11)]          # k / 1 kHz, in ns
+    assert seen[1][2].voltage == seen[2][2].voltage == 410 * LSB               # 2 V through the 12-bit D/A
+    for (sample, stamp_ns, s, timed_out), msg in zip(seen, states):
+        assert msg.sample == sample and msg.header.stamp.nanosec == stamp_ns
+        assert list(msg.position) == s.position and list(msg.velocity) == s.velocity
+        assert (msg.current, msg.voltage, msg.commanded_voltage, msg.command_timed_out) == \
+            (s.current, s.voltage, s.commanded_voltage, timed_out)
+
+
+@pytest.mark.parametrize('plant_state_reader', [True, False])
+def test_plant_counts_timed_out_samples_with_or_without_a_plant_state_reader(h, plant_state_reader):
+    """With no reader the plant packs no PlantState; its deadline counters are the same."""
+    node = h.add(PlantNode(context=h.ctx, parameter_overrides=[
+        P('mode', 'lockstep'), P('duration', 0.1), P('lockstep_timeout', 0.2), P('command_timeout', 0.01)]))
+    if plant_state_reader:
+        states = h.listen(PlantState, 'plant_state')
+    encoders = h.listen(EncoderCounts, 'encoder')
+    pub = h.publisher(MotorCommand, 'motor_command')
+    h.start()
+    assert h.wait_for(lambda: len(encoders) >= 1)
+    pub.publish(command_msg(2.0, 0))                 # the controller answers sample 0, then dies
+    assert h.wait_for(lambda: node.finished.done(), timeout=20)
+    # Samples 1-2 run the answer to sample 0; from sample 3 on every sample is at 0 V for want of one.
+    assert node.deadline_misses()['timed_out_samples'] == 98
+    if plant_state_reader:
+        assert h.wait_for(lambda: len(states) == 101)
+        # Sample 0 is flagged too (no command yet) but not counted: nothing was late yet.
+        assert [s.sample for s in states if s.command_timed_out] == [0] + list(range(3, 101))

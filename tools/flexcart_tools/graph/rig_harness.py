@@ -9,10 +9,13 @@
 `run()` composes the project's PlantNode (lockstep, duration = seconds, a node name of its own
 per run) and a recorder node with the user's nodes in one executor (an rclpy EventsExecutor by
 default, made at the first run and kept; `executor='single'` for the SingleThreadedExecutor),
-spun in a thread of its own; they talk over the real topics (`encoder`, `plant_state`, `/clock`,
+spun in a thread of its own; they talk over the real topics (`encoder`, `/clock`,
 `motor_command`). The nodes share the executor, so neither node's direct_wait fast path is used. The plant publishes each controller-tick sample k
 and waits for the MotorCommand with sample == k, so the run is deterministic whatever the wall
-clock does. The recorder takes what went over the wire (every message raw, in batches);
+clock does. The recorder takes what went over the wire (every EncoderCounts and MotorCommand raw,
+in batches: what the user's node saw and sent) and the ground truth from the plant itself (its
+sample observer: the values PlantState carries, without packing and sending 1000 messages a second
+that only the rig would read; plant_state is still published to any node that subscribes it);
 `rig_run.assemble_run` turns it into numpy arrays (`rig_run.RigRun`).
 
 Failures are RigError with one line, never a hang:
@@ -45,13 +48,13 @@ from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 
-from flexcart_msgs.msg import EncoderCounts, MotorCommand, PlantState
+from flexcart_msgs.msg import EncoderCounts, MotorCommand
 from rosgraph_msgs.msg import Clock
 
 from flexcart_runtime.node_params import NodeConfigError
 from flexcart_plant.plant_node import PlantNode
 
-from ..bags import command_layout, decode_encoder, decode_state, encoder_layout
+from ..bags import command_layout, decode_encoder, encoder_layout
 from .rig_run import RigError, Watch, assemble_run
 
 ANSWER_TIMEOUT = 2.0     # s wall a controller may take to answer one controller-tick sample
@@ -68,7 +71,7 @@ DOMAIN_PROBE = 0.2       # s wall of listening for other participants on a new d
 RIG_OWNED = {'mode': 'lockstep', 'duration': None, 'wait_subscribers': 2, 'progress': False}
 # Plant parameters declared as integers (every other number is passed as a float).
 INT_PARAMS = {'n_carts', 'rng_seed', 'encoder_delay_samples', 'encoder_bits', 'dac_bits'}
-# The recorder's raw readers of plant_state, encoder and motor_command: keep-all, nothing is lost between takes.
+# The recorder's raw readers of encoder and motor_command: keep-all, nothing is lost between takes.
 TAP_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL)
 TAKE_PERIOD = 0.01       # s between the recorder's takes of its raw queues
 
@@ -135,14 +138,16 @@ def _foreign_nodes(context) -> list[str]:
 
 
 class _Recorder(Node):
-    """What the run put on the wire, for rig_run.assemble_run (plain tuples).
+    """What the run put on the wire and the plant's ground truth, for rig_run.assemble_run (plain tuples).
 
-    Every message of a tick (PlantState, EncoderCounts, MotorCommand) is read by a keep-all raw
-    subscription on a node of its own (`flexcart_rig_tap`) that no executor serves; a 10 ms
-    timer of this node takes them in batches (serialized, no message objects). Taken one
-    callback each in the executor they cost a quarter of a run's wall time (measured: a 5 s
-    run's plant 1.13-1.41 s with them, 0.85-0.94 s without). PlantState and EncoderCounts are
-    decoded in bulk at the run's end with the bag decoders (flexcart_tools.bags); a MotorCommand
+    Every EncoderCounts and MotorCommand is read by a keep-all raw subscription on a node of its
+    own (`flexcart_rig_tap`) that no executor serves; a 10 ms timer of this node takes them in
+    batches (serialized, no message objects). Taken one callback each in the executor they cost a
+    quarter of a run's wall time (measured: a 5 s run's plant 1.13-1.41 s with them, 0.85-0.94 s
+    without). The ground truth comes from the plant's sample observer (on_sample), the values a
+    PlantState would carry: packing, sending and taking PlantState were ~10 % of a run's CPU time.
+    EncoderCounts are decoded in bulk at the run's end with the bag decoders
+    (flexcart_tools.bags); a MotorCommand
     (the user's message: its header's frame_id, the command source, may be any string, so its
     size too) is read at its take, its field offsets cached by size. The watch sees each encoder
     sample and each answer when their batch is taken (at most TAKE_PERIOD late, against answer
@@ -150,12 +155,11 @@ class _Recorder(Node):
 
     def __init__(self, context, watch_box):
         super().__init__('flexcart_rig_recorder', context=context, start_parameter_services=False)
-        self.state_raws, self.encoder_raws, self.commands = [], [], []
+        self.truth, self.encoder_raws, self.commands = [], [], []
         self.watch_box = watch_box     # [Watch or None]
         self.tap = Node('flexcart_rig_tap', context=context, start_parameter_services=False)
-        self._raw = [(self.tap.create_subscription(cls, topic, lambda _raw: None, TAP_QOS, raw=True), cls, raws)
-                     for topic, cls, raws in (('plant_state', PlantState, self.state_raws),
-                                              ('encoder', EncoderCounts, self.encoder_raws))]
+        self._raw = [(self.tap.create_subscription(EncoderCounts, 'encoder', lambda _raw: None, TAP_QOS, raw=True),
+                      EncoderCounts, self.encoder_raws)]
         self._command_raw = self.tap.create_subscription(MotorCommand, 'motor_command', lambda _raw: None,
                                                          TAP_QOS, raw=True)
         self._sample_offset = {}       # EncoderCounts size -> offset of its sample (CDR, bags.encoder_layout)
@@ -167,6 +171,12 @@ class _Recorder(Node):
         for _, _, raws in self._raw:
             raws.clear()
         self.commands = []
+        self.truth = []
+
+    def on_sample(self, sample: int, stamp_ns: int, s, timed_out: bool) -> None:
+        """The plant's sample observer (PlantNode(sample_observer=...)): one sample's ground truth."""
+        self.truth.append((sample, tuple(s.position), tuple(s.velocity), s.voltage, s.current,
+                           s.commanded_voltage, timed_out))
 
     def take(self) -> None:
         """Everything the tap's queues hold; each new encoder sample and answer to the watch."""
@@ -204,13 +214,8 @@ class _Recorder(Node):
                 struct.unpack_from('<d', raw, offsets[1])[0])
 
     def states(self) -> list[tuple]:
-        """(sample, position, velocity, voltage, current, commanded, timed_out) per PlantState."""
-        if not self.state_raws:
-            return []
-        d = decode_state(self.state_raws)
-        return list(zip(d['sample'].tolist(), map(tuple, d['position'].tolist()), map(tuple, d['velocity'].tolist()),
-                        d['voltage'].tolist(), d['current'].tolist(), d['commanded_voltage'].tolist(),
-                        d['timed_out'].tolist()))
+        """(sample, position, velocity, voltage, current, commanded, timed_out) per plant sample."""
+        return list(self.truth)
 
     def encoders(self) -> list[tuple]:
         """(sample, counts) per EncoderCounts."""
@@ -298,7 +303,7 @@ class FlexcartRig:
             overrides.append(Parameter('lockstep_timeout', value=max(60.0, 4 * self.answer_timeout)))
         try:
             # A name of its own per run: the node of an earlier run may not have left the graph yet.
-            plant = PlantNode(context=self.context, parameter_overrides=overrides,
+            plant = PlantNode(context=self.context, parameter_overrides=overrides, sample_observer=self.recorder.on_sample,
                               cli_args=['--ros-args', '-r', f'__node:=flexcart_rig_plant_{self.runs + self._failed_runs}'])
         except NodeConfigError as exc:
             raise RigError(f'plant: {exc}') from None
@@ -497,7 +502,7 @@ class FlexcartRig:
 
         def complete():
             rec.take()
-            if len(rec.state_raws) < n_steps + 1 or len(rec.encoder_raws) < n_steps + 1:
+            if len(rec.truth) < n_steps + 1 or len(rec.encoder_raws) < n_steps + 1:
                 return False
             return rec.commands and max(s for s, _ in rec.commands) >= max(need_ticks, default=0)
 

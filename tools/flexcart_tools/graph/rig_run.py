@@ -145,11 +145,11 @@ def assemble_run(*, states, encoders, commands, n_steps: int, decimation: int, r
     enc = first_by_sample(encoders)
     cmd = first_by_sample(commands)
     samples = range(n_steps + 1)
-    for name, got in (('plant_state', st), ('encoder', enc)):
+    for got, say in ((st, 'the plant gave no ground truth for {n} sample(s)'),
+                     (enc, 'the run lost {n} encoder sample(s) on the wire')):
         missing = [k for k in samples if k not in got]
         if missing:
-            raise RigError(f'the run lost {len(missing)} {name} sample(s) on the wire, first {missing[0]} '
-                           f'(of 0..{n_steps})')
+            raise RigError(say.format(n=len(missing)) + f', first {missing[0]} (of 0..{n_steps})')
     ticks = tick_samples(n_steps, decimation)
     missing = [int(k) for k in ticks if int(k) not in cmd]
     if missing:

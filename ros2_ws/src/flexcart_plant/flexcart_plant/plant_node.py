@@ -6,7 +6,7 @@ state into EncoderCounts (what the Q4 counters count) and PlantState (ground tru
 
 Topics (relative, so `--ros-args -r __ns:=/rig2` runs a second rig):
     encoder (flexcart_msgs/EncoderCounts)   published every plant step (1 kHz default)
-    plant_state (flexcart_msgs/PlantState)  published every plant step
+    plant_state (flexcart_msgs/PlantState)  published every plant step (while it has a reader)
     /clock (rosgraph_msgs/Clock)            lockstep only: the plant owns time; once per controller
                                             tick (every D-th sample) and at the last sample
     motor_command (flexcart_msgs/MotorCommand)  subscribed
@@ -83,10 +83,19 @@ PROGRESS_PERIOD = 0.5    # s wall between PlantProgress messages (parameter prog
 DIRECT_SLICE = 0.02      # s wall of lockstep hand-offs outside the executor per command callback
 
 class PlantNode(Node):
-    """The rig. Raises NodeConfigError (one line, naming the parameter) on bad parameters."""
+    """The rig. Raises NodeConfigError (one line, naming the parameter) on bad parameters.
 
-    def __init__(self, **kwargs):
+    sample_observer: None, or a callable given each sample's ground truth as the sample is
+    published, (sample, stamp_ns, Rig.state_values(), command_timed_out), in the thread that
+    steps the rig: for a program that holds the node itself (the pytest rig) and so reads the
+    run from the plant instead of subscribing plant_state. It counts as one plant_state reader
+    for `wait_subscribers`. PlantState is packed and published only while a reader is matched
+    (the topic is volatile: a reader gets the samples from its match on, with or without this).
+    """
+
+    def __init__(self, *, sample_observer=None, **kwargs):
         super().__init__('flexcart_plant', **kwargs)
+        self.sample_observer = sample_observer
         try:
             declare_plant_parameters(self)
         except rclpy.exceptions.ParameterException as exc:
@@ -307,7 +316,7 @@ class PlantNode(Node):
         if w <= 0:
             return True
         return (self.pub_encoder.get_subscription_count() >= w
-                and self.pub_state.get_subscription_count() >= w - 1
+                and self.pub_state.get_subscription_count() + (self.sample_observer is not None) >= w - 1
                 and (self.pub_clock is None or self.pub_clock.get_subscription_count() >= w - 1))
 
     def _earlier_sample(self):
@@ -324,14 +333,10 @@ class PlantNode(Node):
         # System time (use_sim_time is refused in realtime): what command stamps are judged by.
         return self._step_ns if self._step_ns is not None else time.time_ns()
 
-    def _state_message(self, stamp_ns: int, sample: int | None = None, s=None) -> bytes:
-        """PlantState (ground truth), serialized (every field set): of the current sample, or of
-        `sample` with its Rig.state_values() `s` (an earlier sample of this controller tick: the
-        command, its stamp and the counters are the same for every sample of a tick)."""
-        if s is None:
-            sample, s = self.rig.sample, self.rig.state_values()
-        if self.timed_out and self.command_stamp_ns is not None and sample > 0:
-            self.timed_out_samples += 1    # (not before the first command: nothing was late yet)
+    def _state_message(self, stamp_ns: int, sample: int, s) -> bytes:
+        """PlantState (ground truth) of `sample` with its Rig.state_values() `s`, serialized (every
+        field set); of this controller tick's samples (the command, its stamp and the counters are
+        the same for every sample of a tick)."""
         if self._applied_stamp_ns is None or sample == 0:
             command_sample, command_age = -1, math.nan
         else:
@@ -363,12 +368,21 @@ class PlantNode(Node):
         self._last_encoder_msg = enc
         return enc
 
-    def _publish_states(self, states, stamp_ns: int) -> None:
-        """/clock at `stamp_ns` (lockstep), then the PlantStates."""
+    def _publish_states(self, samples, stamp_ns: int) -> None:
+        """/clock at `stamp_ns` (lockstep), then the ground truth of each (sample, stamp_ns,
+        state values): counted, given to the sample observer, and published as PlantState while
+        plant_state has a reader (with none, not packed either)."""
         if self.pub_clock is not None:
             self.pub_clock.publish(wire.clock(*divmod(stamp_ns, 1_000_000_000)))
-        for st in states:
-            self.pub_state.publish(st)
+        observer = self.sample_observer
+        published = self.pub_state.get_subscription_count() > 0
+        for sample, t, values in samples:
+            if self.timed_out and self.command_stamp_ns is not None and sample > 0:
+                self.timed_out_samples += 1    # (not before the first command: nothing was late yet)
+            if observer is not None:
+                observer(sample, t, values, bool(self.timed_out))
+            if published:
+                self.pub_state.publish(self._state_message(t, sample, values))
 
     def _publish_sample(self, *, controller_tick: bool) -> None:
         self._publish_batch_end([], controller_tick=controller_tick)
@@ -504,8 +518,8 @@ class PlantNode(Node):
         for earlier, _ in batch[::-1]:
             if earlier is not None:
                 self.pub_encoder.publish(earlier)
-        self._publish_states([self._state_message(t, k, v) for _, (k, t, v) in batch]
-                             + [self._state_message(stamp_ns)], stamp_ns)
+        self._publish_states([k_t_v for _, k_t_v in batch] + [(self.rig.sample, stamp_ns, self.rig.state_values())],
+                             stamp_ns)
 
     # ---------------------------------------------------------------- realtime
     def _on_realtime_tick(self) -> None:
