@@ -351,17 +351,25 @@ def test_plant_bad_parameter_exits_non_zero_with_one_line_naming_it(arg, name):
     assert len(lines) == 1 and name in lines[0] and 'Traceback' not in proc.stderr
 
 
-def test_plant_lockstep_takes_silent_controller_as_lost_and_continues_at_zero_volts(h):
+def silent_controller_run(h, plant_state_reader=True):
+    """A 0.1 s lockstep plant whose controller answers sample 0 and then dies: (plant, PlantStates
+    received, or None without a reader), once the plant has finished."""
     node = h.add(PlantNode(context=h.ctx, parameter_overrides=[
         P('mode', 'lockstep'), P('duration', 0.1), P('lockstep_timeout', 0.2), P('command_timeout', 0.01)]))
-    states = h.listen(PlantState, 'plant_state')
+    states = h.listen(PlantState, 'plant_state') if plant_state_reader else None
     encoders = h.listen(EncoderCounts, 'encoder')
     pub = h.publisher(MotorCommand, 'motor_command')
     h.start()
     assert h.wait_for(lambda: len(encoders) >= 1)
     pub.publish(command_msg(2.0, 0))                 # the controller answers sample 0, then dies
     assert h.wait_for(lambda: node.finished.done(), timeout=20)
-    assert h.wait_for(lambda: len(states) == 101)
+    if states is not None:
+        assert h.wait_for(lambda: len(states) == 101)
+    return node, states
+
+
+def test_plant_lockstep_takes_silent_controller_as_lost_and_continues_at_zero_volts(h):
+    node, states = silent_controller_run(h)
     assert states[1].voltage == 410 * LSB and not states[1].command_timed_out
     assert all(s.voltage == 0.0 and s.command_timed_out for s in states[3:])
 
@@ -393,19 +401,9 @@ def test_plant_sample_observer_gets_each_samples_ground_truth_as_plant_state_car
 @pytest.mark.parametrize('plant_state_reader', [True, False])
 def test_plant_counts_timed_out_samples_with_or_without_a_plant_state_reader(h, plant_state_reader):
     """With no reader the plant packs no PlantState; its deadline counters are the same."""
-    node = h.add(PlantNode(context=h.ctx, parameter_overrides=[
-        P('mode', 'lockstep'), P('duration', 0.1), P('lockstep_timeout', 0.2), P('command_timeout', 0.01)]))
-    if plant_state_reader:
-        states = h.listen(PlantState, 'plant_state')
-    encoders = h.listen(EncoderCounts, 'encoder')
-    pub = h.publisher(MotorCommand, 'motor_command')
-    h.start()
-    assert h.wait_for(lambda: len(encoders) >= 1)
-    pub.publish(command_msg(2.0, 0))                 # the controller answers sample 0, then dies
-    assert h.wait_for(lambda: node.finished.done(), timeout=20)
+    node, states = silent_controller_run(h, plant_state_reader)
     # Samples 1-2 run the answer to sample 0; from sample 3 on every sample is at 0 V for want of one.
     assert node.deadline_misses()['timed_out_samples'] == 98
     if plant_state_reader:
-        assert h.wait_for(lambda: len(states) == 101)
         # Sample 0 is flagged too (no command yet) but not counted: nothing was late yet.
         assert [s.sample for s in states if s.command_timed_out] == [0] + list(range(3, 101))
