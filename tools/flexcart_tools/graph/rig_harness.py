@@ -158,8 +158,8 @@ class _Recorder(Node):
         self.truth, self.encoder_raws, self.commands = [], [], []
         self.watch_box = watch_box     # [Watch or None]
         self.tap = Node('flexcart_rig_tap', context=context, start_parameter_services=False)
-        self._raw = [(self.tap.create_subscription(EncoderCounts, 'encoder', lambda _raw: None, TAP_QOS, raw=True),
-                      EncoderCounts, self.encoder_raws)]
+        self._encoder_raw = self.tap.create_subscription(EncoderCounts, 'encoder', lambda _raw: None, TAP_QOS,
+                                                         raw=True)
         self._command_raw = self.tap.create_subscription(MotorCommand, 'motor_command', lambda _raw: None,
                                                          TAP_QOS, raw=True)
         self._sample_offset = {}       # EncoderCounts size -> offset of its sample (CDR, bags.encoder_layout)
@@ -168,8 +168,7 @@ class _Recorder(Node):
 
     def reset(self):
         self.take()                    # what an earlier run left in the queues is not this run's
-        for _, _, raws in self._raw:
-            raws.clear()
+        self.encoder_raws.clear()
         self.commands = []
         self.truth = []
 
@@ -182,10 +181,10 @@ class _Recorder(Node):
         """Everything the tap's queues hold; each new encoder sample and answer to the watch."""
         now = time.monotonic()
         seen = len(self.encoder_raws)
-        for sub, cls, raws in self._raw:
-            with sub.handle:
-                while (got := sub.handle.take_message(cls, True)) is not None:
-                    raws.append(got[0])
+        sub = self._encoder_raw
+        with sub.handle:
+            while (got := sub.handle.take_message(EncoderCounts, True)) is not None:
+                self.encoder_raws.append(got[0])
         answered = len(self.commands)
         sub = self._command_raw
         with sub.handle:
