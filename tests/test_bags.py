@@ -351,6 +351,29 @@ def test_an_older_encoder_sample_sent_during_a_round_of_takes_is_written_in_stam
     assert len(written) == sum(map(len, rounds)) and orderer.late == 0
 
 
+def test_a_topic_whose_writers_were_gone_at_its_first_message_is_looked_up_once_with_a_wait(tmp_path):
+    """A topic's QoS is looked up at its first message taken, waiting up to 0.5 s for a graph
+    cache that lags; when that found no writer (they had gone: a run's last messages), the
+    release looks once more without waiting again (it waited 0.5 s a second time: a composed
+    run's shutdown took 1.04 s for two /diagnostics messages)."""
+    from flexcart_recorder.bag import BagWriter
+    from flexcart_recorder.ordering import Orderer
+    from flexcart_runtime.wire import MotorCommandWire
+    lookups = []
+
+    def publishers(topic, wait=0.0):
+        lookups.append((topic, wait))
+        return {}
+    writer = BagWriter(tmp_path / 'bag')
+    orderer = Orderer(writer, publishers)
+    orderer.msgtypes = {'/motor_command': 'flexcart_msgs/msg/MotorCommand'}
+    orderer.begin_round()
+    orderer.add(0, '/motor_command', MotorCommandWire('pd').pack(0, 2_000_000, 0.5, 2), {}, 100.0)
+    assert orderer.release(100.02, final=True) == 1
+    writer.close()
+    assert lookups == [('/motor_command', 0.5), ('/motor_command', 0.0)]
+
+
 @pytest.mark.parametrize('closed', [True, False])
 def test_a_channel_registered_in_a_chunk_without_its_messages_is_found(tmp_path, closed):
     """A writer may register a channel in a chunk that holds none of its messages (rosbag2's MCAP

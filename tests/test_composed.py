@@ -90,6 +90,26 @@ def test_composed_bag_equals_the_separate_process_bag_field_for_field(runs):
     assert np.array_equal(b.command['sample'], np.arange(0, n, 2))
 
 
+def _offered_qos(bag: Path) -> dict:
+    """topic -> the offered QoS profiles of its writers, as the bag's metadata.yaml lists them."""
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    return {t['topic_metadata']['name']: t['topic_metadata']['offered_qos_profiles']
+            for t in meta['topics_with_message_count']}
+
+
+def test_every_topic_of_the_composed_bag_has_its_writers_qos_as_in_the_separate_bag(runs):
+    # A topic's QoS is looked up at its first message. /diagnostics' first messages are the
+    # nodes' final reports: the composed process took them only after it had destroyed the nodes,
+    # so the bag said no writer offered anything (rosbag2 play then guesses the QoS).
+    separate, composed = (_offered_qos(r.bag_path) for r in runs)
+    assert set(composed) == set(separate) >= set(RIG_TOPICS) | {'/diagnostics'}
+    for topic, profiles in composed.items():
+        assert profiles, f'{topic}: no offered QoS recorded'
+        fields = ('reliability', 'durability', 'history')
+        assert {tuple(p[f] for f in fields) for p in profiles} == \
+            {tuple(p[f] for f in fields) for p in separate[topic]}, topic
+
+
 def _decode(bag: Path) -> dict:
     """topic -> [(bag time, message as a dict without header.frame_id, frame_id)] in file order,
     decoded by mcap-ros2-support from the file's own schemas; a re-published sample's second copy

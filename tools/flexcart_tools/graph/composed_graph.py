@@ -187,6 +187,12 @@ class ComposedGraph:
             node = getattr(self, name)
             setattr(self, name, None)
             if node is not None:
+                if self.recorder is not None and self._driver_error is None:
+                    # What the queues hold, taken while this node's writers still exist: a topic's
+                    # QoS is looked up at its first message, and the nodes' final diagnostics
+                    # (/diagnostics' first messages in a composed run) came after the nodes had
+                    # gone, so the bag had no QoS for it and the lookup waited 2 x 0.5 s for it.
+                    self.recorder.take_all()
                 node.destroy_node()
         if self.recorder is None:
             return 0

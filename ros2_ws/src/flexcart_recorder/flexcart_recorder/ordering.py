@@ -80,6 +80,13 @@ class Orderer:
         prev = self.latest.get(sub)
         self.latest[sub] = (max(stamp, prev[0]) if prev else stamp, now)
 
+    def _qos_at_release(self, topic: str) -> dict:
+        # Looked up at the first message (add); looked up again if that found no writer, but
+        # without waiting once more: it has waited already, and its writers may be gone.
+        if topic in self.first_qos:
+            return self.first_qos.pop(topic) or self.publishers(topic, 0.0)
+        return self.publishers(topic, 0.5)
+
     def release(self, now: float, final: bool = False) -> int:
         if not self.pending:
             return 0
@@ -110,7 +117,7 @@ class Orderer:
                 self.seen[key] = now
             t = topics.get(topic)
             if t is None:
-                t = w.topic(topic, self.msgtypes[topic], self.first_qos.pop(topic, None) or self.publishers(topic, 0.5))
+                t = w.topic(topic, self.msgtypes[topic], self._qos_at_release(topic))
             if last is not None and stamp < last:
                 self.late += 1
             else:
