@@ -66,19 +66,39 @@ class Orderer:
         self.round_start = {sub: latest for sub, (latest, _) in self.latest.items()}
 
     def add(self, sub: int, topic: str, raw: bytes, info: dict, now: float) -> None:
+        self.add_many(sub, topic, [(raw, info)], now)
+
+    def add_many(self, sub: int, topic: str, taken, now: float) -> None:
+        """What one take of subscription `sub` (of `topic`) got: (raw, message info) pairs, in
+        the order taken, taken at `now`. (A batch per take: per message, the recorder's Python
+        was ~40 % of a composed run's time.)"""
         if topic not in self.writer.topics and topic not in self.first_qos:
             # The publishers' QoS at the topic's first message taken, while its writer is surely
             # there: released a round later, the last messages of a run were written after their
             # writers had gone, with no QoS to record. (The channel itself is registered when its
             # first message is written, so that its record is in that message's chunk.)
             self.first_qos[topic] = self.publishers(topic, 0.5)
-        stamp = self._bag_time(stamp_ns(raw))
-        key = ((topic, info.get('source_timestamp'), info.get('publication_sequence_number'), raw)
-               if topic in self.dedup_topics else None)
-        self.pending.append((stamp, self.n, topic, raw, key, now))
-        self.n += 1
+        pending, n = self.pending, self.n
+        last_time, ahead = self._last_time, self.SANE_AHEAD_NS
         prev = self.latest.get(sub)
-        self.latest[sub] = (max(stamp, prev[0]) if prev else stamp, now)
+        latest = prev[0] if prev else None
+        dedup = topic in self.dedup_topics
+        for raw, info in taken:
+            stamp = stamp_ns(raw)
+            # The bag time (see _bag_time), inline: this loop runs for every message recorded.
+            if stamp < 0 or (last_time and stamp > last_time + ahead):
+                stamp = last_time
+            elif stamp > last_time:
+                last_time = stamp
+            key = ((topic, info.get('source_timestamp'), info.get('publication_sequence_number'), raw)
+                   if dedup else None)
+            pending.append((stamp, n, topic, raw, key, now))
+            n += 1
+            if latest is None or stamp > latest:
+                latest = stamp
+        self.n, self._last_time = n, last_time
+        if latest is not None:
+            self.latest[sub] = (latest, now)
 
     def _qos_at_release(self, topic: str) -> dict:
         # Looked up at the first message (add); looked up again if that found no writer, but

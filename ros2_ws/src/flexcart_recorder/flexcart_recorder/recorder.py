@@ -165,15 +165,17 @@ class Recorder:
         taken = 0
         orderer = self.orderer
         orderer.begin_round()
-        for index, (sub, cls, name, reliable) in enumerate(self.subs):
+        for index, (sub, cls, name, _) in enumerate(self.subs):
             now = time.monotonic()
-            with sub.handle:
-                while True:
-                    got = sub.handle.take_message(cls, True)
-                    if got is None:
-                        break
-                    orderer.add(index, name, got[0], got[1] if len(got) > 1 else {}, now)
-                    taken += 1
+            handle = sub.handle
+            take = handle.take_message
+            got = []
+            with handle:
+                while (message := take(cls, True)) is not None:
+                    got.append(message)
+            if got:
+                orderer.add_many(index, name, got, now)
+                taken += len(got)
         return taken
 
     def update_qos(self) -> None:
