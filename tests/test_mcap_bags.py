@@ -100,6 +100,60 @@ def test_default_bag_is_mcap_and_every_message_decodes_with_the_mcap_libraries(m
         assert m.header.stamp.sec * 10**9 + m.header.stamp.nanosec in set(order)
 
 
+def test_the_recorders_message_indexes_are_mcaps_own_records_and_point_at_each_message(tmp_path):
+    """The recorder writes each chunk's message indexes itself, flat (mcap_storage.FlatMessageIndex):
+    the record must be byte for byte the one mcap's MessageIndex writes, and in a written bag
+    every index entry must point at a Message record of its channel with its log time."""
+    import struct
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk, MessageIndex
+    from mcap.stream_reader import StreamReader
+    from flexcart_recorder.bag import BagWriter
+    from flexcart_recorder.mcap_storage import FlatMessageIndex
+    from flexcart_recorder.ordering import Orderer
+    from flexcart_runtime.wire import EncoderCountsWire, MotorCommandWire
+    pairs = [(10**18 + 7, 0), (2**63 + 5, 123456), (3, 2**40)]
+    ours = FlatMessageIndex(9)
+    for t, offset in pairs:
+        ours.records.extend((t, offset))
+    a, b = RecordBuilder(), RecordBuilder()
+    ours.write(a)
+    MessageIndex(channel_id=9, records=pairs).write(b)
+    assert a.end() == b.end()
+
+    writer = BagWriter(tmp_path / 'bag')
+    orderer = Orderer(writer, lambda topic, wait=0.0: {})
+    orderer.msgtypes = {'/encoder': 'flexcart_msgs/msg/EncoderCounts', '/motor_command': 'flexcart_msgs/msg/MotorCommand'}
+    enc, cmd = EncoderCountsWire(2, 'plant'), MotorCommandWire('pd')
+    sent = []
+    for flush in range(2):
+        orderer.begin_round()
+        for ms in range(100 * flush, 100 * flush + 100):
+            orderer.add(0, '/encoder', enc.pack(0, ms * 10**6, ms, [ms, -ms]), {}, 1.0)
+            sent.append(('/encoder', ms * 10**6))
+            if ms % 2 == 0:
+                orderer.add(1, '/motor_command', cmd.pack(0, ms * 10**6, 0.25, ms), {}, 1.0)
+                sent.append(('/motor_command', ms * 10**6))
+        orderer.release(2.0, final=True)
+        writer.flush()
+    writer.close()
+    channels, indexed = {}, []
+    with open(next((tmp_path / 'bag').glob('*.mcap')), 'rb') as f:
+        chunk = None
+        for record in StreamReader(f, emit_chunks=True, validate_crcs=True).records:
+            if type(record).__name__ == 'Channel':
+                channels[record.id] = record.topic
+            elif isinstance(record, Chunk):
+                chunk = record.data
+            elif isinstance(record, MessageIndex) and chunk is not None:
+                for log_time, offset in record.records:
+                    opcode, _, channel, _, t, _ = struct.unpack_from('<BQHIQQ', chunk, offset)
+                    assert opcode == 0x05 and channel == record.channel_id and t == log_time
+                    indexed.append((channel, log_time))
+    # (the channels as the summary section repeats them: the first ones are inside the chunks)
+    assert sorted((channels[c], t) for c, t in indexed) == sorted(sent)
+
+
 def _type_hashes():
     """Type hashes as the middleware reports them for live publishers (rclpy graph API)."""
     import rclpy

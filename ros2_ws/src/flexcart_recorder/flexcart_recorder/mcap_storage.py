@@ -5,9 +5,33 @@ from __future__ import annotations
 
 import os
 import struct
+import sys
+from array import array
 from pathlib import Path
 
+from mcap.records import MessageIndex
+
 _MESSAGE_HEADER = struct.Struct('<BQHIQQ')   # MCAP Message record: opcode, length, channel, sequence, times
+_MESSAGE_INDEX_HEADER = struct.Struct('<BQHI')  # MCAP MessageIndex record: opcode, length, channel, records' bytes
+_OPCODE_MESSAGE_INDEX = 0x07
+
+
+class FlatMessageIndex(MessageIndex):
+    """A chunk's message index of one channel, its (log time, offset) pairs kept flat in an array
+    of uint64 and written as one block: the same record mcap's MessageIndex writes, which packs
+    two integers per call (its writes were ~3 % of a recorded composed run)."""
+
+    def __init__(self, channel_id: int):
+        super().__init__(channel_id=channel_id, records=array('Q'))
+
+    def write(self, stream) -> None:
+        flat = self.records
+        if sys.byteorder != 'little':
+            flat = array('Q', flat)
+            flat.byteswap()
+        stream.write(_MESSAGE_INDEX_HEADER.pack(_OPCODE_MESSAGE_INDEX, 6 + 8 * len(flat), self.channel_id,
+                                                8 * len(flat)))
+        stream.write(flat.tobytes())
 
 
 class RawFile:
@@ -75,7 +99,6 @@ class McapStorage:
         the same records its add_message makes, ~6x cheaper in Python; mcap is pinned): the
         recorder's hot path.
         """
-        from mcap.records import MessageIndex
         w = self._mcap
         cb = w._Writer__chunk_builder
         stats = w._Writer__statistics
@@ -88,8 +111,10 @@ class McapStorage:
             cid = topic.handle
             index = indices.get(cid)
             if index is None:
-                index = indices[cid] = MessageIndex(channel_id=cid, records=[])
-            index.records.append((stamp, buf.tell()))
+                index = indices[cid] = FlatMessageIndex(cid)
+            records = index.records
+            records.append(stamp)
+            records.append(buf.tell())
             buf.write(pack(0x05, 22 + len(raw), cid, 0, stamp, stamp))
             buf.write(raw)
             counts[cid] += 1
