@@ -52,15 +52,6 @@ class Orderer:
     _last_time = 0
     SANE_AHEAD_NS = 60 * 10**9
 
-    def _bag_time(self, t: int) -> int:
-        """The bag timestamp for a header stamp: the stamp, unless it is negative or more than a
-        minute ahead of the last one (a forged or broken stamp, issue 13): then the last bag time,
-        so the bag's start and end stay those of the run. The payload is kept as sent."""
-        if t < 0 or (self._last_time and t > self._last_time + self.SANE_AHEAD_NS):
-            return self._last_time
-        self._last_time = max(self._last_time, t)
-        return t
-
     def begin_round(self) -> None:
         """A round of takes (every queue once) begins: what the watermark may vouch for is fixed."""
         self.round_start = {sub: latest for sub, (latest, _) in self.latest.items()}
@@ -70,8 +61,12 @@ class Orderer:
 
     def add_many(self, sub: int, topic: str, taken, now: float) -> None:
         """What one take of subscription `sub` (of `topic`) got: (raw, message info) pairs, in
-        the order taken, taken at `now`. (A batch per take: per message, the recorder's Python
-        was ~40 % of a composed run's time.)"""
+        the order taken, taken at `now`. One call per take, not per message: this runs for every
+        message recorded (the recorder's poll was ~40 % of a composed run's profile).
+
+        The bag timestamp of a message is its header stamp, unless that is negative or more than
+        a minute ahead of the last one (a forged or broken stamp, issue 13): then the last bag
+        time, so the bag's start and end stay those of the run. The payload is kept as sent."""
         if topic not in self.writer.topics and topic not in self.first_qos:
             # The publishers' QoS at the topic's first message taken, while its writer is surely
             # there: released a round later, the last messages of a run were written after their
@@ -85,7 +80,6 @@ class Orderer:
         dedup = topic in self.dedup_topics
         for raw, info in taken:
             stamp = stamp_ns(raw)
-            # The bag time (see _bag_time), inline: this loop runs for every message recorded.
             if stamp < 0 or (last_time and stamp > last_time + ahead):
                 stamp = last_time
             elif stamp > last_time:
