@@ -201,11 +201,16 @@ def test_scope_page_shows_the_running_graph_and_retunes_the_controller(live_run)
             wait_for(lambda: 'kp = <b>40</b>' in (page.model('kp_actual', 'text') or ''), 'the read-back of kp')
 
             # Refused values: the node's reason is shown, the controller keeps its gain.
+            def refusal_of(value):
+                # One read of the status per look: read three times, the first read could still see
+                # the previous refusal (of nan) and the next ones the new "asking the controller:
+                # kp = 5000" (a fresh-clone suite run failed on exactly that).
+                status = page.model('kp_status', 'text') or ''
+                return 'refused' in status and value in status and status
+
             for bad in ('nan', '5000'):
                 page.type_and_click('kp', bad)
-                text = wait_for(lambda: 'refused' in (page.model('kp_status', 'text') or '')
-                                and bad in page.model('kp_status', 'text') and page.model('kp_status', 'text'),
-                                f'the refusal of kp = {bad}')
+                text = wait_for(lambda: refusal_of(bad), f'the refusal of kp = {bad}')
                 assert 'kp' in text and ('range' in text or 'finite' in text), text
                 assert probe.get('kp') == KP0
             assert 'kp = <b>40</b>' in page.model('kp_actual', 'text')
