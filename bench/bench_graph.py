@@ -334,6 +334,18 @@ def lockstep_run(seconds: float, bag: Path | None, executor: str | None, i: int 
         stop_busy_loops(loops)
 
 
+
+def process_life(r, name: str) -> float | None:
+    """s from a node process's start to its exit, by run_graph's own events (None if one is missing).
+    Its CPU seconds include the imports, so a share of the first-to-last-sample span alone (a
+    fraction of a second here) came out at 180-200 % for the one-threaded composed process."""
+    started = r.startup_events.get(f'{name}: started')
+    gone = r.shutdown_events.get(f'{name} gone')
+    if started is None or gone is None:
+        return None
+    return r.startup_time + r.sim_wall_time + gone - started
+
+
 def _lockstep_run(seconds, bag, executor, i, composed, label):
     env = {'FLEXCART_EXECUTOR': executor.split('-')[0]} if executor and not composed else {}
     if executor and executor.endswith('-nofast'):
@@ -351,12 +363,13 @@ def _lockstep_run(seconds, bag, executor, i, composed, label):
     EVENTS.append(r.startup_events)
     DOWN.append(r.shutdown_events)
     ticks = r.sim_time * 500
-    cpu = ', '.join(f'{k} {v:.2f} s ({100 * v / r.wall_time:.0f} %)' for k, v in r.cpu_seconds.items())
+    cpu = ', '.join(f'{k} {v:.2f} s' + (f' ({100 * v / life:.0f} % of its life)' if (life := process_life(r, k)) else '')
+                    for k, v in r.cpu_seconds.items())
     print(f'  {label}: {r.sim_time:g} sim s in {r.sim_wall_time:.2f} wall s '
           f'(first to last sample) = {speed:.2f}x real time; {1e3 * r.sim_wall_time / ticks:.3f} ms wall per '
           f'controller tick; start-up (run_graph to the first sample) {r.startup_time:.2f} s, shutdown '
           f'(last sample to every process gone) {r.shutdown_time:.2f} s; {load()}')
-    print(f'    CPU (incl. start-up): {cpu}')
+    print(f'    CPU, start-up included: {cpu}')
     if bag:
         d = load_run(bag)
         print(f'    bag: {d.samples}, complete {d.complete}, problems {d.problems or "none"}')
