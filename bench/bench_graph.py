@@ -334,7 +334,6 @@ def lockstep_run(seconds: float, bag: Path | None, executor: str | None, i: int 
         stop_busy_loops(loops)
 
 
-
 def process_life(r, name: str) -> float | None:
     """s from a node process's start to its exit, by run_graph's own events (None if one is missing).
     Its CPU seconds include the imports, so a share of the first-to-last-sample span alone (a
