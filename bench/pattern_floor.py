@@ -5,8 +5,8 @@ ping-pong floor).
 The bare ping-pong (bench_graph's floor) is two messages a controller tick between two nodes.
 A lockstep tick of the graph is more (1 kHz plant, 500 Hz controller, D = 2): the plant publishes
 2 EncoderCounts, 2 PlantState and 1 /clock, the controller 1 MotorCommand; the controller reads
-every EncoderCounts and has a /clock subscription (use_sim_time), the recorder reads all four
-topics. Here stub nodes send exactly that, with the topics, message types, QoS and Fast DDS
+every EncoderCounts (and no /clock: the PD node runs without use_sim_time), the recorder reads
+all four topics. Here stub nodes send exactly that, with the topics, message types, QoS and Fast DDS
 profile of the graph (keep-all lockstep writers, flexcart_runtime.data_qos; the controller's
 depth-100 encoder reader; the recorder's raw keep-all readers, polled every 20 ms at
 SCHED_BATCH, as flexcart_recorder takes them), and do nothing else: no rig step, no PD, no
@@ -47,7 +47,6 @@ def _qos():
                                          history=HistoryPolicy.KEEP_LAST),
             'encoder_reader': QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                                          history=HistoryPolicy.KEEP_LAST),
-            'clock_reader': QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT),
             'recorder': QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                                    durability=DurabilityPolicy.VOLATILE)}
 
@@ -76,7 +75,7 @@ class PlantStub:
     def matched(self) -> bool:
         return (self.pub_enc.get_subscription_count() >= self.readers
                 and self.pub_state.get_subscription_count() >= self.readers - 1
-                and self.pub_clock.get_subscription_count() >= self.readers
+                and self.pub_clock.get_subscription_count() >= self.readers - 1
                 and self.sub.get_publisher_count() >= 1)
 
     def send(self, tick: int) -> None:
@@ -114,13 +113,10 @@ class ControllerStub:
 
     def __init__(self, node, qos):
         from flexcart_msgs.msg import EncoderCounts, MotorCommand
-        from rosgraph_msgs.msg import Clock
         from flexcart_runtime import wire
         self.pub = node.create_publisher(MotorCommand, 'motor_command', qos['data'])
         self.sub = node.create_subscription(EncoderCounts, 'encoder', self.on_encoder, qos['encoder_reader'],
                                             raw=True)
-        # (use_sim_time's reader in the nodes is rclpy's TimeSource: message objects)
-        self.clock_sub = node.create_subscription(Clock, '/clock', lambda _m: None, qos['clock_reader'])
         self.read = lambda data: wire.read_encoder_counts(data, EncoderCounts)
         self.cmd_wire = wire.MotorCommandWire('/flexcart_pd_controller#12345-0123abcd')
         self.stopped = False

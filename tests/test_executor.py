@@ -61,7 +61,7 @@ def test_sim_time_timers_are_detected_and_get_the_single_threaded_executor(ros_c
 
 @pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
 def test_project_nodes_have_no_sim_time_timers(ros_context, mode):
-    # The launcher runs the lockstep controller with use_sim_time (it reads /clock); in realtime
+    # A user may run the lockstep controller with use_sim_time (it then reads /clock); in realtime
     # the controller refuses use_sim_time (its ticks follow the wall clock).
     ctl = PDControllerNode(context=ros_context, parameter_overrides=[Parameter('mode', value=mode)]
                            + ([SIM] if mode == 'lockstep' else []))

@@ -120,6 +120,22 @@ def test_lockstep_graph_is_deterministic_two_runs_bit_identical(tmp_path):
                 assert pa[key].tobytes() == pb[key].tobytes(), f'{part}.{key} differs'
 
 
+def test_the_pd_node_runs_without_sim_time_and_the_plant_waits_for_the_recorders_clock_reader_alone(tmp_path):
+    """The PD node reads no clock (its ticks are the samples it answers), so `flexcart run` gives
+    it no use_sim_time: no /clock reader (rclpy's TimeSource) in the controller, and the plant
+    waits for the recorder's alone. Read from the command lines the launcher starts (each node
+    through a wrapper that writes its argv, then execs it), and the run still records it all."""
+    wrappers = {name: ['sh', '-c', f'printf "%s\\n" "$@" > {tmp_path / name}.argv; exec "$@"', 'sh']
+                for name in ('plant', 'controller')}
+    result = run_graph(KP, KD, STEP, 0.5, bag=tmp_path / 'bag', progress=False, node_wrappers=wrappers)
+    assert result.ok, f'{result.failed}: {result.message}'
+    controller = (tmp_path / 'controller.argv').read_text().splitlines()
+    plant = (tmp_path / 'plant.argv').read_text().splitlines()
+    assert 'mode:=lockstep' in controller and not any(a.startswith('use_sim_time') for a in controller)
+    assert 'wait_subscribers:=2' in plant and 'wait_clock_subscribers:=1' in plant
+    assert load_run(result.bag_path).samples['/clock'] == 251   # sample 0, then every 2 ms
+
+
 def test_run_with_a_bad_plant_parameter_fails_naming_the_plant_and_the_parameter():
     result = run_graph(KP, KD, STEP, 1.0, plant_args=['masses:=[0.96, -1.0]'], progress=False)
     assert not result.ok and result.failed == 'plant'

@@ -339,6 +339,31 @@ def test_plant_lockstep_run_ends_when_its_last_sample_is_answered(h):
     assert node.rig.sample == 4 and node.finished.result() == 0
 
 
+@pytest.mark.parametrize('clock_readers', [0, 1])
+def test_plant_lockstep_starts_once_clock_has_wait_clock_subscribers_readers(h, clock_readers):
+    """Two encoder readers and one plant_state reader are there; /clock has none at first. The
+    plant asked for `clock_readers` of them (flexcart run asks for the recorder's alone: the PD
+    node reads no clock) starts at once with 0, and with 1 only when a /clock reader comes."""
+    from rosgraph_msgs.msg import Clock
+    node = h.add(PlantNode(context=h.ctx, parameter_overrides=[
+        P('mode', 'lockstep'), P('duration', 0.01), P('wait_subscribers', 2),
+        P('wait_clock_subscribers', clock_readers)]))
+    encoders = h.listen(EncoderCounts, 'encoder')
+    h.probe.create_subscription(EncoderCounts, 'encoder', lambda m: None, QOS)   # the second reader
+    h.listen(PlantState, 'plant_state')
+    h.start()
+    assert h.wait_for(lambda: node.pub_encoder.get_subscription_count() == 2
+                      and node.pub_state.get_subscription_count() == 1)
+    if clock_readers:
+        time.sleep(0.3)                              # the lockstep watchdog looked many times
+        assert encoders == [] and not node.started
+        clocks = h.listen(Clock, '/clock')
+        assert h.wait_for(lambda: [e.sample for e in encoders] == [0])
+        assert h.wait_for(lambda: len(clocks) == 1)  # and the reader it waited for has sample 0's
+    else:
+        assert h.wait_for(lambda: [e.sample for e in encoders] == [0])
+
+
 @pytest.mark.parametrize('arg,name', [('masses:=[0.96, -1.0]', 'masses'), ('rate:=-5.0', 'rate'),
                                       ('mode:=fast', 'mode'), ('controller_rate:=300.0', 'controller_rate'),
                                       ('armature_inductance:=0.0', 'armature_inductance')])

@@ -185,7 +185,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     plant_items, controller_items = node_args.param_items(plant_args), node_args.param_items(controller_args)
     readers = 2 if bag_path is not None else 1
     argvs = {'plant': [str(PLANT_EXE)] + node_args.ros_args(node_args.plant_parameters(
-                 params, mode, duration, plant_rate, controller_rate, readers + int(extra_readers), params_file),
+                 params, mode, duration, plant_rate, controller_rate, readers + int(extra_readers), readers - 1,
+                 params_file),
                  plant_items, namespace),
              'controller': [str(CONTROLLER_EXE)] + node_args.ros_args(node_args.controller_parameters(
                  params, mode, kp, kd, tau, pd_form, derivative_on, setpoint, plant_rate, controller_rate,

@@ -49,11 +49,13 @@ def ros_args(values: dict, more: list[str], namespace: str = '') -> list[str]:
 
 
 def plant_parameters(params, mode: str, duration: float, plant_rate: float, controller_rate: float,
-                     readers: int, params_file) -> dict:
+                     readers: int, clock_readers: int, params_file) -> dict:
     """readers: subscribers of `encoder` the plant waits for before its first sample (of
-    plant_state and /clock one fewer: the controller reads only the encoder)."""
+    plant_state one fewer: the controller reads only the encoder); clock_readers: of /clock (the
+    recorder's; the PD node reads no clock, nor does the live scope)."""
     out = dict(mode=mode, rate=float(plant_rate), controller_rate=float(controller_rate),
-               duration=float(duration), wait_subscribers=readers, progress=True, n_carts=params.n_carts)
+               duration=float(duration), wait_subscribers=readers, wait_clock_subscribers=clock_readers,
+               progress=True, n_carts=params.n_carts)
     if params_file is not None:
         out['params_file'] = str(Path(params_file).resolve())
     return out
@@ -62,12 +64,17 @@ def plant_parameters(params, mode: str, duration: float, plant_rate: float, cont
 def controller_parameters(params, mode: str, kp: float, kd: float, tau: float, pd_form: str,
                           derivative_on: str, setpoint: float, plant_rate: float, controller_rate: float,
                           readers: int) -> dict:
-    """readers: subscribers of motor_command the controller holds its lockstep commands for."""
+    """readers: subscribers of motor_command the controller holds its lockstep commands for.
+
+    No use_sim_time, in lockstep either: the PD node reads no clock (its ticks are the samples it
+    answers, its commands carry their stamps). Its /clock reader (rclpy's TimeSource) cost a
+    composed run ~14 % of its speed, every /clock turned into Python objects and a callback, and a
+    separate run ~6 %, one datagram of ten per tick."""
     return dict(mode=mode, kp=float(kp), kd=float(kd), tau=float(tau), pd_form=pd_form,
                 derivative_on=derivative_on, setpoint=float(setpoint), rate=float(controller_rate),
                 plant_rate=float(plant_rate), voltage_limit=float(params.voltage_limit),
                 encoder_resolution=float(params.encoder_resolution), n_carts=params.n_carts,
-                wait_subscribers=readers, use_sim_time=(mode == 'lockstep'))
+                wait_subscribers=readers)
 
 
 def recorder_argv(bag_path: Path, storage: str, meta: dict, namespace: str = '') -> list[str]:

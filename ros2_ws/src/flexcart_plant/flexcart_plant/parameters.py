@@ -109,7 +109,11 @@ def declare_plant_parameters(node) -> None:
     node.wait_subscribers = _declare(node, 
         'wait_subscribers', 1,
         'start only when encoder has this many subscribers (controller [+ recorder]); '
-        'plant_state and /clock then need wait_subscribers - 1', ints=(0, 100))
+        'plant_state then needs wait_subscribers - 1', ints=(0, 100))
+    node.wait_clock_subscribers = _declare(node,
+        'wait_clock_subscribers', -1,
+        'lockstep: start only when /clock has this many subscribers; -1 = wait_subscribers - 1',
+        ints=(-1, 100))
     node.republish_period = _declare(node, 
         'republish_period', 0.5, 'lockstep: re-publish an unanswered sample after this long (s wall)',
         floats=(1e-3, 60.0))
