@@ -12,8 +12,8 @@ separate-process run. The nodes share the executor, so neither uses its direct-w
 
 The recorder's node is in no executor, as in its own process: its raw keep-all subscriptions are
 taken by the recorder itself (an executor would take them and run their empty callbacks). A
-small node of this process, `flexcart_composed`, drives it: a steady-clock timer every poll
-period calls Recorder.poll() (the step the process recorder's record() loop repeats), and the
+small node of this process, `flexcart_composed`, drives it: a steady-clock timer every 5 ms
+(RECORDER_POLL_PERIOD) calls Recorder.poll() (the step the process recorder's record() loop repeats), and the
 same node follows plant_progress and recorder_status as the launcher's watcher does, reporting
 them on the event stream (fd 1, JSON lines of watcher.Watch; everything else this process prints
 goes to stderr, the log).
@@ -49,6 +49,13 @@ EXECUTORS = ('events', 'single')
 STATUS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SPIN_SLICE = 1.0      # s of one spin_until_future_complete call (the end comes through the future)
 FOLLOW_TIMEOUT = 1.0  # s wall the last progress message may take to reach the driver after the end
+# s between the recorder's takes here (the driver's timer), a quarter of the recorder process's
+# 20 ms: in one process every publish is on the one thread, and Fast DDS's delivery costs more the
+# more the reader holds untaken (a publish 1.9 us with 10 queued, 2.7 us with 400, 3.7 us with
+# 1000). Alternated recorded composed runs: 1.08x (faster in 6 of 6); the recorder process's
+# period made no difference there (3 of 6), so it keeps its fewer wake-ups.
+RECORDER_POLL_PERIOD = 0.005
+IDLE_POLL_PERIOD = 0.02  # s, the driver's timer without a recorder: the stop flag, the following
 
 
 class Failed(Exception):
@@ -151,7 +158,7 @@ class ComposedGraph:
             setattr(self, name, node)
             self.say(event='node', name=name)
         self.plant.finished.add_done_callback(lambda _f: self.done.done() or self.done.set_result('finished'))
-        poll = self.rec_args.poll_period if self.rec_args is not None else 0.02
+        poll = RECORDER_POLL_PERIOD if self.recorder is not None else IDLE_POLL_PERIOD
         self.driver = _Driver(self.say, self.stop, self.done, self.recorder, poll, self.spec.get('namespace', ''))
 
     def _spin(self) -> str:
