@@ -9,9 +9,9 @@ every EncoderCounts (and no /clock: the PD node runs without use_sim_time), the 
 all four topics. Here stub nodes send exactly that, with the topics, message types, QoS and Fast DDS
 profile of the graph (keep-all lockstep writers, flexcart_runtime.data_qos; the controller's
 depth-100 encoder reader; the recorder's raw keep-all readers, polled every 20 ms at
-SCHED_BATCH, as flexcart_recorder takes them), and do nothing else: no rig step, no PD, no
-bag. The plant stub sends a tick's messages as the plant does, serialized by flexcart_runtime.wire,
-in the plant's order (the tick's encoder sample first), and waits for the command answering it;
+SCHED_BATCH as flexcart_recorder takes them, every 5 ms composed as the composed process does),
+and do nothing else: no rig step, no PD, no bag. The plant stub sends a tick's messages as the
+plant does, serialized by flexcart_runtime.wire, in the plant's order (the tick's encoder sample first), and waits for the command answering it;
 as the nodes, the stubs take EncoderCounts and MotorCommand as the bytes that arrived and read
 them with flexcart_runtime.wire, and the controller stub sends its command as a wire image.
 
@@ -33,6 +33,7 @@ from pathlib import Path
 
 STOP_SAMPLE = 2**62          # the plant stub's last message: the other stubs end on it
 POLL_PERIOD = 0.02           # s, the recorder's poll period (flexcart_recorder's default)
+COMPOSED_POLL_PERIOD = 0.005  # s, the composed process's (composed_graph.RECORDER_POLL_PERIOD)
 TOPICS = ('encoder', 'plant_state', '/clock', 'motor_command')
 # What the stubs send per controller tick (bench_graph checks it against every recorded graph bag:
 # a lockstep bag of n ticks holds n * this + 1 of each, sample 0 included).
@@ -247,7 +248,7 @@ def _run_composed(node_factory, qos, ticks: int, warmup: int, recorder: bool) ->
         rec_node = node_factory('pattern_recorder')
         rec = RecorderStub(rec_node, qos)
         driver = node_factory('pattern_driver')
-        driver.create_timer(POLL_PERIOD, rec.take_all)
+        driver.create_timer(COMPOSED_POLL_PERIOD, rec.take_all)
         nodes += [driver]
     for n in nodes:
         ex.add_node(n)
