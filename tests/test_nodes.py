@@ -127,6 +127,31 @@ def test_controller_answers_tick_sample_with_p_law_and_ignores_off_tick_samples(
     assert commands[0].voltage == pytest.approx(20.0 * (0.01 - 100 * RES), rel=1e-12)
 
 
+def test_controller_holds_commands_until_its_readers_match_and_not_when_one_goes_later(h):
+    """wait_subscribers = 2 (plant + recorder): the answer to sample 0 waits until motor_command
+    has its second reader, then goes out; a reader lost later (a recorder that died) must not hold
+    the plant's commands: the answers to samples 2 and 4 still go out, to the one left. Before,
+    the controller held every command while it had fewer readers, the run stalled at 0 V."""
+    node = h.add(PDControllerNode(context=h.ctx, parameter_overrides=[
+        P('mode', 'lockstep'), P('kp', 20.0), P('kd', 0.0), P('setpoint', 0.01), P('wait_subscribers', 2)]))
+    commands = h.listen(MotorCommand, 'motor_command')
+    pub = h.publisher(EncoderCounts, 'encoder')
+    h.start()
+    assert h.wait_for(lambda: pub.get_subscription_count() >= 1 and node.pub.get_subscription_count() == 1)
+    pub.publish(encoder_msg(0, [0, 0]))
+    time.sleep(0.2)                                   # the 5 ms flush timer looked many times
+    assert commands == []
+    second = Node('second_reader', context=h.ctx)
+    second.create_subscription(MotorCommand, 'motor_command', lambda m: None, QOS)
+    assert h.wait_for(lambda: [c.sample for c in commands] == [0])
+    second.destroy_node()
+    assert h.wait_for(lambda: node.pub.get_subscription_count() == 1)
+    pub.publish(encoder_msg(2, [0, 10]))
+    pub.publish(encoder_msg(4, [0, 20]))
+    assert h.wait_for(lambda: [c.sample for c in commands] == [0, 2, 4])
+    assert commands[2].voltage == pytest.approx(20.0 * (0.01 - 20 * RES), rel=1e-12)
+
+
 def test_controller_answers_duplicate_sample_with_the_same_voltage_without_a_second_update(h):
     node, pub, commands = lockstep_controller(h, kp=20.0, kd=1.0, setpoint=0.01)
     pub.publish(encoder_msg(0, [0, 0]))

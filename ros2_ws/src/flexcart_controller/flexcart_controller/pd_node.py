@@ -128,6 +128,9 @@ class PDControllerNode(Node):
         self.answered_voltage = 0.0
         self.answered_stamp_ns = 0         # ... and its stamp (sim time)
         self.deferred = []                 # lockstep: commands waiting for subscribers
+        # lockstep: motor_command has had its wait_subscribers readers (then for good: a reader
+        # lost mid-run, a recorder that died, must not hold the plant's commands)
+        self.readers_matched = self.wait_subscribers <= 0
         self.commands_sent = 0
 
         if self.mode == 'realtime':
@@ -221,8 +224,8 @@ class PDControllerNode(Node):
         self.prefilter_tau = self._declare('prefilter_tau', 0.0, 'reference prefilter 1/(tau s + 1) time '
                                            'constant (s); 0 = none', floats=(0.0, 100.0))
         self.wait_subscribers = self._declare(
-            'wait_subscribers', 1, 'lockstep: hold commands until motor_command has this many '
-            'subscribers (plant [+ recorder])', ints=(0, 100))
+            'wait_subscribers', 1, 'lockstep: hold commands until motor_command first has this '
+            'many subscribers (plant [+ recorder])', ints=(0, 100))
         for name, value in (('kp', self.kp), ('setpoint', self.setpoint)):
             reason = self._implausible_parameter(name, value)
             if reason:
@@ -402,19 +405,23 @@ class PDControllerNode(Node):
     def _send(self, sample: int, voltage: float, answered: EncoderSample) -> None:
         """The command for `sample`, stamped with the stamp of the sample it answers."""
         cmd = self.command_wire.pack(answered.sec, answered.nanosec, float(voltage), int(sample))
-        if self.deferred or (self.wait_subscribers > 0
-                             and self.pub.get_subscription_count() < self.wait_subscribers):
+        if not self.readers_matched:
             self.deferred.append(cmd)
+            self._flush_deferred()
             return
         self.pub.publish(cmd)
         self.commands_sent += 1
 
     def _flush_deferred(self) -> None:
-        if self.deferred and self.pub.get_subscription_count() >= self.wait_subscribers:
-            for cmd in self.deferred:
-                self.pub.publish(cmd)
-                self.commands_sent += 1
-            self.deferred = []
+        """Until motor_command first has its wait_subscribers readers, hold the commands; then
+        send what waited, in order, and from then on send at once."""
+        if self.readers_matched or self.pub.get_subscription_count() < self.wait_subscribers:
+            return
+        self.readers_matched = True
+        for cmd in self.deferred:
+            self.pub.publish(cmd)
+            self.commands_sent += 1
+        self.deferred = []
 
     # ---------------------------------------------------------------- realtime
     # The ticks are a grid on the steady clock, tick i at tick_t0 + i / rate, counted like the
