@@ -47,6 +47,20 @@ def _declare(node, name, default, description, **kwargs):
     return declare_checked(node, name, default, description, **kwargs)
 
 
+def _declare_start_readers(node) -> None:
+    """The readers the plant waits for before its first sample."""
+    node.wait_subscribers = _declare(node,
+        'wait_subscribers', 1,
+        'start only when encoder has this many subscribers (controller [+ recorder]); '
+        'plant_state then needs wait_subscribers - 1', ints=(0, 100))
+    node.wait_clock_subscribers = _declare(node,
+        'wait_clock_subscribers', -1,
+        'lockstep: start only when /clock has this many subscribers; -1 = wait_subscribers - 1',
+        ints=(-1, 100))
+    if node.wait_clock_subscribers < 0:
+        node.wait_clock_subscribers = node.wait_subscribers - 1
+
+
 def declare_plant_parameters(node) -> None:
     """Declare and check every plant parameter; set them as attributes of `node` (rig_params, rate,
     mode, ...). Raises NodeConfigError (or ParamsError from the rig YAML) on a bad value."""
@@ -106,14 +120,7 @@ def declare_plant_parameters(node) -> None:
         floats=(1e-4, 3600.0))
     node.duration = _declare(node, 'duration', 0.0, 'simulated run length (s); 0 = run forever',
                                   floats=(0.0, 1e7))
-    node.wait_subscribers = _declare(node, 
-        'wait_subscribers', 1,
-        'start only when encoder has this many subscribers (controller [+ recorder]); '
-        'plant_state then needs wait_subscribers - 1', ints=(0, 100))
-    node.wait_clock_subscribers = _declare(node,
-        'wait_clock_subscribers', -1,
-        'lockstep: start only when /clock has this many subscribers; -1 = wait_subscribers - 1',
-        ints=(-1, 100))
+    _declare_start_readers(node)
     node.republish_period = _declare(node, 
         'republish_period', 0.5, 'lockstep: re-publish an unanswered sample after this long (s wall)',
         floats=(1e-3, 60.0))

@@ -315,10 +315,9 @@ class PlantNode(Node):
         w = self.wait_subscribers
         if w <= 0:
             return True
-        clock = w - 1 if self.wait_clock_subscribers < 0 else self.wait_clock_subscribers
         return (self.pub_encoder.get_subscription_count() >= w
                 and self.pub_state.get_subscription_count() + (self.sample_observer is not None) >= w - 1
-                and (self.pub_clock is None or self.pub_clock.get_subscription_count() >= clock))
+                and (self.pub_clock is None or self.pub_clock.get_subscription_count() >= self.wait_clock_subscribers))
 
     def _earlier_sample(self):
         """A sample inside a controller tick: its EncoderCounts, serialized (or None), and what
