@@ -47,6 +47,16 @@ DEFAULT_DISCOVERY_RANGE = 'LOCALHOST'
 # from listening on it, and discovery already runs over UDP.) `shared_memory=True` keeps the old
 # transport, for comparison in the benchmarks. A user's own node on the graph (a probe, a
 # viewer) run in `flexcart env` gets the same profile, so the plant's death cannot stall it either.
+# NACK suppression: a sample sent to a remote reliable reader is "underway" until the writer's
+# nack-suppression timer of that reader fires (NACKs of it meanwhile are ignored: it is in flight).
+# Fast DDS's default duration is 0, so every sample restarted an idle timer, and each restart
+# woke the participant's event thread: 7 wakes of the plant's per lockstep tick (51,000 voluntary
+# context switches in 1.5 s, against 3,600 of its main thread), each taking the writer's mutex
+# from the publishing thread. With 5 ms the timer runs once per 5 ms at most and the restarts of
+# the samples in between cost nothing: the plant's event thread woke 1,000 times in 1.5 s, and a
+# recorded separate lockstep run was 1.39x faster (alternated pairs, 6 of 6). A lost sample is
+# still repaired at the reader's next NACK (the 20 ms heartbeats below ask for one), at most 5 ms
+# later than before. Local readers (one process: the composed graph) have no such timer.
 # Blocking: a keep-all writer (the lockstep data writers, flexcart_runtime.data_qos) with 5000
 # samples unacknowledged blocks in publish() until a reader catches up, at most max_blocking_time
 # (Fast DDS's default: 0.1 s), then fails; 5 s lets a recorder starved for seconds catch up.
@@ -55,6 +65,7 @@ _HEARTBEATS = """  <publisher profile_name="flexcart_writer" is_default_profile=
     <times>
       <heartbeatPeriod><sec>0</sec><nanosec>20000000</nanosec></heartbeatPeriod>
       <nackResponseDelay><sec>0</sec><nanosec>0</nanosec></nackResponseDelay>
+      <nackSupressionDuration><sec>0</sec><nanosec>5000000</nanosec></nackSupressionDuration>
     </times>
     <qos>
       <reliability>
