@@ -135,7 +135,7 @@ class PDControllerNode(Node):
 
         if self.mode == 'realtime':
             self.timer = self.create_timer(1.0 / self.rate, self._on_timer, clock=self.wall)
-        else:
+        elif not self.readers_matched:    # lockstep: until motor_command has its readers
             self.timer = self.create_timer(0.005, self._flush_deferred, clock=self.wall)
         # Deadline misses on `diagnostics` every second (and the totals at the end): a bag shows them.
         self.diagnostics = DeadlineDiagnostics(self, self.deadline_misses, self._diagnostics_stamp_ns)
@@ -422,6 +422,7 @@ class PDControllerNode(Node):
             self.pub.publish(cmd)
             self.commands_sent += 1
         self.deferred = []
+        self.timer.cancel()            # its one job is done: one executor round fewer per slice
 
     # ---------------------------------------------------------------- realtime
     # The ticks are a grid on the steady clock, tick i at tick_t0 + i / rate, counted like the
