@@ -41,6 +41,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from flexcart_msgs.msg import PlantProgress, RecorderStatus
+from flexcart_runtime import direct_wait
 from flexcart_runtime.node_entry import record_signals
 from flexcart_runtime.node_main import apply_realtime_scheduling
 from flexcart_runtime.node_params import NodeConfigError
@@ -277,6 +278,10 @@ def main(argv=None) -> int:
         print(f'composed graph: error: bad spec ({exc})', file=sys.stderr)
         return 2
     say = _event_stream()
+    # Every node of this process shares the one executor: none is alone in it, and none takes the
+    # direct-wait fast path. Said once here instead of asked (executor.get_nodes()) at every
+    # sample: that question was ~3 % of a composed tick.
+    direct_wait.ENABLED = False
     try:
         return ComposedGraph(spec, say, stop).run()
     except Exception as exc:  # a callback raised: one line for the launcher, the stack in the log

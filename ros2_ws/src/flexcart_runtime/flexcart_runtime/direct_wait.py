@@ -22,14 +22,16 @@ from rclpy.signals import SignalHandlerGuardCondition
 
 
 # FLEXCART_DIRECT_WAIT=0 turns the fast path off (bench/bench_graph.py compares the executors
-# without it); read once, at import.
+# without it); read once, at import. The composed graph's process sets it False too.
 ENABLED = os.environ.get('FLEXCART_DIRECT_WAIT', '1') != '0'
 
 
 def alone_in_executor(node) -> bool:
     """True when `node` is the only node its executor serves (the node executables)."""
+    if not ENABLED:
+        return False
     executor = node.executor
-    return ENABLED and executor is not None and executor.get_nodes() == [node]
+    return executor is not None and executor.get_nodes() == [node]
 
 
 class DirectWait:
