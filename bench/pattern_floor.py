@@ -11,9 +11,10 @@ profile of the graph (keep-all lockstep writers, flexcart_runtime.data_qos; the 
 depth-100 encoder reader; the recorder's raw keep-all readers, polled every 20 ms at
 SCHED_BATCH as flexcart_recorder takes them, every 5 ms composed as the composed process does),
 and do nothing else: no rig step, no PD, no bag. The plant stub sends a tick's messages as the
-plant does, serialized by flexcart_runtime.wire, in the plant's order (the tick's encoder sample first), and waits for the command answering it;
-as the nodes, the stubs take EncoderCounts and MotorCommand as the bytes that arrived and read
-them with flexcart_runtime.wire, and the controller stub sends its command as a wire image.
+plant does, serialized by flexcart_runtime.wire, in the plant's order (the tick's encoder sample
+first), and waits for the command answering it; as the nodes, the stubs take EncoderCounts and
+MotorCommand as the bytes that arrived and read them with flexcart_runtime.wire, and the
+controller stub sends its command as a wire image.
 
   separate: three processes (plant, controller, recorder), the plant and the controller on the
             nodes' lockstep fast path (flexcart_runtime.direct_wait), as `flexcart run` runs them;

@@ -13,10 +13,10 @@ separate-process run. The nodes share the executor, so neither uses its direct-w
 The recorder's node is in no executor, as in its own process: its raw keep-all subscriptions are
 taken by the recorder itself (an executor would take them and run their empty callbacks). A
 small node of this process, `flexcart_composed`, drives it: a steady-clock timer every 5 ms
-(RECORDER_POLL_PERIOD) calls Recorder.poll() (the step the process recorder's record() loop repeats), and the
-same node follows plant_progress and recorder_status as the launcher's watcher does, reporting
-them on the event stream (fd 1, JSON lines of watcher.Watch; everything else this process prints
-goes to stderr, the log).
+(RECORDER_POLL_PERIOD) calls Recorder.poll() (the step the process recorder's record() loop
+repeats), and the same node follows plant_progress and recorder_status as the launcher's watcher
+does, reporting them on the event stream (fd 1, JSON lines of watcher.Watch; everything else this
+process prints goes to stderr, the log).
 
 End: the plant's last sample answered (PlantNode.finished), or SIGINT/SIGTERM (a flag, seen
 within one poll period). Then, writers before their reader as the launcher stops processes: the

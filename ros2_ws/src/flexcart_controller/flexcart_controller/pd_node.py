@@ -351,7 +351,7 @@ class PDControllerNode(Node):
             return
         # Lockstep fast path: wait for the plant's next samples right here, for one slice of
         # wall time, instead of one executor round per sample (see flexcart_runtime.direct_wait);
-        # timers, parameter changes and /clock are served when the slice ends.
+        # timers and parameter changes are served when the slice ends.
         self.direct_encoder.take_until(time.monotonic() + DIRECT_SLICE, self._handle_encoder)
 
     def _drain_encoder(self) -> None:
