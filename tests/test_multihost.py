@@ -123,6 +123,63 @@ def test_a_recorder_on_the_controllers_host_follows_the_plant_on_the_other(two_h
     assert data.command is not None and data.command['voltage'].size > 0.8 * duration * 500
 
 
+def _lossy_link(ns, dev):
+    """A link that drops what does not fit: 5 Mbit/s into a queue of 3 packets (htb + pfifo; this
+    kernel has no netem for random loss). A tick's burst of datagrams overflows it, and so do the
+    repairs: about a quarter to a third of the datagrams were dropped in trial runs."""
+    for args in (['qdisc', 'add', 'dev', dev, 'root', 'handle', '1:', 'htb', 'default', '10'],
+                 ['class', 'add', 'dev', dev, 'parent', '1:', 'classid', '1:10', 'htb', 'rate', '5mbit'],
+                 ['qdisc', 'add', 'dev', dev, 'parent', '1:10', 'handle', '10:', 'pfifo', 'limit', '3']):
+        out = subprocess.run(['ip', 'netns', 'exec', ns, 'tc', *args], capture_output=True, text=True)
+        assert out.returncode == 0, f'tc {" ".join(args)}: {out.stderr.strip()}'
+
+
+def _dropped(ns, dev) -> int:
+    out = subprocess.run(['ip', 'netns', 'exec', ns, 'tc', '-s', 'qdisc', 'show', 'dev', dev, 'parent', '1:10'],
+                         capture_output=True, text=True, check=True).stdout
+    return int(out.split('dropped ')[1].split(',')[0])
+
+
+def test_a_lockstep_run_over_a_lossy_link_records_every_message_and_equals_the_offline_rig(two_hosts, tmp_path):
+    """Plant and recorder on one host, the controller on the other, and a link that drops a
+    quarter or more of the datagrams both ways (encoder samples, commands, heartbeats, the
+    repairs themselves). Reliable delivery repairs every loss: the bag has every message of the
+    run, and the run is the offline rig's sample for sample. The repair path is the profile's
+    (20 ms heartbeats, 5 ms NACK suppression: rosenv.fastdds_profiles)."""
+    from flexcart_core.params import load_params
+    from flexcart_core.simulate import simulate
+    ns_a, dev_a, ip_a, ns_b, dev_b, ip_b = two_hosts
+    _lossy_link(ns_a, dev_a)
+    _lossy_link(ns_b, dev_b)
+    duration = 1.0
+    bag = tmp_path / 'lossy'
+    result = run_graph(KP, KD, SETPOINT, duration, mode='lockstep', bag=bag, progress=False,
+                       domain_id=random.randint(150, 199), log_dir=tmp_path / 'logs',
+                       node_wrappers={'plant': ['ip', 'netns', 'exec', ns_a],
+                                      'recorder': ['ip', 'netns', 'exec', ns_a],
+                                      'controller': ['ip', 'netns', 'exec', ns_b]},
+                       node_env={'plant': {'ROS_STATIC_PEERS': ip_b},
+                                 'recorder': {'ROS_STATIC_PEERS': ip_b},
+                                 'controller': {'ROS_STATIC_PEERS': ip_a}})
+    assert result.ok, f'{result.failed}: {result.message}'
+    dropped = _dropped(ns_a, dev_a), _dropped(ns_b, dev_b)
+    assert min(dropped) > 50, f'the link dropped too little to test the repair: {dropped}'
+    data = load_run(bag)
+    assert data.complete and data.problems == []
+    n = int(round(duration * 1000)) + 1
+    # A sample unanswered for republish_period (0.5 s wall) is published and answered again, as
+    # in tests/test_graph.py; load_run keeps one of each.
+    extra = data.samples['/encoder'] - n
+    assert 0 <= extra <= 10
+    assert {k: data.samples[k] for k in ('/plant_state', '/clock', '/motor_command')} == \
+        {'/plant_state': n, '/clock': n // 2 + 1, '/motor_command': n // 2 + 1 + extra}
+    assert np.array_equal(data.encoder['sample'], np.arange(n))
+    sim = simulate(load_params(), KP, KD, setpoint=SETPOINT, duration=duration, fidelity='rig')
+    assert np.array_equal(data.encoder['counts'], sim.counts)
+    assert np.array_equal(data.state['position'], sim.position)
+    assert np.array_equal(data.command['voltage'], sim.command[data.command['sample']])
+
+
 def test_two_graphs_on_one_machine_do_not_cross_talk(tmp_path):
     """Two rigs at once on different domain ids: each bag holds only its own setpoint's run."""
     import threading
