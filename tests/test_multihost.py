@@ -61,26 +61,31 @@ def _netem(ns, dev):
     return out.returncode == 0, out.stderr.strip()
 
 
+def _run_on_hosts(two_hosts, tmp_path, bag, duration, mode, recorder_host='a', **kwargs):
+    """run_graph with the plant on host a, the controller on host b and the recorder on
+    `recorder_host`, each naming the other host as its static peer."""
+    ns_a, _, ip_a, ns_b, _, ip_b = two_hosts
+    ns = {'a': ns_a, 'b': ns_b}
+    peer = {'a': ip_b, 'b': ip_a}
+    hosts = {'plant': 'a', 'recorder': recorder_host, 'controller': 'b'}
+    return run_graph(KP, KD, SETPOINT, duration, mode=mode, bag=bag, progress=False,
+                     domain_id=random.randint(150, 199), log_dir=tmp_path / 'logs',
+                     node_wrappers={node: ['ip', 'netns', 'exec', ns[h]] for node, h in hosts.items()},
+                     node_env={node: {'ROS_STATIC_PEERS': peer[h]} for node, h in hosts.items()}, **kwargs)
+
+
 # One rerun: this test failed now and then in full-suite runs for a cause not found yet (issue 17 is
 # open for it; the closing note of the stop that added this line lists what was seen). A failure
 # twice in a row still fails the suite.
 @pytest.mark.flaky(reruns=1)
 def test_plant_and_controller_on_two_hosts_keep_the_loop_closed(two_hosts, tmp_path):
-    ns_a, dev_a, ip_a, ns_b, dev_b, ip_b = two_hosts
+    ns_a, dev_a, _, ns_b, dev_b, _ = two_hosts
     netem_a, why_a = _netem(ns_a, dev_a)
     netem_b, _ = _netem(ns_b, dev_b)
     plant_args = ({} if (netem_a and netem_b) else
                   {'drop_probability': 0.01, 'rng_seed': 7, 'encoder_delay_samples': 2})
     bag = tmp_path / 'two_hosts'
-    result = run_graph(KP, KD, SETPOINT, DURATION, mode='realtime', bag=bag, progress=False,
-                       domain_id=random.randint(150, 199), plant_args=plant_args,
-                       log_dir=tmp_path / 'logs',
-                       node_wrappers={'plant': ['ip', 'netns', 'exec', ns_a],
-                                      'recorder': ['ip', 'netns', 'exec', ns_a],
-                                      'controller': ['ip', 'netns', 'exec', ns_b]},
-                       node_env={'plant': {'ROS_STATIC_PEERS': ip_b},
-                                 'recorder': {'ROS_STATIC_PEERS': ip_b},
-                                 'controller': {'ROS_STATIC_PEERS': ip_a}})
+    result = _run_on_hosts(two_hosts, tmp_path, bag, DURATION, 'realtime', plant_args=plant_args)
     assert result.ok, f'{result.failed}: {result.message}'
     data = load_run(bag)
     summary = analyze_run(data, SETPOINT)
@@ -101,17 +106,9 @@ def test_a_recorder_on_the_controllers_host_follows_the_plant_on_the_other(two_h
     """The recorder hosts the launcher's watch: on the host without the plant it still sees the
     plant's progress across the link, so the gate opens, the run is followed to its end and the
     bag has the run."""
-    ns_a, dev_a, ip_a, ns_b, dev_b, ip_b = two_hosts
     bag = tmp_path / 'recorder_on_b'
     duration = 2.0
-    result = run_graph(KP, KD, SETPOINT, duration, mode='realtime', bag=bag, progress=False,
-                       domain_id=random.randint(150, 199), log_dir=tmp_path / 'logs',
-                       node_wrappers={'plant': ['ip', 'netns', 'exec', ns_a],
-                                      'recorder': ['ip', 'netns', 'exec', ns_b],
-                                      'controller': ['ip', 'netns', 'exec', ns_b]},
-                       node_env={'plant': {'ROS_STATIC_PEERS': ip_b},
-                                 'recorder': {'ROS_STATIC_PEERS': ip_a},
-                                 'controller': {'ROS_STATIC_PEERS': ip_a}})
+    result = _run_on_hosts(two_hosts, tmp_path, bag, duration, 'realtime', recorder_host='b')
     assert result.ok, f'{result.failed}: {result.message}'
     assert result.sim_time == pytest.approx(duration)
     assert 'plant: in the graph' in result.startup_events and 'watcher: started' not in result.startup_events
@@ -148,19 +145,12 @@ def test_a_lockstep_run_over_a_lossy_link_records_every_message_and_equals_the_o
     (20 ms heartbeats, 5 ms NACK suppression: rosenv.fastdds_profiles)."""
     from flexcart_core.params import load_params
     from flexcart_core.simulate import simulate
-    ns_a, dev_a, ip_a, ns_b, dev_b, ip_b = two_hosts
+    ns_a, dev_a, _, ns_b, dev_b, _ = two_hosts
     _lossy_link(ns_a, dev_a)
     _lossy_link(ns_b, dev_b)
     duration = 1.0
     bag = tmp_path / 'lossy'
-    result = run_graph(KP, KD, SETPOINT, duration, mode='lockstep', bag=bag, progress=False,
-                       domain_id=random.randint(150, 199), log_dir=tmp_path / 'logs',
-                       node_wrappers={'plant': ['ip', 'netns', 'exec', ns_a],
-                                      'recorder': ['ip', 'netns', 'exec', ns_a],
-                                      'controller': ['ip', 'netns', 'exec', ns_b]},
-                       node_env={'plant': {'ROS_STATIC_PEERS': ip_b},
-                                 'recorder': {'ROS_STATIC_PEERS': ip_b},
-                                 'controller': {'ROS_STATIC_PEERS': ip_a}})
+    result = _run_on_hosts(two_hosts, tmp_path, bag, duration, 'lockstep')
     assert result.ok, f'{result.failed}: {result.message}'
     dropped = _dropped(ns_a, dev_a), _dropped(ns_b, dev_b)
     assert min(dropped) > 50, f'the link dropped too little to test the repair: {dropped}'
