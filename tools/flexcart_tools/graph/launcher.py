@@ -184,8 +184,9 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     params = load_params(params_file, n_carts=n_carts)
     plant_items, controller_items = node_args.param_items(plant_args), node_args.param_items(controller_args)
     readers = 2 if bag_path is not None else 1
+    clock_readers = int(bag_path is not None)     # the recorder's: nothing else of the run reads /clock
     argvs = {'plant': [str(PLANT_EXE)] + node_args.ros_args(node_args.plant_parameters(
-                 params, mode, duration, plant_rate, controller_rate, readers + int(extra_readers), readers - 1,
+                 params, mode, duration, plant_rate, controller_rate, readers + int(extra_readers), clock_readers,
                  params_file),
                  plant_items, namespace),
              'controller': [str(CONTROLLER_EXE)] + node_args.ros_args(node_args.controller_parameters(
