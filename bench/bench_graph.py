@@ -5,7 +5,9 @@ node publishes EncoderCounts k and waits for the MotorCommand answering k, the o
 at once; reliable QoS depth 10; 3000 round trips after 300 warm-up), in the graph's environment
 and Fast DDS profile (user data over UDP), with rclpy's SingleThreadedExecutor, its
 EventsExecutor and the nodes' direct-wait fast path, in two processes and in one (both nodes in
-one executor), and over shared memory beside UDP so that the transport's cost shows. A 500 Hz
+one executor), and over shared memory beside UDP so that the transport's cost shows; the
+EventsExecutor's two-process UDP case also with its processes pinned to two CPUs and to one
+(PLACEMENTS: the unpinned floor is bimodal by where the scheduler puts them). A 500 Hz
 lockstep tick is one round trip, so a floor's speed is 2 ms / round trip, and every graph speed
 is printed as a share of each floor. Also per round the floor of the graph's own message
 pattern (pattern_floor.py: stub nodes that send and read exactly the graph's messages, with its
@@ -31,6 +33,7 @@ messages lost, CPU per process.
                                 [--floor-round-trips 3000] [--cpu-latency-us 0] [--busy-loops 2]
 """
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -62,10 +65,13 @@ FLOOR_EXECUTORS = ('single', 'events', 'direct')
 _STOP_SAMPLE = 2**63
 
 
-def _floor_worker(role: str, kind: str, n: int, warmup: int, cpu_latency_us: int) -> int:
+def _floor_worker(role: str, kind: str, n: int, warmup: int, cpu_latency_us: int, cpu: int | None) -> int:
     """role: 'ping' (prints 'floor <s per round trip>'), 'pong', or 'both' (one process).
     cpu_latency_us >= 0: hold the CPU wake-up latency request the graph's nodes hold (their
-    cpu_latency_us), so that floor and graph run on a machine in the same state."""
+    cpu_latency_us), so that floor and graph run on a machine in the same state. cpu: run every
+    thread of the process on that CPU alone (set before rclpy starts any: threads inherit it)."""
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
     if cpu_latency_us >= 0:
         from flexcart_runtime import realtime
         realtime.apply(0, False, cpu_latency_us=cpu_latency_us)
@@ -170,29 +176,42 @@ def _floor_worker(role: str, kind: str, n: int, warmup: int, cpu_latency_us: int
 CPU_LATENCY_US = 0      # --cpu-latency-us: the nodes' default request (-1: none), the floor's too
 
 
-def floor_once(kind: str, processes: int, shared_memory: bool, n: int, warmup: int) -> float:
-    """s per round trip of one ping-pong run (processes 1 or 2), in the graph's environment."""
+# Where the scheduler puts the two processes of the ping-pong decides its speed here: on
+# different CPUs a sample wakes a thread on an idle (polling) CPU, on one CPU the answer waits for
+# a context switch. Unpinned, a run settles in one of the two and stays: the two-process floor is
+# bimodal from run to run (2-core VM: 0.054-0.058 ms apart, 0.070-0.077 together, 0.055-0.098
+# unpinned). So the floor is also measured with both placements forced, beside the unpinned one
+# that the graph's figures are judged by: the graph's three processes on two CPUs always share one.
+PLACEMENTS = {'apart': (0, 1), 'together': (0, 0)}   # placement -> (CPU of ping, CPU of pong)
+
+
+def floor_once(kind: str, processes: int, shared_memory: bool, n: int, warmup: int,
+               placement: str | None = None) -> float:
+    """s per round trip of one ping-pong run (processes 1 or 2), in the graph's environment;
+    placement (2 processes): pin them as PLACEMENTS says, None: where the scheduler puts them."""
     for attempt in range(1, FLOOR_ATTEMPTS + 1):
         try:
-            return _floor_attempt(kind, processes, shared_memory, n, warmup)
+            return _floor_attempt(kind, processes, shared_memory, n, warmup, placement)
         except RuntimeError as exc:
             if attempt == FLOOR_ATTEMPTS:
                 raise
             print(f'  {exc} -- once more', flush=True)
 
 
-def _floor_attempt(kind: str, processes: int, shared_memory: bool, n: int, warmup: int) -> float:
+def _floor_attempt(kind: str, processes: int, shared_memory: bool, n: int, warmup: int,
+                   placement: str | None) -> float:
     with tempfile.TemporaryDirectory(prefix='flexcart-floor-') as d:
         env = pattern_floor.graph_environment(Path(d), shared_memory)
         argv = [sys.executable, str(Path(__file__).resolve()), '--floor-worker']
         common = [kind, str(n), str(warmup), str(CPU_LATENCY_US)]
+        cpu_ping, cpu_pong = (str(c) for c in PLACEMENTS[placement]) if placement else ('-', '-')
         pong = None
         if processes == 2:
-            pong = subprocess.Popen(argv + ['pong'] + common, env=env, stdout=subprocess.DEVNULL)
+            pong = subprocess.Popen(argv + ['pong'] + common + [cpu_pong], env=env, stdout=subprocess.DEVNULL)
         try:
             try:
-                out = subprocess.run(argv + ['ping' if pong else 'both'] + common, env=env, capture_output=True,
-                                     text=True, timeout=300)
+                out = subprocess.run(argv + ['ping' if pong else 'both'] + common + [cpu_ping], env=env,
+                                     capture_output=True, text=True, timeout=300)
             except subprocess.TimeoutExpired:
                 raise RuntimeError(f'floor run failed ({kind}, {processes} proc): no end within 300 s') from None
         finally:
@@ -205,15 +224,19 @@ def _floor_attempt(kind: str, processes: int, shared_memory: bool, n: int, warmu
                            f'{out.stderr[-2000:].strip()}')
 
 
-FLOOR_CASES = [(k, 2, 'udp') for k in FLOOR_EXECUTORS] + [(k, 2, 'shm') for k in ('single', 'events')] \
-    + [(k, 1, 'udp') for k in FLOOR_EXECUTORS if k != 'direct']
+# (executor, processes, transport): 'udp apart' / 'udp together' are UDP with the two processes
+# pinned (PLACEMENTS; only where there are two CPUs to pin to).
+FLOOR_CASES = [(k, 2, 'udp') for k in FLOOR_EXECUTORS] \
+    + [('events', 2, f'udp {p}') for p in PLACEMENTS if len(os.sched_getaffinity(0)) >= 2] \
+    + [(k, 2, 'shm') for k in ('single', 'events')] + [(k, 1, 'udp') for k in FLOOR_EXECUTORS if k != 'direct']
 FLOOR_RUNS: dict = {c: [] for c in FLOOR_CASES}
 
 
 def floor_round(n: int, warmup: int) -> None:
     """One run of every floor case (the rounds interleave with the graph runs)."""
     for c in FLOOR_CASES:
-        FLOOR_RUNS[c].append(floor_once(c[0], c[1], c[2] == 'shm', n, warmup))
+        placement = c[2].split()[1] if ' ' in c[2] else None
+        FLOOR_RUNS[c].append(floor_once(c[0], c[1], c[2] == 'shm', n, warmup, placement))
 
 
 def floor_summary() -> dict:
@@ -226,7 +249,8 @@ def floor_summary() -> dict:
         med = float(np.median(runs))
         out[c] = med
         where = '2 processes' if c[1] == 2 else '1 process  '
-        tr = {'udp': 'UDP (the graph\'s profile)', 'shm': 'shared memory'}[c[2]] if c[1] == 2 else 'one participant'
+        tr = {'udp': 'UDP (the graph\'s profile)', 'shm': 'shared memory', 'udp apart': 'UDP, pinned to 2 CPUs',
+              'udp together': 'UDP, pinned to 1 CPU'}[c[2]] if c[1] == 2 else 'one participant'
         print(f'  {names[c[0]]:>23}, {where}, {tr:>25}: median {1e3 * med:.3f} ms per round trip '
               f'= {2e-3 / med:.2f}x as a 500 Hz lockstep (runs: '
               + ', '.join(f'{1e3 * x:.3f}' for x in runs) + ' ms)')
@@ -470,8 +494,9 @@ def realtime(seconds: float, bag: Path, floor_rt: float) -> None:
 
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == '--floor-worker':
-        role, kind, n, warmup, latency = sys.argv[2:7]
-        pattern_floor.exit_without_teardown(_floor_worker(role, kind, int(n), int(warmup), int(latency)))
+        role, kind, n, warmup, latency, cpu = sys.argv[2:8]
+        pattern_floor.exit_without_teardown(_floor_worker(role, kind, int(n), int(warmup), int(latency),
+                                                          None if cpu == '-' else int(cpu)))
     ap = argparse.ArgumentParser()
     ap.add_argument('--lockstep-seconds', type=float, default=10.0)
     ap.add_argument('--repeats', type=int, default=3)
@@ -559,7 +584,7 @@ def main() -> int:
         print('same, round by round (each graph run over the floor run of its own round), median:')
         for label, rounds in BY_ROUND.items():
             parts = []
-            for case in (('events', 2, 'udp'), ('single', 2, 'udp'), ('events', 2, 'shm')):
+            for case in [c for c in FLOOR_CASES if c[1] == 2 and c[0] != 'direct']:
                 ratios = [v / (2e-3 / FLOOR_RUNS[case][i]) for i, v in rounds.items()]
                 parts.append(f'{np.median(ratios):.2f} of {case[0]} {case[1]}p {case[2]} '
                              f'(rounds: {", ".join(f"{x:.2f}" for x in ratios)})')
