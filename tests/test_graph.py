@@ -102,11 +102,18 @@ def test_lockstep_graph_equals_offline_rig_simulation_sample_for_sample(lockstep
     assert np.array_equal(data.command['voltage'], sim.command[data.command['sample']])
 
 
-def test_lockstep_graph_is_deterministic_two_runs_bit_identical(tmp_path):
+def test_lockstep_graph_is_deterministic_two_runs_bit_identical_whichever_executor_spins_the_nodes(tmp_path):
+    # One run per node executor (FLEXCART_EXECUTOR: the EventsExecutor is the default, the
+    # SingleThreadedExecutor is kept working): the handshake, not the executor, orders the run.
     runs = []
-    for name in ('a', 'b'):
-        result = run_graph(KP, KD, STEP, 1.5, mode='lockstep', bag=tmp_path / name, progress=False)
+    for name in ('single', 'events'):
+        env = {'FLEXCART_EXECUTOR': name}
+        result = run_graph(KP, KD, STEP, 1.5, mode='lockstep', bag=tmp_path / name, progress=False,
+                           node_env={'plant': env, 'controller': env})
         assert result.ok, f'{result.failed}: {result.message}'
+        spun_by = {'single': 'SingleThreadedExecutor', 'events': 'EventsExecutor'}[name]
+        for node in ('plant', 'controller'):
+            assert f'spun by {spun_by}' in (result.log_dir / f'{node}.log').read_text(), node
         runs.append(load_run(result.bag_path))
     a, b = runs
     # Message counts may differ by a re-published (duplicate) encoder sample or its duplicate

@@ -8,12 +8,12 @@ whatever the node is doing: a callback publishing or taking at that moment faile
 "publisher's context is invalid", RuntimeError "Unable to convert call argument") and
 destroying the node afterwards crashed in destroy_publisher (SIGSEGV) about once in 25 stops.
 
-Executor: rclpy.executors.SingleThreadedExecutor (make_executor; FLEXCART_EXECUTOR=events for
-rclpy.experimental.EventsExecutor, except for a node with sim-time timers, which it mishandles:
-sim_time_timers). Start gate: under the launcher the plant may wait before it spins
-(wait_start_gate). Before that, a realtime node's process gets its real-time scheduling
-(apply_realtime_scheduling, flexcart_runtime.realtime) and the interpreter's start-up objects are
-frozen out of the garbage collector's reach.
+Executor: rclpy.experimental.EventsExecutor (make_executor; FLEXCART_EXECUTOR=single for
+rclpy.executors.SingleThreadedExecutor), except for a node with sim-time timers, which it
+mishandles: those get the SingleThreadedExecutor (sim_time_timers). Start gate: under the
+launcher the plant may wait before it spins (wait_start_gate). Before that, a realtime node's
+process gets its real-time scheduling (apply_realtime_scheduling, flexcart_runtime.realtime) and
+the interpreter's start-up objects are frozen out of the garbage collector's reach.
 """
 from __future__ import annotations
 
@@ -34,9 +34,10 @@ from .node_params import NodeConfigError
 
 
 EXECUTORS = ('events', 'single')
-# The SingleThreadedExecutor by default: the EventsExecutor measured at most ~15 % faster in lockstep
-# (README figures) and is the newer, less exercised path; FLEXCART_EXECUTOR=events selects it.
-DEFAULT_EXECUTOR = 'single'
+# The EventsExecutor by default: recorded lockstep runs 1.03-1.21x faster than with the
+# SingleThreadedExecutor in every bench run since the nodes send wire images (1.078x, 7 of 8 in
+# an alternated A/B), the realtime graph the same within noise (README figures).
+DEFAULT_EXECUTOR = 'events'
 
 
 def sim_time_timers(node) -> bool:
@@ -52,8 +53,8 @@ def sim_time_timers(node) -> bool:
 
 
 def make_executor(kind: str | None = None, node=None):
-    """The executor the node executables spin: FLEXCART_EXECUTOR = 'single' (default,
-    rclpy.executors.SingleThreadedExecutor) or 'events' (rclpy.experimental.EventsExecutor).
+    """The executor the node executables spin: FLEXCART_EXECUTOR = 'events' (default,
+    rclpy.experimental.EventsExecutor) or 'single' (rclpy.executors.SingleThreadedExecutor).
     A node with sim-time timers (sim_time_timers) gets the SingleThreadedExecutor."""
     kind = kind or os.environ.get('FLEXCART_EXECUTOR') or DEFAULT_EXECUTOR
     if kind not in EXECUTORS:
@@ -121,6 +122,7 @@ def run_node(factory, prog: str, args=None) -> int:
             print(f'{prog}: error: {exc}', file=sys.stderr, flush=True)
             return 2
         executor.add_node(node)
+        node.get_logger().info(f'spun by {type(executor).__name__}')
         apply_realtime_scheduling(node)
         # Everything the imports and the set-up made is kept for good: a full collection of it
         # cost ~14 ms (50,000 objects: rclpy, numpy, scipy then), a stall of 14 plant samples each
