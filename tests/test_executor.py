@@ -1,5 +1,5 @@
-"""The node executables spin rclpy's EventsExecutor by default (node_main.make_executor;
-FLEXCART_EXECUTOR=single: the SingleThreadedExecutor): what it must keep.
+"""The node executables spin rclpy's EventsExecutor with FLEXCART_EXECUTOR=events
+(node_main.make_executor; the SingleThreadedExecutor by default): what it must keep.
 
 - Parameter services of a running executable answer under it: kp set at run time through the
   node's set_parameters service is taken (and the P law uses it: kd = 0, so the command tends to
@@ -60,11 +60,11 @@ def test_sim_time_timers_are_detected_and_get_the_single_threaded_executor(ros_c
             n.destroy_node()
 
 
-def test_the_node_executables_spin_the_events_executor_unless_told_otherwise(ros_context, monkeypatch):
+def test_the_node_executables_spin_the_single_threaded_executor_unless_told_otherwise(ros_context, monkeypatch):
     # (rclpy.experimental.EventsExecutor is a factory function: the class is named by its name.)
     node = Node('plain', context=ros_context)
     try:
-        for env, expected in ((None, 'EventsExecutor'), ('events', 'EventsExecutor'),
+        for env, expected in ((None, 'SingleThreadedExecutor'), ('events', 'EventsExecutor'),
                               ('single', 'SingleThreadedExecutor')):
             if env is None:
                 monkeypatch.delenv('FLEXCART_EXECUTOR', raising=False)

@@ -103,8 +103,8 @@ def test_lockstep_graph_equals_offline_rig_simulation_sample_for_sample(lockstep
 
 
 def test_lockstep_graph_is_deterministic_two_runs_bit_identical_whichever_executor_spins_the_nodes(tmp_path):
-    # One run per node executor (FLEXCART_EXECUTOR: the EventsExecutor is the default, the
-    # SingleThreadedExecutor is kept working): the handshake, not the executor, orders the run.
+    # One run per node executor (FLEXCART_EXECUTOR: the SingleThreadedExecutor is the default,
+    # the EventsExecutor a choice): the handshake, not the executor, orders the run.
     runs = []
     for name in ('single', 'events'):
         env = {'FLEXCART_EXECUTOR': name}

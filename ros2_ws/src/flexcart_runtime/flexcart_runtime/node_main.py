@@ -8,12 +8,12 @@ whatever the node is doing: a callback publishing or taking at that moment faile
 "publisher's context is invalid", RuntimeError "Unable to convert call argument") and
 destroying the node afterwards crashed in destroy_publisher (SIGSEGV) about once in 25 stops.
 
-Executor: rclpy.experimental.EventsExecutor (make_executor; FLEXCART_EXECUTOR=single for
-rclpy.executors.SingleThreadedExecutor), except for a node with sim-time timers, which it
-mishandles: those get the SingleThreadedExecutor (sim_time_timers). Start gate: under the
-launcher the plant may wait before it spins (wait_start_gate). Before that, a realtime node's
-process gets its real-time scheduling (apply_realtime_scheduling, flexcart_runtime.realtime) and
-the interpreter's start-up objects are frozen out of the garbage collector's reach.
+Executor: rclpy.executors.SingleThreadedExecutor (make_executor; FLEXCART_EXECUTOR=events for
+rclpy.experimental.EventsExecutor, except for a node with sim-time timers, which it mishandles:
+those get the SingleThreadedExecutor, sim_time_timers). Start gate: under the launcher the plant
+may wait before it spins (wait_start_gate). Before that, a realtime node's process gets its
+real-time scheduling (apply_realtime_scheduling, flexcart_runtime.realtime) and the interpreter's
+start-up objects are frozen out of the garbage collector's reach.
 """
 from __future__ import annotations
 
@@ -34,10 +34,10 @@ from .node_params import NodeConfigError
 
 
 EXECUTORS = ('events', 'single')
-# The EventsExecutor by default: recorded lockstep runs 1.03-1.21x faster than with the
-# SingleThreadedExecutor in every bench run since the nodes send wire images (1.078x, 7 of 8 in
-# an alternated A/B), the realtime graph the same within noise (README figures).
-DEFAULT_EXECUTOR = 'events'
+# The SingleThreadedExecutor by default: in lockstep the hand-off goes through the direct-wait
+# fast path, and the EventsExecutor was no faster as a rule (alternated recorded runs, README
+# Decisions: 1.078x one hour, 0.976x and 0.941x the next; with 2 busy loops 0.853x and 0.987x).
+DEFAULT_EXECUTOR = 'single'
 
 
 def sim_time_timers(node) -> bool:
@@ -53,8 +53,8 @@ def sim_time_timers(node) -> bool:
 
 
 def make_executor(kind: str | None = None, node=None):
-    """The executor the node executables spin: FLEXCART_EXECUTOR = 'events' (default,
-    rclpy.experimental.EventsExecutor) or 'single' (rclpy.executors.SingleThreadedExecutor).
+    """The executor the node executables spin: FLEXCART_EXECUTOR = 'single' (default,
+    rclpy.executors.SingleThreadedExecutor) or 'events' (rclpy.experimental.EventsExecutor).
     A node with sim-time timers (sim_time_timers) gets the SingleThreadedExecutor."""
     kind = kind or os.environ.get('FLEXCART_EXECUTOR') or DEFAULT_EXECUTOR
     if kind not in EXECUTORS:
