@@ -182,7 +182,8 @@ CPU_LATENCY_US = 0      # --cpu-latency-us: the nodes' default request (-1: none
 # bimodal from run to run (2-core VM: 0.054-0.058 ms apart, 0.070-0.077 together, 0.055-0.098
 # unpinned). So the floor is also measured with both placements forced, beside the unpinned one
 # that the graph's figures are judged by: the graph's three processes on two CPUs always share one.
-PLACEMENTS = {'apart': (0, 1), 'together': (0, 0)}   # placement -> (CPU of ping, CPU of pong)
+_CPUS = sorted(os.sched_getaffinity(0))[:2]          # the first two CPUs this process may use
+PLACEMENTS = {'apart': (_CPUS[0], _CPUS[-1]), 'together': (_CPUS[0], _CPUS[0])}  # -> (CPU of ping, of pong)
 
 
 def floor_once(kind: str, processes: int, shared_memory: bool, n: int, warmup: int,
@@ -227,7 +228,7 @@ def _floor_attempt(kind: str, processes: int, shared_memory: bool, n: int, warmu
 # (executor, processes, transport): 'udp apart' / 'udp together' are UDP with the two processes
 # pinned (PLACEMENTS; only where there are two CPUs to pin to).
 FLOOR_CASES = [(k, 2, 'udp') for k in FLOOR_EXECUTORS] \
-    + [('events', 2, f'udp {p}') for p in PLACEMENTS if len(os.sched_getaffinity(0)) >= 2] \
+    + [('events', 2, f'udp {p}') for p in PLACEMENTS if len(_CPUS) == 2] \
     + [(k, 2, 'shm') for k in ('single', 'events')] + [(k, 1, 'udp') for k in FLOOR_EXECUTORS if k != 'direct']
 FLOOR_RUNS: dict = {c: [] for c in FLOOR_CASES}
 
