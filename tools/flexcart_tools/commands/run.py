@@ -26,6 +26,9 @@ def register(subparsers) -> None:
     p.add_argument('--composed', action='store_true',
                    help='lockstep only: plant, controller and recorder as nodes of one process and one '
                         'executor (still talking over their topics; the same bag, faster)')
+    p.add_argument('--pin-cpus', action='store_true',
+                   help='separate processes only: the plant on a CPU of its own, the controller and the '
+                        'recorder on the others (faster on a quiet machine, much slower beside busy ones)')
     p.add_argument('--json', action='store_true', help='print the run result as JSON')
     p.add_argument('--live', nargs='?', type=int, const=5006, metavar='PORT',
                    help='also serve the live scope page (`flexcart scope`) on http://127.0.0.1:PORT '
@@ -41,6 +44,8 @@ def run(args) -> int:
     if args.composed:
         from ..graph.composed import check_composed
         check_composed(args.mode, 'events', None, None)
+        if args.pin_cpus:
+            raise FlexcartError('--pin-cpus places separate processes; --composed runs one')
     live = _start_live(args) if args.live is not None else None
     try:
         result = _run(args, run_graph, live)
@@ -72,7 +77,8 @@ def _run(args, run_graph, live):
                        domain_id=args.domain_id, params_file=args.params, n_carts=args.carts, tau=args.tau,
                        pd_form=args.pd_form, derivative_on=args.derivative_on, plant_args=args.plant_arg,
                        controller_args=args.controller_arg, progress=not args.json, storage=args.storage,
-                       extra_readers=1 if live is not None else 0, composed=args.composed)
+                       extra_readers=1 if live is not None else 0, composed=args.composed,
+                       pin_cpus=args.pin_cpus)
 
 
 def _report(args, result) -> int:

@@ -139,6 +139,14 @@ def _check_arguments(numbers: dict, duration, storage, mode, domain_id, params_f
     return bag_path
 
 
+def _pinned(argvs: dict) -> dict:
+    placement = node_args.pinned_placement(os.sched_getaffinity(0))
+    if placement is None:
+        print('flexcart run: --pin-cpus needs two CPUs, this process may use one: not pinned', file=sys.stderr)
+        return argvs
+    return node_args.pin_arguments(argvs, placement)
+
+
 def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: str = 'lockstep',
               bag: str | os.PathLike | None = None, domain_id: int | None = None,
               params_file: str | os.PathLike | None = None, n_carts: int | None = None,
@@ -149,7 +157,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
               log_dir: str | os.PathLike | None = None, namespace: str = '',
               node_wrappers: dict | None = None, node_env: dict | None = None,
               shared_memory: bool = False, extra_readers: int = 0, storage: str = 'mcap',
-              composed: bool = False, composed_executor: str = 'events') -> RunResult:
+              composed: bool = False, composed_executor: str = 'events', pin_cpus: bool = False) -> RunResult:
     """Run plant + PD controller (+ recorder) as separate processes for `duration` simulated s.
 
     kp (V/m), kd (V*s/m), setpoint (m, last cart, from its start position), duration (s > 0).
@@ -165,6 +173,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     storage: the bag's rosbag2 storage, 'mcap' (default) or 'sqlite3'.
     composed: the lockstep graph as nodes of one child process and one executor instead
     (composed.py; composed_executor 'events' or 'single'); the same arguments, bag and result.
+    pin_cpus: each node process on CPUs of its own (node_args.pinned_placement; separate
+    processes only): faster on a quiet machine, much slower beside busy processes.
     Raises FlexcartError on bad arguments or when a node fails (naming it); returns RunResult.
     """
     t_call = time.monotonic()
@@ -175,6 +185,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     if composed:
         from .composed import check_composed
         check_composed(mode, composed_executor, node_wrappers, node_env)
+        if pin_cpus:
+            raise FlexcartError('--pin-cpus places separate processes; --composed runs one')
     unknown = sorted((set(node_wrappers or {}) | set(node_env or {})) - set(NODES))
     if unknown:
         raise FlexcartError(f'unknown node {unknown[0]!r} in node_wrappers/node_env (plant, controller, recorder)')
@@ -202,6 +214,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                 'params_file': str(Path(params_file).resolve()) if params_file else '',
                 'plant_args': ' '.join(plant_items), 'controller_args': ' '.join(controller_items)}
         argvs['recorder'] = node_args.recorder_argv(bag_path, storage, meta, namespace)
+    if pin_cpus:
+        argvs = _pinned(argvs)
     graph_run = _GraphRun
     if composed:
         from .composed import ComposedRun, composed_argv

@@ -351,6 +351,8 @@ def options(argv=None):
     parser.add_argument('--cpu-policy', choices=CPU_POLICIES, default='batch',
                         help="the process's scheduling policy: 'batch' (SCHED_BATCH, default: its wake-ups "
                              "do not preempt the nodes) or 'normal' (SCHED_OTHER)")
+    parser.add_argument('--cpu-affinity', metavar='CPUS',
+                        help="the CPUs the recorder's threads run on, e.g. 1 or 1-3 (default: every CPU)")
     parser.add_argument('--report-fd', type=int, metavar='FD',
                         help="also host the launcher's watch: its JSON lines on this file descriptor")
     args = parser.parse_args(argv)
@@ -364,6 +366,9 @@ def options(argv=None):
     for topic in args.topics:
         if topic not in MSG_TYPES:
             raise ValueError(f'unknown topic {topic} (known: {", ".join(MSG_TYPES)})')
+    if args.cpu_affinity is not None:
+        from flexcart_runtime.realtime import parse_cpu_list
+        args.cpu_affinity = parse_cpu_list(args.cpu_affinity)
     return args, parse_meta(args.meta)
 
 
@@ -388,6 +393,17 @@ def set_cpu_policy(policy: str) -> None:
         print(f'recorder: SCHED_BATCH not set ({exc}); recording at the default policy', flush=True)
 
 
+def pin(cpus) -> None:
+    """Every thread on `cpus`, before rclpy makes its threads (they inherit the affinity); not
+    possible: one line, recording goes on on every CPU."""
+    from flexcart_runtime import realtime
+    got = realtime.apply(0, False, cpu_affinity=cpus)
+    for problem in got.problems:
+        print(f'recorder: {problem}', flush=True)
+    if got.cpus:
+        print(f'recorder: pinned to CPU {realtime.cpu_list(got.cpus)}', flush=True)
+
+
 def main(argv=None) -> int:
     try:
         args, meta = options(argv)
@@ -395,6 +411,8 @@ def main(argv=None) -> int:
         print(f'recorder: error: {exc}', file=sys.stderr)
         return 2
     set_cpu_policy(args.cpu_policy)
+    if args.cpu_affinity:
+        pin(args.cpu_affinity)
     report = None
     if args.report_fd is not None:
         try:

@@ -93,15 +93,16 @@ def wait_start_gate(stop) -> bool:
 
 
 def apply_realtime_scheduling(node) -> None:
-    """The node's realtime_scheduling (priority, lock_memory, cpu_latency_us), when it has one,
+    """The node's realtime_scheduling (priority, lock_memory, cpu_latency_us, cpu_affinity), when it has one,
     for this whole process (flexcart_runtime.realtime); what it got in node.scheduling and in its
     diagnostics."""
     wanted = getattr(node, 'realtime_scheduling', None)
     if not wanted:
         return
     from . import realtime
-    priority, lock, latency = wanted
-    node.scheduling = realtime.apply(priority, lock, logger=node.get_logger(), cpu_latency_us=latency)
+    priority, lock, latency, cpus = wanted
+    node.scheduling = realtime.apply(priority, lock, logger=node.get_logger(), cpu_latency_us=latency,
+                                     cpu_affinity=cpus)
     diagnostics = getattr(node, 'diagnostics', None)
     if diagnostics is not None:
         diagnostics.info['scheduling'] = node.scheduling.summary()

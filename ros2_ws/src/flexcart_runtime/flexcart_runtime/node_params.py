@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.parameter import Parameter
 
 
 class NodeConfigError(Exception):
@@ -58,15 +59,17 @@ def accept_integers_for_doubles(node, names) -> None:
 
 
 DEFAULT_THREAD_PRIORITY = 50     # ros2_control's default thread_priority
+MAX_CPUS = 8192                  # Linux's largest NR_CPUS: a CPU number beyond is a typo
 
 
 def declare_realtime_parameters(node, mode: str) -> None:
-    """thread_priority, lock_memory and cpu_latency_us (both nodes): how the process is scheduled.
-    Sets node.realtime_scheduling = (priority, lock_memory, cpu_latency_us): all three in realtime;
-    in lockstep only the CPU wake-up latency request (priority 0, memory not locked): its samples
-    wait for each other and need no deadline, and at a real-time priority its flat-out loop would
-    starve the recorder, but every hand-off wakes the other node, and a halted idle CPU wakes
-    slowly (the request made the recorded lockstep run ~1.2x faster, bench/bench_graph.py).
+    """thread_priority, lock_memory, cpu_latency_us and cpu_affinity (both nodes): how the process is
+    scheduled. Sets node.realtime_scheduling = (priority, lock_memory, cpu_latency_us, cpu_affinity):
+    all four in realtime; in lockstep the CPU wake-up latency request and the affinity (priority 0,
+    memory not locked): its samples wait for each other and need no deadline, and at a real-time
+    priority its flat-out loop would starve the recorder, but every hand-off wakes the other node,
+    and a halted idle CPU wakes slowly (the request made the recorded lockstep run ~1.2x faster,
+    bench/bench_graph.py).
     node_main.run_node applies it: only a node that is its own process (an executable), never a
     node created inside another program (a test, the pytest rig)."""
     priority = declare_checked(
@@ -79,4 +82,12 @@ def declare_realtime_parameters(node, mode: str) -> None:
         node, 'cpu_latency_us', 0, 'realtime and lockstep: hold a PM QoS request (/dev/cpu_dma_latency) '
         'that CPUs wake within this many us while the node runs (machine-wide: idle CPUs poll); -1 = none',
         ints=(-1, 1_000_000))
-    node.realtime_scheduling = (priority, lock, latency) if mode == 'realtime' else (0, False, latency)
+    cpus = declare_checked(
+        node, 'cpu_affinity', Parameter.Type.INTEGER_ARRAY, 'realtime and lockstep: the CPUs every thread of '
+        'the process runs on (e.g. [1]); unset or [] = every CPU; a CPU the process may not use -> a warning, '
+        'not pinned')
+    cpus = tuple(cpus or ())
+    if any(not 0 <= c < MAX_CPUS for c in cpus):
+        raise NodeConfigError(f'parameter cpu_affinity: CPU numbers are 0..{MAX_CPUS - 1}, got {list(cpus)}')
+    node.realtime_scheduling = ((priority, lock, latency, cpus) if mode == 'realtime'
+                                else (0, False, latency, cpus))

@@ -15,6 +15,13 @@ In lockstep a node asks for the wake-up latency alone (no deadlines there, and a
 flat-out loop would starve the recorder): each sample hand-off wakes the other node's thread, and
 the recorded lockstep run went ~1.2x faster with it (bench/bench_graph.py).
 
+CPU affinity (`cpu_affinity`, as ros2_control's controller manager has it): every thread of the
+process on the CPUs listed, an empty list leaving the process on every CPU it may use. Opt-in,
+because it helps only a quiet machine: measured on this 2-core VM, recorded 10 s lockstep runs,
+alternated, with the plant on one CPU and the controller and the recorder on the other
+(`flexcart run --pin-cpus`): 1.22x and 1.28x faster quiet (9 of 10 and 8 of 8 pairs), 0.45x and
+0.59x with two busy-loop processes (0 of 6, 1 of 6): a pinned node cannot move away from a busy CPU.
+
 Every thread of the process is set, not only the executor's: the middleware's receive threads
 deliver the samples the executor waits for, and threads created later inherit the policy from
 the thread that creates them. Not permitted (no CAP_SYS_NICE and `ulimit -r` below the
@@ -45,12 +52,14 @@ class Scheduling:
     threads: int = 0
     memory_locked: bool = False
     cpu_latency_us: int | None = None      # the PM QoS request held (us), None: none
+    cpus: tuple[int, ...] = ()             # the CPUs every thread is pinned to, (): not pinned
     problems: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
         policy = f'{self.policy} {self.priority}' if self.policy == 'SCHED_FIFO' else self.policy
         latency = '' if self.cpu_latency_us is None else f', CPU wake-up latency <= {self.cpu_latency_us} us'
-        return f'{policy}, memory {"locked" if self.memory_locked else "not locked"}{latency}'
+        cpus = f', on CPU {cpu_list(self.cpus)}' if self.cpus else ''
+        return f'{policy}, memory {"locked" if self.memory_locked else "not locked"}{latency}{cpus}'
 
 
 def process_threads() -> list[int]:
@@ -115,11 +124,56 @@ def _request_cpu_latency(us: int, got: Scheduling) -> None:
     got.cpu_latency_us = us
 
 
-def apply(priority: int, lock_memory: bool, logger=None, cpu_latency_us: int = -1) -> Scheduling:
+def cpu_list(cpus) -> str:
+    """'0,2-3' for {0, 2, 3}: the kernel's cpulist format, for messages."""
+    cpus, runs = sorted(cpus), []
+    for c in cpus:
+        if runs and c == runs[-1][1] + 1:
+            runs[-1][1] = c
+        else:
+            runs.append([c, c])
+    return ','.join(str(a) if a == b else f'{a}-{b}' for a, b in runs)
+
+
+def parse_cpu_list(text: str) -> tuple[int, ...]:
+    """'1', '0,2' or '2-3' (the kernel's cpulist format) -> sorted CPU numbers; ValueError naming
+    what is wrong."""
+    cpus = set()
+    for part in text.split(','):
+        first, dash, last = part.strip().partition('-')
+        if not first.isdecimal() or (dash and not last.isdecimal()):
+            raise ValueError(f'not a CPU list: {text!r} (e.g. 1, 0,2 or 2-3)')
+        a, b = int(first), int(last or first)
+        if b < a:
+            raise ValueError(f'not a CPU list: {text!r} ({part.strip()} runs backwards)')
+        cpus.update(range(a, b + 1))
+    return tuple(sorted(cpus))
+
+
+def _pin(cpus, got: Scheduling) -> None:
+    allowed = os.sched_getaffinity(0)
+    missing = sorted(set(cpus) - allowed)
+    if missing:
+        got.problems.append(f'cpu_affinity {cpu_list(cpus)} not possible (CPU {cpu_list(missing)} is not among '
+                            f'the CPUs this process may use, {cpu_list(allowed)}); on every CPU')
+        return
+    for tid in process_threads():
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except ProcessLookupError:   # the thread ended meanwhile
+            continue
+        except OSError as exc:
+            got.problems.append(f'cpu_affinity {cpu_list(cpus)} not set ({exc.strerror})')
+            return
+    got.cpus = tuple(sorted(set(cpus)))
+
+
+def apply(priority: int, lock_memory: bool, logger=None, cpu_latency_us: int = -1, cpu_affinity=()) -> Scheduling:
     """Put every thread of this process at SCHED_FIFO `priority` (0: leave the scheduling alone),
     lock its memory (current and future pages) when asked, and hold a PM QoS request that no CPU
     takes longer than `cpu_latency_us` to wake (-1: none; machine-wide, for as long as this
-    process runs: idle CPUs then poll instead of halting, which costs power). Logs one line (info when all was
+    process runs: idle CPUs then poll instead of halting, which costs power), and pin every thread
+    to the CPUs of `cpu_affinity` (empty: not pinned). Logs one line (info when all was
     permitted, a warning naming what was not and why) and returns what the process got."""
     if not 0 <= priority <= MAX_PRIORITY:
         raise ValueError(f'priority must be 0 (normal scheduling) or 1..{MAX_PRIORITY}, got {priority}')
@@ -130,16 +184,20 @@ def apply(priority: int, lock_memory: bool, logger=None, cpu_latency_us: int = -
         _lock_memory(got)
     if cpu_latency_us >= 0:
         _request_cpu_latency(cpu_latency_us, got)
+    if cpu_affinity:
+        _pin(cpu_affinity, got)
     if logger is not None and (priority > 0 or lock_memory):
         if got.problems:
             logger.warning('real-time set-up not permitted, running on: ' + '; '.join(got.problems)
                            + f' (now {got.summary()})')
         else:
             logger.info(f'real-time set-up: {got.summary()} ({got.threads} threads)')
-    elif logger is not None and cpu_latency_us >= 0:
-        # The wake-up latency request alone (lockstep): a failure costs speed, not deadlines.
-        if got.problems:
-            logger.warning(got.problems[0] + ', running on')
-        else:
+    elif logger is not None and (cpu_latency_us >= 0 or cpu_affinity):
+        # The wake-up latency request and the pinning alone (lockstep): a failure costs speed, not deadlines.
+        for problem in got.problems:
+            logger.warning(problem + ', running on')
+        if got.cpu_latency_us is not None:
             logger.info(f'CPU wake-up latency <= {cpu_latency_us} us requested (PM QoS, while the node runs)')
+        if got.cpus:
+            logger.info(f'pinned to CPU {cpu_list(got.cpus)} (every thread)')
     return got
