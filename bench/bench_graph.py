@@ -346,15 +346,17 @@ def plant_side_costs(n: int = 3000) -> dict:
 
 
 def lockstep_run(seconds: float, bag: Path | None, executor: str | None, i: int = 0,
-                 composed: bool = False, busy: int = 0) -> float | None:
+                 composed: bool = False, busy: int = 0, pinned: bool = False) -> float | None:
     """One lockstep run; its speed (x real time), or None when it failed. composed: the graph as
     nodes of one process and one executor (`flexcart run --composed`), `executor` its executor.
-    busy: busy-loop processes running beside it (start-up and shutdown under load)."""
+    busy: busy-loop processes running beside it (start-up and shutdown under load). pinned:
+    `flexcart run --pin-cpus`."""
     label = ('composed, ' if composed else '') + ('with' if bag else 'without') + ' recorder' \
-        + (f', {executor} executor' if executor else '') + (f', {busy} busy loops' if busy else '')
+        + (f', {executor} executor' if executor else '') + (', --pin-cpus' if pinned else '') \
+        + (f', {busy} busy loops' if busy else '')
     loops = busy_loops(busy)
     try:
-        return _lockstep_run(seconds, bag, executor, i, composed, label)
+        return _lockstep_run(seconds, bag, executor, i, composed, label, pinned)
     finally:
         stop_busy_loops(loops)
 
@@ -370,7 +372,7 @@ def process_life(r, name: str) -> float | None:
     return r.startup_time + r.sim_wall_time + gone - started
 
 
-def _lockstep_run(seconds, bag, executor, i, composed, label):
+def _lockstep_run(seconds, bag, executor, i, composed, label, pinned):
     env = {'FLEXCART_EXECUTOR': executor.split('-')[0]} if executor and not composed else {}
     if executor and executor.endswith('-nofast'):
         env['FLEXCART_DIRECT_WAIT'] = '0'
@@ -378,7 +380,7 @@ def _lockstep_run(seconds, bag, executor, i, composed, label):
     latency = [f'cpu_latency_us:={CPU_LATENCY_US}']
     r = run_graph(KP, KD, STEP, seconds, mode='lockstep', bag=bag, progress=False,
                   plant_args=latency, controller_args=latency,
-                  node_env={'plant': env, 'controller': env} if env else None, **more)
+                  node_env={'plant': env, 'controller': env} if env else None, pin_cpus=pinned, **more)
     if not r.ok:
         print(f'  {label}: run failed: {r.failed}: {r.message}')
         return None
@@ -415,6 +417,10 @@ def lockstep_round(seconds: float, bag_dir: Path, i: int, executors, composed_ex
     if busy:
         # `flexcart run` as a user starts it (default executor, recorder) on a loaded machine.
         lockstep_run(seconds, bag_dir / f'lockstep-busy-{i}', None, i, busy=busy)
+    # The opt-in placement (flexcart run --pin-cpus), quiet and loaded: it wins on the first only.
+    lockstep_run(seconds, bag_dir / f'lockstep-pinned-{i}', None, i, pinned=True)
+    if busy:
+        lockstep_run(seconds, bag_dir / f'lockstep-pinned-busy-{i}', None, i, busy=busy, pinned=True)
     for executor in composed_executors:
         for recorder in (False, True):
             bag = bag_dir / f'composed-{executor}-{i}' if recorder else None
