@@ -4,6 +4,7 @@ every thread in /proc/PID/task), not of the nodes; the CPU lists and the placeme
 against lists written out by hand."""
 import os
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -132,3 +133,11 @@ def test_pin_cpus_with_composed_is_refused_in_one_line():
     assert proc.stderr.strip() == 'flexcart: error: --pin-cpus places separate processes; --composed runs one'
     with pytest.raises(FlexcartError, match='--composed runs one'):
         run_graph(KP, KD, STEP, 1.0, composed=True, pin_cpus=True, progress=False)
+
+
+def test_the_recorder_refuses_a_bad_cpu_list_in_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, '-m', 'flexcart_recorder.recorder', '--bag', str(tmp_path / 'bag'),
+                           '--cpu-affinity', '3-1'], capture_output=True, text=True, timeout=60, env=_cli_env())
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "recorder: error: not a CPU list: '3-1' (3-1 runs backwards)"
+    assert not (tmp_path / 'bag').exists()
