@@ -43,9 +43,7 @@ def run(args) -> int:
     common.check_carts(args)
     if args.composed:
         from ..graph.composed import check_composed
-        check_composed(args.mode, 'events', None, None)
-        if args.pin_cpus:
-            raise FlexcartError('--pin-cpus places separate processes; --composed runs one')
+        check_composed(args.mode, 'events', None, None, args.pin_cpus)
     live = _start_live(args) if args.live is not None else None
     try:
         result = _run(args, run_graph, live)

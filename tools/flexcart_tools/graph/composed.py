@@ -28,7 +28,7 @@ MODULE = 'flexcart_tools.graph.composed'
 EXECUTORS = ('events', 'single')
 
 
-def check_composed(mode: str, executor: str, node_wrappers, node_env) -> None:
+def check_composed(mode: str, executor: str, node_wrappers, node_env, pin_cpus: bool = False) -> None:
     if mode != 'lockstep':
         raise FlexcartError('--composed runs the lockstep graph only (realtime nodes pace themselves with '
                             'wall-clock timers and need a process each): drop --composed or use --mode lockstep')
@@ -36,6 +36,8 @@ def check_composed(mode: str, executor: str, node_wrappers, node_env) -> None:
         raise FlexcartError(f'composed executor must be one of {", ".join(EXECUTORS)}, got {executor!r}')
     if node_wrappers or node_env:
         raise FlexcartError('node_wrappers/node_env start nodes as processes of their own: not with composed')
+    if pin_cpus:
+        raise FlexcartError('--pin-cpus places separate processes; --composed runs one')
 
 
 def composed_argv(python: str, argvs: dict, executor: str, namespace: str) -> list[str]:

@@ -184,9 +184,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
                                 duration, storage, mode, domain_id, params_file, bag)
     if composed:
         from .composed import check_composed
-        check_composed(mode, composed_executor, node_wrappers, node_env)
-        if pin_cpus:
-            raise FlexcartError('--pin-cpus places separate processes; --composed runs one')
+        check_composed(mode, composed_executor, node_wrappers, node_env, pin_cpus)
     unknown = sorted((set(node_wrappers or {}) | set(node_env or {})) - set(NODES))
     if unknown:
         raise FlexcartError(f'unknown node {unknown[0]!r} in node_wrappers/node_env (plant, controller, recorder)')
