@@ -300,6 +300,34 @@ def pattern_comparison() -> None:
               f'round by round {np.median(ratios):.2f} (rounds: {", ".join(f"{x:.2f}" for x in ratios)})')
 
 
+# The floors items 2 and 3 of issue 10 name, for each recorded pattern: separate -> the
+# two-process EventsExecutor ping-pong (and the same pinned apart), composed -> the one-process one.
+CEILING_FLOORS = {(False, True): [('events', 2, 'udp'), ('events', 2, 'udp apart')],
+                  (True, True): [('events', 1, 'udp')]}
+
+
+def pattern_ceiling(floors: dict) -> list[str]:
+    """Each recorded pattern floor as a share of the bare floor its target is set against, overall
+    and round by round: no node code that sends the graph's messages gets past it on this machine
+    (stubs that do no work at all), so a target share above it cannot be met here."""
+    lines = []
+    for case, names in CEILING_FLOORS.items():
+        if not PATTERN_RUNS[case]:
+            continue
+        speed = 2e-3 / float(np.median(PATTERN_RUNS[case]))
+        parts = []
+        for name in names:
+            if name not in floors:
+                continue
+            # s per round trip over s per tick: the floor's speed over the pattern's, inverted
+            rounds = [f / p for p, f in zip(PATTERN_RUNS[case], FLOOR_RUNS[name])]
+            parts.append(f'{floors[name] / float(np.median(PATTERN_RUNS[case])):.2f} of {name[0]} {name[1]}p '
+                         f'{name[2]} ({2e-3 / floors[name]:.2f}x); round by round {np.median(rounds):.2f} '
+                         f'(rounds: {", ".join(f"{x:.2f}" for x in rounds)})')
+        lines.append(f'  {_pattern_name(case)}: {speed:.2f}x = ' + '; '.join(parts))
+    return lines
+
+
 def compute_cost(ticks: int = 5000) -> float:
     """Wall s per controller tick of the pure core: 2 Rig steps + 1 PD update."""
     from flexcart_core.pd import DiscretePD
@@ -588,6 +616,10 @@ def main() -> int:
             print(f'  {label}: {speed:.2f}x = ' + ', '.join(parts))
         print('graph speed as a share of its message-pattern floor (the same messages, no work in the nodes):')
         pattern_comparison()
+        print('the ceiling: the recorded pattern floors as a share of the floors the targets name (what '
+              'no node code sending these messages can pass here):')
+        for line in pattern_ceiling(fl):
+            print(line)
         print('same, round by round (each graph run over the floor run of its own round), median:')
         for label, rounds in BY_ROUND.items():
             parts = []

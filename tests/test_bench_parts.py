@@ -26,3 +26,30 @@ def test_bench_graph_measures_the_plant_side_costs_and_the_pure_compute():
     assert lines[-2] == str(sorted(['rig step', 'build messages',
                                     'publish encoder + plant_state, no subscriber']))
     assert lines[-1] == 'True True'
+
+
+CEILING_PROBE = '''
+import sys
+sys.path.insert(0, "bench")
+import bench_graph as b
+b.PATTERN_RUNS[(False, True)][:] = [2e-4, 1e-4, 4e-4]      # s per tick: 10x, 20x, 5x
+b.PATTERN_RUNS[(True, True)][:] = [5e-5, 5e-5, 5e-5]       # 40x
+b.FLOOR_RUNS[("events", 2, "udp")][:] = [1e-4, 0.8e-4, 2e-4]
+b.FLOOR_RUNS[("events", 1, "udp")][:] = [2e-5, 2e-5, 2e-5]
+floors = {("events", 2, "udp"): 1e-4, ("events", 1, "udp"): 2e-5}   # no pinned floor: left out
+for line in b.pattern_ceiling(floors):
+    print(line)
+'''
+
+
+def test_bench_graph_prints_the_pattern_floors_as_a_share_of_the_floors_the_targets_name():
+    # Hand-worked: a recorded separate pattern of 0.2 ms a tick (10x) against a 0.1 ms two-process
+    # round trip (20x) is 0.50; round by round 0.1/0.2, 0.08/0.1, 0.2/0.4. Composed: 40x over 100x.
+    out = subprocess.run([sys.executable, '-c', CEILING_PROBE], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.rstrip().splitlines()[-2:]
+    assert lines[0] == ('  separate (3 processes, direct wait), with recorder: 10.00x = 0.50 of events 2p udp '
+                        '(20.00x); round by round 0.50 (rounds: 0.50, 0.80, 0.50)')
+    assert lines[1] == ('  composed (1 process, EventsExecutor), with recorder: 40.00x = 0.40 of events 1p udp '
+                        '(100.00x); round by round 0.40 (rounds: 0.40, 0.40, 0.40)')
