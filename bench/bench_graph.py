@@ -258,6 +258,15 @@ def floor_summary() -> dict:
     return out
 
 
+def _rounds(ratios) -> str:
+    return ", ".join(f"{x:.2f}" for x in ratios)
+
+
+def _round_by_round(ratios) -> str:
+    """'round by round <median> (rounds: a, b, c)': each round's figure over its own round's floor."""
+    return f'round by round {np.median(ratios):.2f} (rounds: {_rounds(ratios)})'
+
+
 # The floor of the graph's own message pattern (pattern_floor.py: stub nodes that send what the
 # graph sends, and do nothing else), per round beside the bare ping-pong: (composed, recorder).
 PATTERN_CASES = [(False, False), (False, True), (True, False), (True, True)]
@@ -297,7 +306,7 @@ def pattern_comparison() -> None:
         ratios = [v / (2e-3 / PATTERN_RUNS[case][i]) for i, v in rounds.items()]
         floor = 2e-3 / float(np.median(PATTERN_RUNS[case]))
         print(f'  {label}: {median:.2f}x = {median / floor:.2f} of its pattern floor ({floor:.2f}x); '
-              f'round by round {np.median(ratios):.2f} (rounds: {", ".join(f"{x:.2f}" for x in ratios)})')
+              + _round_by_round(ratios))
 
 
 # The floors items 2 and 3 of issue 10 name, for each recorded pattern: separate -> the
@@ -314,17 +323,16 @@ def pattern_ceiling(floors: dict) -> list[str]:
     for case, names in CEILING_FLOORS.items():
         if not PATTERN_RUNS[case]:
             continue
-        speed = 2e-3 / float(np.median(PATTERN_RUNS[case]))
+        tick = float(np.median(PATTERN_RUNS[case]))       # s per controller tick
         parts = []
         for name in names:
             if name not in floors:
                 continue
-            # s per round trip over s per tick: the floor's speed over the pattern's, inverted
+            # pattern speed over floor speed = the floor's s per round trip over the pattern's s per tick
             rounds = [f / p for p, f in zip(PATTERN_RUNS[case], FLOOR_RUNS[name])]
-            parts.append(f'{floors[name] / float(np.median(PATTERN_RUNS[case])):.2f} of {name[0]} {name[1]}p '
-                         f'{name[2]} ({2e-3 / floors[name]:.2f}x); round by round {np.median(rounds):.2f} '
-                         f'(rounds: {", ".join(f"{x:.2f}" for x in rounds)})')
-        lines.append(f'  {_pattern_name(case)}: {speed:.2f}x = ' + '; '.join(parts))
+            parts.append(f'{floors[name] / tick:.2f} of {name[0]} {name[1]}p {name[2]} '
+                         f'({2e-3 / floors[name]:.2f}x); ' + _round_by_round(rounds))
+        lines.append(f'  {_pattern_name(case)}: {2e-3 / tick:.2f}x = ' + '; '.join(parts))
     return lines
 
 
@@ -474,8 +482,7 @@ def composed_summary(fl: dict) -> None:
         rounds = BY_ROUND[label]
         ratios = [v / (2e-3 / FLOOR_RUNS[case][i]) for i, v in rounds.items()]
         print(f'  {label}: median {median:.2f}x real time = {median / (2e-3 / fl[case]):.2f} of the one-process '
-              f'{kind} floor ({2e-3 / fl[case]:.1f}x); round by round {np.median(ratios):.2f} '
-              f'(rounds: {", ".join(f"{x:.2f}" for x in ratios)})')
+              f'{kind} floor ({2e-3 / fl[case]:.1f}x); ' + _round_by_round(ratios))
 
 
 RUNS: dict = {}        # graph configuration -> speeds of its runs
@@ -626,7 +633,7 @@ def main() -> int:
             for case in [c for c in FLOOR_CASES if c[1] == 2 and c[0] != 'direct']:
                 ratios = [v / (2e-3 / FLOOR_RUNS[case][i]) for i, v in rounds.items()]
                 parts.append(f'{np.median(ratios):.2f} of {case[0]} {case[1]}p {case[2]} '
-                             f'(rounds: {", ".join(f"{x:.2f}" for x in ratios)})')
+                             f'(rounds: {_rounds(ratios)})')
             print(f'  {label}: ' + '; '.join(parts))
     if args.realtime_seconds > 0:
         print(f'realtime {args.realtime_seconds:g} s:')
