@@ -420,6 +420,12 @@ def _lockstep_run(seconds, bag, executor, i, composed, label, pinned):
     if not r.ok:
         print(f'  {label}: run failed: {r.failed}: {r.message}')
         return None
+    if r.sim_wall_time <= 0:
+        # The watcher's plant_progress keeps only the latest message: a run shorter than its first
+        # take has no first-to-last-sample span.
+        print(f'  {label}: too short to time (the first and the last sample reached the watcher at once); '
+              f'left out, use a longer --lockstep-seconds')
+        return None
     speed = r.sim_time / r.sim_wall_time
     STARTUP.setdefault(label, []).append((r.startup_time, r.shutdown_time))
     EVENTS.append(r.startup_events)

@@ -30,6 +30,8 @@ def lockstep_speed(seconds: float, bag: Path, shared_memory: bool) -> float:
     r = run_graph(KP, KD, STEP, seconds, mode='lockstep', bag=bag, progress=False, shared_memory=shared_memory)
     if not r.ok:
         raise RuntimeError(f'lockstep run failed: {r.failed}: {r.message}')
+    if r.sim_wall_time <= 0:   # the watcher saw the first and the last sample at once
+        raise RuntimeError(f'a {seconds:g} s lockstep run is too short to time: use a longer --lockstep-seconds')
     return r.sim_time / r.sim_wall_time
 
 
@@ -73,4 +75,7 @@ def main() -> int:
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except RuntimeError as e:
+        sys.exit(f'bench_transport: {e}')

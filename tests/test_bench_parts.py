@@ -53,3 +53,28 @@ def test_bench_graph_prints_the_pattern_floors_as_a_share_of_the_floors_the_targ
                         '(20.00x); round by round 0.50 (rounds: 0.50, 0.80, 0.50)')
     assert lines[1] == ('  composed (1 process, EventsExecutor), with recorder: 40.00x = 0.40 of events 1p udp '
                         '(100.00x); round by round 0.40 (rounds: 0.40, 0.40, 0.40)')
+
+
+SHORT_RUN_PROBE = '''
+import sys
+from types import SimpleNamespace
+sys.path.insert(0, "bench")
+import bench_graph as b
+# A run so short that the launcher's watcher saw its first and last progress at once (its
+# plant_progress keeps only the latest): 1 sim s with no wall time between them.
+b.run_graph = lambda *a, **k: SimpleNamespace(ok=True, sim_time=1.0, sim_wall_time=0.0, startup_time=0.6,
+                                              shutdown_time=0.1, startup_events={}, shutdown_events={},
+                                              cpu_seconds={})
+print(b.lockstep_run(1.0, None, None), sorted(b.RUNS))
+'''
+
+
+def test_bench_graph_leaves_out_a_run_too_short_to_time_instead_of_dividing_by_zero():
+    # `bench_graph.py --lockstep-seconds 1` ended in a ZeroDivisionError traceback: the run is
+    # reported as not timed and left out of the medians.
+    out = subprocess.run([sys.executable, '-c', SHORT_RUN_PROBE], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.rstrip().splitlines()
+    assert lines[-1] == 'None []'
+    assert 'too short to time' in lines[-2] and '--lockstep-seconds' in lines[-2]
