@@ -26,7 +26,8 @@ path), each run --repeats times (the median is the figure), start-up (run_graph'
 plant's first sample) and shutdown (last sample to every process gone), CPU per process, and
 where the time of one controller tick goes. Realtime: achieved rates of encoder and
 motor_command, period jitter p50/p99, encoder-to-command age p50/p99 (also in floor round trips),
-messages lost, CPU per process.
+messages lost, CPU per process. The lockstep part ends with one line per target of issue 10
+(items 2, 3 and 5): the run's figure, the target, met or not.
 
     python bench/bench_graph.py [--lockstep-seconds 10] [--repeats 3] [--realtime-seconds 60]
                                 [--executors events single] [--composed-executors events]
@@ -336,6 +337,40 @@ def pattern_ceiling(floors: dict) -> list[str]:
     return lines
 
 
+# Issue 10's targets for the lockstep graph: (what, the figure's label, the floor it is a share of
+# or None for x real time, the least it must be). The default `flexcart run` nodes are the
+# SingleThreadedExecutor ones.
+TARGETS = (('item 2: separate, with recorder, default nodes', 'with recorder, single executor', None, 5.0),
+           ('item 2: the same over the two-process EventsExecutor floor', 'with recorder, single executor',
+            ('events', 2, 'udp'), 0.6),
+           ('item 3: composed, with recorder', 'composed, with recorder, events executor', None, 20.0))
+STARTUP_TARGET_S, SHUTDOWN_TARGET_S = 1.5, 0.5      # item 5, per configuration (median of its runs)
+
+
+def target_verdicts(results: dict, floors: dict, startup: dict) -> list[str]:
+    """One line per target of issue 10 that this run measured: the figure, the target, met or not.
+    results: label -> median x real time; floors: case -> median s per round trip; startup: label
+    -> [(start-up s, shutdown s)] of its runs."""
+    lines = []
+    for what, label, floor, least in TARGETS:
+        if label not in results or (floor is not None and floor not in floors):
+            continue
+        if floor is None:
+            value, shown = results[label], f'{results[label]:.2f}x, target >= {least:g}x'
+        else:
+            value = results[label] / (2e-3 / floors[floor])
+            shown = f'{value:.2f}, target >= {least:g}'
+        lines.append(f'  {what}: {shown}: ' + ('met' if value >= least else 'NOT met'))
+    if startup:
+        up = max(float(np.median([u for u, _ in runs])) for runs in startup.values())
+        down = max(float(np.median([d for _, d in runs])) for runs in startup.values())
+        lines.append(f'  item 5: start-up, the slowest configuration\'s median {up:.2f} s, target <= '
+                     f'{STARTUP_TARGET_S:g} s: ' + ('met' if up <= STARTUP_TARGET_S else 'NOT met'))
+        lines.append(f'  item 5: shutdown, the slowest configuration\'s median {down:.2f} s, target <= '
+                     f'{SHUTDOWN_TARGET_S:g} s: ' + ('met' if down <= SHUTDOWN_TARGET_S else 'NOT met'))
+    return lines
+
+
 def compute_cost(ticks: int = 5000) -> float:
     """Wall s per controller tick of the pure core: 2 Rig steps + 1 PD update."""
     from flexcart_core.pd import DiscretePD
@@ -641,6 +676,9 @@ def main() -> int:
                 parts.append(f'{np.median(ratios):.2f} of {case[0]} {case[1]}p {case[2]} '
                              f'(rounds: {_rounds(ratios)})')
             print(f'  {label}: ' + '; '.join(parts))
+        print("issue 10's targets in this run (medians of the rounds):")
+        for line in target_verdicts(RESULTS, fl, STARTUP):
+            print(line)
     if args.realtime_seconds > 0:
         print(f'realtime {args.realtime_seconds:g} s:')
         realtime(args.realtime_seconds, tmp / 'realtime', fl[('events', 2, 'udp')])

@@ -78,3 +78,33 @@ def test_bench_graph_leaves_out_a_run_too_short_to_time_instead_of_dividing_by_z
     lines = out.stdout.rstrip().splitlines()
     assert lines[-1] == 'None []'
     assert 'too short to time' in lines[-2] and '--lockstep-seconds' in lines[-2]
+
+
+VERDICT_PROBE = '''
+import sys
+sys.path.insert(0, "bench")
+import bench_graph as b
+results = {"with recorder, single executor": 8.0, "composed, with recorder, events executor": 20.0}
+floors = {("events", 2, "udp"): 1.25e-4}                  # 16x real time
+startup = {"a": [(0.7, 0.1), (0.9, 0.2), (2.0, 0.1)], "b": [(1.4, 0.6), (1.6, 0.6), (1.5, 0.1)]}
+for line in b.target_verdicts(results, floors, startup):
+    print(line)
+print(b.target_verdicts({"with recorder, single executor": 4.99}, {}, {}))
+'''
+
+
+def test_bench_graph_says_which_of_issue_10s_targets_its_run_met():
+    # Hand-worked: 8x >= 5x is met; 8x over a 16x floor is 0.50 < 0.6, not met; 20x composed is
+    # exactly its target, met; the slowest start-up median is b's 1.5 s (met, <= 1.5 s), the
+    # slowest shutdown median b's 0.6 s (not met). A floor that was not measured leaves its line out.
+    out = subprocess.run([sys.executable, '-c', VERDICT_PROBE], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.rstrip().splitlines()
+    assert lines[-6:-1] == [
+        '  item 2: separate, with recorder, default nodes: 8.00x, target >= 5x: met',
+        '  item 2: the same over the two-process EventsExecutor floor: 0.50, target >= 0.6: NOT met',
+        '  item 3: composed, with recorder: 20.00x, target >= 20x: met',
+        "  item 5: start-up, the slowest configuration's median 1.50 s, target <= 1.5 s: met",
+        "  item 5: shutdown, the slowest configuration's median 0.60 s, target <= 0.5 s: NOT met"]
+    assert lines[-1] == "['  item 2: separate, with recorder, default nodes: 4.99x, target >= 5x: NOT met']"
