@@ -361,13 +361,12 @@ def target_verdicts(results: dict, floors: dict, startup: dict) -> list[str]:
             value = results[label] / (2e-3 / floors[floor])
             shown = f'{value:.2f}, target >= {least:g}'
         lines.append(f'  {what}: {shown}: ' + ('met' if value >= least else 'NOT met'))
-    if startup:
-        up = max(float(np.median([u for u, _ in runs])) for runs in startup.values())
-        down = max(float(np.median([d for _, d in runs])) for runs in startup.values())
-        lines.append(f'  item 5: start-up, the slowest configuration\'s median {up:.2f} s, target <= '
-                     f'{STARTUP_TARGET_S:g} s: ' + ('met' if up <= STARTUP_TARGET_S else 'NOT met'))
-        lines.append(f'  item 5: shutdown, the slowest configuration\'s median {down:.2f} s, target <= '
-                     f'{SHUTDOWN_TARGET_S:g} s: ' + ('met' if down <= SHUTDOWN_TARGET_S else 'NOT met'))
+    for what, k, most in (('start-up', 0, STARTUP_TARGET_S), ('shutdown', 1, SHUTDOWN_TARGET_S)):
+        if not startup:
+            break
+        slowest = max(float(np.median([run[k] for run in runs])) for runs in startup.values())
+        lines.append(f"  item 5: {what}, the slowest configuration's median {slowest:.2f} s, target <= "
+                     f'{most:g} s: ' + ('met' if slowest <= most else 'NOT met'))
     return lines
 
 
