@@ -90,7 +90,9 @@ def test_lockstep_with_direct_waits_in_both_nodes_equals_offline_rig(ros_context
 
 @pytest.fixture
 def realtime_controller(ros_context):
-    node = PDControllerNode(context=ros_context, parameter_overrides=[P('mode', 'realtime'), P('rate', 500.0)])
+    # wait_subscribers 0: these tests call the tick grid directly, with no motor_command reader.
+    node = PDControllerNode(context=ros_context, parameter_overrides=[P('mode', 'realtime'), P('rate', 500.0),
+                                                                      P('wait_subscribers', 0)])
     yield node
     node.destroy_node()
 

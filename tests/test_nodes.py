@@ -152,6 +152,43 @@ def test_controller_holds_commands_until_its_readers_match_and_not_when_one_goes
     assert commands[2].voltage == pytest.approx(20.0 * (0.01 - 20 * RES), rel=1e-12)
 
 
+def test_controller_realtime_sends_nothing_until_its_readers_match_so_the_last_reader_gets_the_kick(h):
+    """Realtime, wait_subscribers = 2 (plant + recorder). A reader matches a writer only once the
+    writer has matched it too, and the two sides of a match are discovered separately: on a loaded
+    machine the recorder had matched motor_command (the launcher's start gate) while the
+    controller's writer had not yet matched the recorder, and the bag lost the first commands with
+    the step's derivative kick (a CI run: first recorded non-zero command 0.59 V, not 3.80 V).
+    So no command (and no PD update) until motor_command has both readers; the first then is the
+    kick, from rest: Kp e + Kd (1 - exp(-dt/tau)) / dt e, dt = 1/200 s, tau = 0.005 s (default)."""
+    node = h.add(PDControllerNode(context=h.ctx, parameter_overrides=[
+        P('mode', 'realtime'), P('kp', 50.0), P('kd', 2.0), P('setpoint', 0.01), P('rate', 200.0),
+        P('wait_subscribers', 2)]))
+    commands = h.listen(MotorCommand, 'motor_command')
+    pub = h.publisher(EncoderCounts, 'encoder')
+    h.start()
+    assert h.wait_for(lambda: pub.get_subscription_count() >= 1 and node.pub.get_subscription_count() == 1)
+    k = 0
+
+    def feed_until(predicate, timeout=10.0):
+        nonlocal k
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end and not predicate():
+            pub.publish(encoder_msg(k, [0, 0]))
+            k += 1
+            time.sleep(0.005)
+        return predicate()
+
+    feed_until(lambda: False, timeout=0.2)             # ~40 ticks with fresh samples, one reader
+    assert commands == []
+    late = []
+    second = h.add(Node('second_reader', context=h.ctx))
+    second.create_subscription(MotorCommand, 'motor_command', late.append, QOS)
+    assert feed_until(lambda: len(late) >= 1 and len(commands) >= 1)
+    kick = 50.0 * 0.01 + 2.0 * (1.0 - math.exp(-1.0)) / 0.005 * 0.01     # 3.0284 V
+    assert late[0].voltage == pytest.approx(kick, rel=1e-9)
+    assert commands[0].voltage == pytest.approx(kick, rel=1e-9)
+
+
 def test_controller_answers_duplicate_sample_with_the_same_voltage_without_a_second_update(h):
     node, pub, commands = lockstep_controller(h, kp=20.0, kd=1.0, setpoint=0.01)
     pub.publish(encoder_msg(0, [0, 0]))

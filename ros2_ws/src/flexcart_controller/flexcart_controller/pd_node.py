@@ -11,7 +11,8 @@ Modes:
               a late one is skipped, never bunched) compute u from the latest encoder sample;
               the grid's phase is kept half a plant period after the plant's samples
               (_track_phase). No sample for `encoder_timeout` (s) -> 0 V, logged once (and again
-              when samples come back).
+              when samples come back). No command before `motor_command` first has
+              `wait_subscribers` readers by this writer's count (a late recorder would miss the kick).
     lockstep  every encoder sample k with k % D == 0 (D = plant_rate / rate) is answered with
               MotorCommand.sample = k, computed from that sample's counts: exactly the offline loop
               `if k % D == 0: u = pd.update(r, counts[-1] * resolution)`. A duplicate of a sample
@@ -128,8 +129,7 @@ class PDControllerNode(Node):
         self.answered_voltage = 0.0
         self.answered_stamp_ns = 0         # ... and its stamp (sim time)
         self.deferred = []                 # lockstep: commands waiting for subscribers
-        # lockstep: motor_command has had its wait_subscribers readers (then for good: a reader
-        # lost mid-run, a recorder that died, must not hold the plant's commands)
+        # motor_command has had its wait_subscribers readers (_motor_command_readers_matched)
         self.readers_matched = self.wait_subscribers <= 0
         self.commands_sent = 0
 
@@ -224,8 +224,8 @@ class PDControllerNode(Node):
         self.prefilter_tau = self._declare('prefilter_tau', 0.0, 'reference prefilter 1/(tau s + 1) time '
                                            'constant (s); 0 = none', floats=(0.0, 100.0))
         self.wait_subscribers = self._declare(
-            'wait_subscribers', 1, 'lockstep: hold commands until motor_command first has this '
-            'many subscribers (plant [+ recorder])', ints=(0, 100))
+            'wait_subscribers', 1, 'hold commands (lockstep) or send none (realtime) until '
+            'motor_command first has this many subscribers (plant [+ recorder])', ints=(0, 100))
         for name, value in (('kp', self.kp), ('setpoint', self.setpoint)):
             reason = self._implausible_parameter(name, value)
             if reason:
@@ -412,12 +412,20 @@ class PDControllerNode(Node):
         self.pub.publish(cmd)
         self.commands_sent += 1
 
+    def _motor_command_readers_matched(self) -> bool:
+        """motor_command has had its wait_subscribers readers (latched: a reader lost mid-run, a
+        recorder that died, must not hold the plant's commands)."""
+        if not self.readers_matched and self.pub.get_subscription_count() >= self.wait_subscribers:
+            self.readers_matched = True
+            if self.mode == 'realtime':
+                self.get_logger().info(f'motor_command has {self.wait_subscribers} reader(s): commanding')
+        return self.readers_matched
+
     def _flush_deferred(self) -> None:
         """Until motor_command first has its wait_subscribers readers, hold the commands; then
         send what waited, in order, and from then on send at once."""
-        if self.readers_matched or self.pub.get_subscription_count() < self.wait_subscribers:
-            return
-        self.readers_matched = True
+        if self.readers_matched or not self._motor_command_readers_matched():
+            return                     # flushed already, or not yet
         for cmd in self.deferred:
             self.pub.publish(cmd)
             self.commands_sent += 1
@@ -460,6 +468,11 @@ class PDControllerNode(Node):
         # The freshest sample: one that arrived since the executor last ran the encoder callback
         # would otherwise wait for the next tick.
         self._drain_encoder()
+        if not self._motor_command_readers_matched():
+            # No command, no PD update, until motor_command has its readers by this writer's own
+            # count: a reader that has matched this writer may not yet be matched by it (the two
+            # sides are discovered apart), and would miss the first commands, the step's kick.
+            return
         # Ages by the samples' stamps (the plant's clock, this host's system time).
         now_ns = time.time_ns()
         age_ns = None if self.latest_wall is None else now_ns - self.latest_stamp_ns
