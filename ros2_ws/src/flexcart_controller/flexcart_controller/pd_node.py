@@ -131,6 +131,7 @@ class PDControllerNode(Node):
         self.deferred = []                 # lockstep: commands waiting for subscribers
         # motor_command has had its wait_subscribers readers (_motor_command_readers_matched)
         self.readers_matched = self.wait_subscribers <= 0
+        self.waiting_logged = False        # realtime: "no command until ..." said once
         self.commands_sent = 0
 
         if self.mode == 'realtime':
@@ -472,6 +473,11 @@ class PDControllerNode(Node):
             # No command, no PD update, until motor_command has its readers by this writer's own
             # count: a reader that has matched this writer may not yet be matched by it (the two
             # sides are discovered apart), and would miss the first commands, the step's kick.
+            if self.latest_wall is not None and not self.waiting_logged:
+                self.waiting_logged = True
+                self.get_logger().info(
+                    f'encoder samples arrive; no command until motor_command has {self.wait_subscribers} '
+                    f'reader(s) (now {self.pub.get_subscription_count()})')
             return
         # Ages by the samples' stamps (the plant's clock, this host's system time).
         now_ns = time.time_ns()
