@@ -103,14 +103,23 @@ def command_msg(voltage, sample=0):
     return m
 
 
-def lockstep_controller(h, **params):
-    overrides = [P('mode', 'lockstep'), P('kd', 0.0)] + [P(k, v) for k, v in params.items()]
+def started_controller(h, mode_overrides, params):
+    """A PD node under test, its encoder publisher and motor_command matched both ways."""
+    overrides = mode_overrides + [P(k, v) for k, v in params.items()]
     node = h.add(PDControllerNode(context=h.ctx, parameter_overrides=overrides))
     commands = h.listen(MotorCommand, 'motor_command')
     pub = h.publisher(EncoderCounts, 'encoder')
     h.start()
     assert h.wait_for(lambda: pub.get_subscription_count() >= 1 and node.pub.get_subscription_count() >= 1)
     return node, pub, commands
+
+
+def lockstep_controller(h, **params):
+    return started_controller(h, [P('mode', 'lockstep'), P('kd', 0.0)], params)
+
+
+def realtime_controller(h, **params):
+    return started_controller(h, [P('mode', 'realtime'), P('rate', 200.0)], params)
 
 
 # ----------------------------------------------------------------------------- controller
@@ -160,13 +169,8 @@ def test_controller_realtime_sends_nothing_until_its_readers_match_so_the_last_r
     the step's derivative kick (a CI run: first recorded non-zero command 0.59 V, not 3.80 V).
     So no command (and no PD update) until motor_command has both readers; the first then is the
     kick, from rest: Kp e + Kd (1 - exp(-dt/tau)) / dt e, dt = 1/200 s, tau = 0.005 s (default)."""
-    node = h.add(PDControllerNode(context=h.ctx, parameter_overrides=[
-        P('mode', 'realtime'), P('kp', 50.0), P('kd', 2.0), P('setpoint', 0.01), P('rate', 200.0),
-        P('wait_subscribers', 2)]))
-    commands = h.listen(MotorCommand, 'motor_command')
-    pub = h.publisher(EncoderCounts, 'encoder')
-    h.start()
-    assert h.wait_for(lambda: pub.get_subscription_count() >= 1 and node.pub.get_subscription_count() == 1)
+    node, pub, commands = realtime_controller(h, kp=50.0, kd=2.0, setpoint=0.01, wait_subscribers=2)
+    assert node.pub.get_subscription_count() == 1
     k = 0
 
     def feed_until(predicate, timeout=10.0):
@@ -240,13 +244,7 @@ def test_controller_parameter_changes_accepted_and_refused_keep_old_value(h):
 
 
 def test_controller_commands_zero_volts_after_encoder_timeout(h):
-    node = h.add(PDControllerNode(context=h.ctx, parameter_overrides=[
-        P('mode', 'realtime'), P('kp', 20.0), P('kd', 0.0), P('setpoint', 0.01), P('rate', 200.0),
-        P('encoder_timeout', 0.05)]))
-    commands = h.listen(MotorCommand, 'motor_command')
-    pub = h.publisher(EncoderCounts, 'encoder')
-    h.start()
-    assert h.wait_for(lambda: pub.get_subscription_count() >= 1)
+    node, pub, commands = realtime_controller(h, kp=20.0, kd=0.0, setpoint=0.01, encoder_timeout=0.05)
     t_end = time.monotonic() + 0.3
     k = 0
     while time.monotonic() < t_end:
