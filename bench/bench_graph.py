@@ -29,6 +29,12 @@ motor_command, period jitter p50/p99, encoder-to-command age p50/p99 (also in fl
 messages lost, CPU per process. The lockstep part ends with one line per target of issue 10
 (items 2, 3 and 5): the run's figure, the target, met or not.
 
+The graph runs that issue 10's ratio targets name (separate with the recorder, default nodes;
+composed with the recorder) also get their floor measured right before and right after each of
+them (BESIDE): this host's CPU changes speed within seconds, and a round's floors ran a minute
+or more earlier. Their ratios are printed both ways, over the rounds' floors and over the floor
+beside each run (the mean of the two floor speeds).
+
     python bench/bench_graph.py [--lockstep-seconds 10] [--repeats 3] [--realtime-seconds 60]
                                 [--executors events single] [--composed-executors events]
                                 [--floor-round-trips 3000] [--cpu-latency-us 0] [--busy-loops 2]
@@ -174,6 +180,7 @@ def _floor_worker(role: str, kind: str, n: int, warmup: int, cpu_latency_us: int
         raise
 
 
+FLOOR_N = FLOOR_ROUND_TRIPS  # --floor-round-trips, for the floors measured beside a run
 CPU_LATENCY_US = 0      # --cpu-latency-us: the nodes' default request (-1: none), the floor's too
 
 
@@ -345,6 +352,10 @@ TARGETS = (('item 2: separate, with recorder, default nodes', 'with recorder, si
             ('events', 2, 'udp'), 0.6),
            ('item 3: composed, with recorder', 'composed, with recorder, events executor', None, 20.0))
 STARTUP_TARGET_S, SHUTDOWN_TARGET_S = 1.5, 0.5      # item 5, per configuration (median of its runs)
+# The runs whose floor is also measured right before and right after them: graph label -> floor case.
+BESIDE = {'with recorder, single executor': ('events', 2, 'udp'),
+          'composed, with recorder, events executor': ('events', 1, 'udp')}
+BESIDE_RUNS: dict = {}  # graph label -> [(floor s per round trip before, speed, floor s per round trip after)]
 
 
 def target_verdicts(results: dict, floors: dict, startup: dict) -> list[str]:
@@ -361,6 +372,10 @@ def target_verdicts(results: dict, floors: dict, startup: dict) -> list[str]:
             value = results[label] / (2e-3 / floors[floor])
             shown = f'{value:.2f}, target >= {least:g}'
         lines.append(f'  {what}: {shown}: ' + ('met' if value >= least else 'NOT met'))
+        if label in BESIDE_RUNS and floor is not None and BESIDE.get(label) == floor:
+            value = float(np.median(beside_ratios(label)))
+            lines.append(f'  {what}, over the floor measured beside each run: {value:.2f}, target >= {least:g}: '
+                         + ('met' if value >= least else 'NOT met'))
     for what, k, most in (('start-up', 0, STARTUP_TARGET_S), ('shutdown', 1, SHUTDOWN_TARGET_S)):
         if not startup:
             break
@@ -426,9 +441,24 @@ def lockstep_run(seconds: float, bag: Path | None, executor: str | None, i: int 
         + (f', {busy} busy loops' if busy else '')
     loops = busy_loops(busy)
     try:
-        return _lockstep_run(seconds, bag, executor, i, composed, label, pinned)
+        if label not in BESIDE:
+            return _lockstep_run(seconds, bag, executor, i, composed, label, pinned)
+        case = BESIDE[label]
+        before = floor_once(case[0], case[1], False, FLOOR_N, FLOOR_WARMUP)
+        speed = _lockstep_run(seconds, bag, executor, i, composed, label, pinned)
+        after = floor_once(case[0], case[1], False, FLOOR_N, FLOOR_WARMUP)
+        if speed is not None:
+            BESIDE_RUNS.setdefault(label, []).append((before, speed, after))
+            print(f'    beside it, the {case[0]} {case[1]}p floor: {2e-3 / before:.2f}x before, '
+                  f'{2e-3 / after:.2f}x after: this run = {beside_ratios(label)[-1]:.2f} of their mean')
+        return speed
     finally:
         stop_busy_loops(loops)
+
+
+def beside_ratios(label: str) -> list[float]:
+    """Each run's speed over the mean speed of the floor measured right before and right after it."""
+    return [speed / ((2e-3 / before + 2e-3 / after) / 2) for before, speed, after in BESIDE_RUNS[label]]
 
 
 def process_life(r, name: str) -> float | None:
@@ -598,8 +628,8 @@ def main() -> int:
                          "floor's processes and the graph's nodes (their cpu_latency_us; 0 = the nodes' "
                          "default); -1: none, the machine as it idles by itself")
     args = ap.parse_args()
-    global CPU_LATENCY_US
-    CPU_LATENCY_US = args.cpu_latency_us
+    global CPU_LATENCY_US, FLOOR_N
+    CPU_LATENCY_US, FLOOR_N = args.cpu_latency_us, args.floor_round_trips
     if args.composed_executors == ['none']:
         args.composed_executors = []
     tmp = Path(tempfile.mkdtemp(prefix='flexcart-bench-graph-'))
@@ -675,6 +705,14 @@ def main() -> int:
                 parts.append(f'{np.median(ratios):.2f} of {case[0]} {case[1]}p {case[2]} '
                              f'(rounds: {_rounds(ratios)})')
             print(f'  {label}: ' + '; '.join(parts))
+        print('beside each run (its floor measured right before and right after it; the ratio over the mean '
+              'of the two floor speeds):')
+        for label, runs in BESIDE_RUNS.items():
+            kind, procs, _ = BESIDE[label]
+            swings = [max(b, a) / min(b, a) for b, _, a in runs]
+            print(f'  {label}: median {np.median(beside_ratios(label)):.2f} of the {kind} {procs}p floor '
+                  f'(runs: {_rounds(beside_ratios(label))}; floor after over before, slower over faster: '
+                  f'{_rounds(swings)})')
         print("issue 10's targets in this run (medians of the rounds):")
         for line in target_verdicts(RESULTS, fl, STARTUP):
             print(line)

@@ -108,3 +108,32 @@ def test_bench_graph_says_which_of_issue_10s_targets_its_run_met():
         "  item 5: start-up, the slowest configuration's median 1.50 s, target <= 1.5 s: met",
         "  item 5: shutdown, the slowest configuration's median 0.60 s, target <= 0.5 s: NOT met"]
     assert lines[-1] == "['  item 2: separate, with recorder, default nodes: 4.99x, target >= 5x: NOT met']"
+
+
+BESIDE_PROBE = '''
+import sys
+sys.path.insert(0, "bench")
+import bench_graph as b
+label = "with recorder, single executor"
+# (floor s per round trip before, speed, floor s per round trip after)
+b.BESIDE_RUNS[label] = [(1.25e-4, 8.0, 1.0e-4), (2e-4, 7.0, 2e-4), (1e-4, 13.0, 1e-4)]
+print(", ".join(f"{r:.4f}" for r in b.beside_ratios(label)))
+for line in b.target_verdicts({label: 8.0}, {("events", 2, "udp"): 1.25e-4}, {}):
+    print(line)
+'''
+
+
+def test_bench_graph_also_judges_item_2_over_the_floor_measured_beside_each_run():
+    # Hand-worked: floors of 16x and 20x around an 8x run average 18x, so 8 / 18 = 0.4444; 7 / 10 =
+    # 0.7000; 13 / 20 = 0.6500. Their median 0.65 meets 0.6, where the same run over the rounds'
+    # 16x floor (0.50) does not: both lines are printed, the round-based one first.
+    out = subprocess.run([sys.executable, '-c', BESIDE_PROBE], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.rstrip().splitlines()
+    assert lines == [
+        '0.4444, 0.7000, 0.6500',
+        '  item 2: separate, with recorder, default nodes: 8.00x, target >= 5x: met',
+        '  item 2: the same over the two-process EventsExecutor floor: 0.50, target >= 0.6: NOT met',
+        '  item 2: the same over the two-process EventsExecutor floor, over the floor measured beside each run: '
+        '0.65, target >= 0.6: met']
