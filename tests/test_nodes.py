@@ -492,3 +492,34 @@ def test_plant_counts_timed_out_samples_with_or_without_a_plant_state_reader(h, 
     if plant_state_reader:
         # Sample 0 is flagged too (no command yet) but not counted: nothing was late yet.
         assert [s.sample for s in states if s.command_timed_out] == [0] + list(range(3, 101))
+
+
+# ----------------------------------------------------------------------------- diagnostics
+
+def test_a_diagnostics_report_no_reader_gets_is_held_so_the_first_one_received_counts_every_miss(h):
+    """A match has two sides, discovered apart: the recorder may count itself matched while the
+    node's diagnostics writer has not matched it yet, and a report sent then reaches no bag. Before,
+    that report still took its interval's misses, and the next one said only "missed since the last
+    report: 2" of the run's 5. Now a report with no reader matched (the writer's own count) is held;
+    the first one a reader gets covers everything since the start: 3 misses before, 2 after."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from flexcart_runtime.diagnostics import DIAGNOSTICS_QOS, DeadlineDiagnostics
+    node = h.add(Node('diag_under_test', context=h.ctx))
+    misses = {'late_samples': 3}
+    diagnostics = DeadlineDiagnostics(node, lambda: dict(misses), time.time_ns, period=3600.0)
+    h.start()
+    diagnostics.publish()                              # the 1 s report, with no reader matched
+    reports = []
+    h.probe.create_subscription(DiagnosticArray, 'diagnostics', reports.append, DIAGNOSTICS_QOS)
+    assert h.wait_for(lambda: diagnostics.pub.get_subscription_count() == 1)
+    misses['late_samples'] = 5
+    diagnostics.publish()
+    assert h.wait_for(lambda: len(reports) == 1)
+    status = reports[0].status[0]
+    assert status.level == DiagnosticStatus.WARN
+    assert status.message == 'missed since the last report: 5 late samples'
+    assert {v.key: v.value for v in status.values} == {'late_samples': '5'}
+    misses['late_samples'] = 6
+    diagnostics.publish()
+    assert h.wait_for(lambda: len(reports) == 2)
+    assert reports[1].status[0].message == 'missed since the last report: 1 late samples'

@@ -27,7 +27,8 @@ class DeadlineDiagnostics:
     key-values (the scheduling); stamp_ns(): the stamp of a message (the node's time), None while
     the node has no time yet (lockstep before its first sample: a report stamped 0 then would
     reach the bag after samples with later stamps, out of order); such periodic reports are left
-    out, the final one is sent in any case."""
+    out, the final one is sent in any case. A periodic report is also left out while no reader is
+    matched: the first report a reader gets then counts every miss since the node started."""
 
     def __init__(self, node, counters: Callable[[], dict], stamp_ns: Callable[[], int],
                  info: dict | None = None, period: float = PERIOD):
@@ -59,6 +60,11 @@ class DeadlineDiagnostics:
     def publish(self, final: bool = False) -> None:
         stamp = self.stamp_ns()
         if stamp is None and not final:
+            return
+        if not final and self.pub.get_subscription_count() == 0:
+            # No reader matched by this writer's own count (a match's two sides are discovered
+            # apart: the recorder may count itself matched already). Such a report reaches no bag,
+            # so it is not sent, and the next one covers its misses in "missed since the last report".
             return
         msg = DiagnosticArray()
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp or 0), 1_000_000_000)
