@@ -359,8 +359,9 @@ BESIDE_RUNS: dict = {}  # graph label -> [(floor s per round trip before, speed,
 
 
 def target_verdicts(results: dict, floors: dict, startup: dict) -> list[str]:
-    """One line per target of issue 10 that this run measured: the figure, the target, met or not.
-    results: label -> median x real time; floors: case -> median s per round trip; startup: label
+    """One line per target of issue 10 that this run measured: the figure, the target, met or not
+    (a ratio target whose runs had their floor measured beside them, BESIDE_RUNS, gets a second
+    line over that floor). results: label -> median x real time; floors: case -> median s per round trip; startup: label
     -> [(start-up s, shutdown s)] of its runs."""
     lines = []
     for what, label, floor, least in TARGETS:
