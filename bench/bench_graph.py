@@ -361,8 +361,8 @@ BESIDE_RUNS: dict = {}  # graph label -> [(floor s per round trip before, speed,
 def target_verdicts(results: dict, floors: dict, startup: dict) -> list[str]:
     """One line per target of issue 10 that this run measured: the figure, the target, met or not
     (a ratio target whose runs had their floor measured beside them, BESIDE_RUNS, gets a second
-    line over that floor). results: label -> median x real time; floors: case -> median s per round trip; startup: label
-    -> [(start-up s, shutdown s)] of its runs."""
+    line over that floor). results: label -> median x real time; floors: case -> median s per
+    round trip; startup: label -> [(start-up s, shutdown s)] of its runs."""
     lines = []
     for what, label, floor, least in TARGETS:
         if label not in results or (floor is not None and floor not in floors):
@@ -373,7 +373,7 @@ def target_verdicts(results: dict, floors: dict, startup: dict) -> list[str]:
             value = results[label] / (2e-3 / floors[floor])
             shown = f'{value:.2f}, target >= {least:g}'
         lines.append(f'  {what}: {shown}: ' + ('met' if value >= least else 'NOT met'))
-        if label in BESIDE_RUNS and floor is not None and BESIDE.get(label) == floor:
+        if label in BESIDE_RUNS and BESIDE[label] == floor:    # a ratio target, its floor beside each run
             value = float(np.median(beside_ratios(label)))
             lines.append(f'  {what}, over the floor measured beside each run: {value:.2f}, target >= {least:g}: '
                          + ('met' if value >= least else 'NOT met'))
