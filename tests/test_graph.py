@@ -159,6 +159,18 @@ def test_flexcart_run_cli_reports_failed_node_in_one_line_and_exits_2(tmp_path):
     assert 'Traceback' not in proc.stderr
 
 
+def test_flexcart_run_refuses_a_plant_argument_the_plant_does_not_have(tmp_path):
+    # A typo in --plant-arg ran a normal graph without the setting, and exit 0.
+    env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+    proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'run', '--kp', '20', '--kd', '1', '--duration', '1',
+                           '--plant-arg', 'encoder_nosie:=2'], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith('flexcart:')]
+    assert len(lines) == 1 and 'plant failed' in lines[0], proc.stderr
+    assert 'parameter encoder_nosie: no such parameter' in lines[0] and 'did you mean encoder_noise?' in lines[0]
+    assert 'Traceback' not in proc.stderr
+
+
 def test_a_node_that_exits_is_reported_with_its_last_error_line_even_after_much_output(tmp_path):
     """The launcher's report of a node that ended: its exit status and its last error line.
 

@@ -436,6 +436,27 @@ def test_plant_bad_parameter_exits_non_zero_with_one_line_naming_it(arg, name):
     assert len(lines) == 1 and name in lines[0] and 'Traceback' not in proc.stderr
 
 
+@pytest.mark.parametrize('package,executable,arg,name,hint', [
+    ('flexcart_plant', 'plant_node', 'drop_probabilty:=0.1', 'drop_probabilty', 'drop_probability'),
+    ('flexcart_plant', 'plant_node', 'no_such_thing:=1', 'no_such_thing', None),
+    ('flexcart_controller', 'pd_controller', 'kpp:=40.0', 'kpp', 'kp')])
+def test_a_parameter_the_node_does_not_have_is_refused_in_one_line_with_the_name_it_is_closest_to(
+        package, executable, arg, name, hint):
+    """ROS 2 keeps a start-up override of an undeclared name and uses it for nothing: a misspelt
+    fault (drop_probabilty:=0.1) ran a rig without drops, and said nothing. The nodes refuse it."""
+    exe = ROOT / 'ros2_ws' / 'install' / package / 'lib' / package / executable
+    proc = subprocess.run([str(exe), '--ros-args', '-p', arg], capture_output=True, text=True, timeout=60,
+                          env={k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'})
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and f'parameter {name}:' in lines[0] and 'Traceback' not in proc.stderr, proc.stderr
+    assert 'no such parameter' in lines[0]
+    if hint:
+        assert f'did you mean {hint}?' in lines[0]
+    else:
+        assert 'did you mean' not in lines[0]
+
+
 def silent_controller_run(h, plant_state_reader=True):
     """A 0.1 s lockstep plant whose controller answers sample 0 and then dies: (plant, PlantStates
     received, or None without a reader), once the plant has finished."""

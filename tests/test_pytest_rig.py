@@ -130,8 +130,10 @@ def test_controller_that_never_answers_fails_on_sample_0(flexcart_rig):
 
 def test_rig_refuses_unknown_plant_parameter_and_a_second_commanding_node(flexcart_rig):
     flexcart_rig.add_node(MyPController(flexcart_rig.context, 20.0, 0.01))
-    with pytest.raises(RigError, match='unknown plant parameter.*no_such_thing'):
+    with pytest.raises(RigError, match='plant: parameter no_such_thing: no such parameter$'):
         flexcart_rig.run(0.1, no_such_thing=1.0)
+    with pytest.raises(RigError, match=r'plant: parameter drop_probabilty: .*did you mean drop_probability\?'):
+        flexcart_rig.run(0.1, drop_probabilty=0.1)
     with pytest.raises(RigError, match='set by the rig'):
         flexcart_rig.run(0.1, mode='realtime')
     with pytest.raises(RigError, match='plant: parameter masses'):

@@ -25,7 +25,7 @@ Failures are RigError with one line, never a hang:
 - the plant not starting within START_TIMEOUT (nobody subscribes `encoder`);
 - no node, or more than one, publishing `motor_command` (the plant takes one commanding node),
   or another `encoder` publisher on the domain (cross-talk from another graph);
-- an unknown plant parameter, or a bad value (the plant's own one-line message).
+- a plant parameter the plant does not have, or a bad value (the plant's own one-line message).
 
 Isolation: each FlexcartRig has its own Context, initialised on a random ROS domain in
 DOMAIN_RANGE (or the one given), with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST for it, so
@@ -308,12 +308,6 @@ class FlexcartRig:
             raise RigError(f'plant: {exc}') from None
         except rclpy.exceptions.ParameterException as exc:
             raise RigError(f'plant: {exc}') from None
-        unknown = [k for k in plant_params if not plant.has_parameter(k)]
-        if unknown:
-            known = ', '.join(sorted(p for p in plant.get_parameters_by_prefix('') if p not in RIG_OWNED
-                                    and p != 'use_sim_time'))
-            plant.destroy_node()
-            raise RigError(f'unknown plant parameter(s) {", ".join(unknown)}; the plant has: {known}')
         return plant
 
     def _check_writers(self, when: str) -> None:

@@ -44,7 +44,7 @@ from flexcart_runtime.diagnostics import DeadlineDiagnostics
 from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
 from flexcart_runtime.node_main import run_node
 from flexcart_runtime.node_params import (NodeConfigError, accept_integers_for_doubles, declare_checked,
-                                          declare_realtime_parameters)
+                                          declare_realtime_parameters, refuse_unknown_parameters)
 from flexcart_runtime.ratelog import RateLimitedLog
 from flexcart_runtime.wire import EncoderSample, MotorCommandWire, read_encoder_counts
 
@@ -235,6 +235,7 @@ class PDControllerNode(Node):
         if self.mode == 'realtime' and self.get_parameter('use_sim_time').value:
             raise NodeConfigError('parameter use_sim_time: must be false in realtime (the ticks and the '
                                   'command stamps follow the wall clock; no /clock is published)')
+        refuse_unknown_parameters(self)
 
     def _implausible_parameter(self, name: str, value: float):
         """The reason `value` is refused for `name` (kp, setpoint), or None."""

@@ -14,7 +14,8 @@ from rclpy.parameter import Parameter
 
 from flexcart_core.params import ParamsError, RigParams, default_params_path, load_params, with_n_carts
 from flexcart_core.pd import controller_divisor
-from flexcart_runtime.node_params import NodeConfigError, declare_checked, declare_realtime_parameters
+from flexcart_runtime.node_params import (NodeConfigError, declare_checked, declare_realtime_parameters,
+                                          refuse_unknown_parameters)
 
 MODES = ('lockstep', 'realtime')
 
@@ -138,3 +139,4 @@ def declare_plant_parameters(node) -> None:
     if node.mode == 'realtime' and node.get_parameter('use_sim_time').value:
         raise NodeConfigError('parameter use_sim_time: must be false in realtime (the samples follow '
                               'the wall clock; sim time is what the plant publishes in lockstep)')
+    refuse_unknown_parameters(node)

@@ -4,6 +4,7 @@ The only ROS-dependent helper of flexcart_plant besides plant_node; the controll
 """
 from __future__ import annotations
 
+import difflib
 import math
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -35,6 +36,22 @@ def declare_checked(node, name, default, description, *, floats=None, ints=None,
     if choices is not None and value not in choices:
         raise NodeConfigError(f'parameter {name}: must be one of {", ".join(choices)}, got {value!r}')
     return value
+
+
+def refuse_unknown_parameters(node) -> None:
+    """Refuse a start-up override of a name `node` did not declare (call after declaring all).
+
+    rclpy keeps such an override and nothing reads it: `-p drop_probabilty:=0.1` would run the rig
+    without drops, and say nothing. A parameters file's `/**` section reaches every node, so
+    it may hold only names they all have (give each node its own section).
+    """
+    unknown = sorted(name for name in getattr(node, '_parameter_overrides', {}) if not node.has_parameter(name))
+    if unknown:
+        name = unknown[0]
+        close = difflib.get_close_matches(name, list(node.get_parameters_by_prefix('')), n=1)
+        raise NodeConfigError(f'parameter {name}: no such parameter'
+                              + (f' (did you mean {close[0]}?)' if close else '')
+                              + (f'; also unknown: {", ".join(unknown[1:])}' if len(unknown) > 1 else ''))
 
 
 def accept_integers_for_doubles(node, names) -> None:
