@@ -248,11 +248,11 @@ def test_a_bad_plant_parameter_fails_naming_the_plant_and_the_parameter(tmp_path
     assert not result.ok and result.failed == 'plant', (result.failed, result.message)
     assert 'masses' in result.message and result.returncodes == {'composed': 2}
     proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'run', '--composed', '--kp', '20', '--kd', '1',
-                           '--duration', '1', '--controller-arg', 'tau:=-1.0'],
+                           '--duration', '1', '--controller-arg', 'encoder_timeout:=-1.0'],
                           capture_output=True, text=True, timeout=120, env=_env())
     assert proc.returncode == 2, proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith('flexcart:')]
-    assert len(lines) == 1 and 'controller failed' in lines[0] and 'tau' in lines[0], proc.stderr
+    assert len(lines) == 1 and 'controller failed' in lines[0] and 'encoder_timeout' in lines[0], proc.stderr
     assert 'Traceback' not in proc.stderr
 
 

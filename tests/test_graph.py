@@ -14,6 +14,7 @@ import pytest
 from flexcart_core.params import load_params
 from flexcart_tools.bags import load_run
 from flexcart_tools.analysis import analyze_run
+from flexcart_core.errors import FlexcartError
 from flexcart_tools.graph.launcher import run_graph
 from flexcart_core.simulate import simulate
 
@@ -152,10 +153,10 @@ def test_run_with_a_bad_plant_parameter_fails_naming_the_plant_and_the_parameter
 def test_flexcart_run_cli_reports_failed_node_in_one_line_and_exits_2(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
     proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'run', '--kp', '20', '--kd', '1', '--duration', '1',
-                           '--controller-arg', 'tau:=-1.0'], capture_output=True, text=True, timeout=120, env=env)
+                           '--controller-arg', 'encoder_timeout:=-1.0'], capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 2
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith('flexcart:')]
-    assert len(lines) == 1 and 'controller failed' in lines[0] and 'tau' in lines[0]
+    assert len(lines) == 1 and 'controller failed' in lines[0] and 'encoder_timeout' in lines[0]
     assert 'Traceback' not in proc.stderr
 
 
@@ -169,6 +170,34 @@ def test_flexcart_run_refuses_a_plant_argument_the_plant_does_not_have(tmp_path)
     assert len(lines) == 1 and 'plant failed' in lines[0], proc.stderr
     assert 'parameter encoder_nosie: no such parameter' in lines[0] and 'did you mean encoder_noise?' in lines[0]
     assert 'Traceback' not in proc.stderr
+
+
+@pytest.mark.parametrize('node,item,option', [
+    ('plant', 'duration:=0.5', '--duration'), ('plant', 'rate:=2000.0', '--plant-rate'),
+    ('plant', 'wait_subscribers:=0', 'from the readers it starts'), ('controller', 'mode:=realtime', '--mode'),
+    ('controller', 'kp:=50.0', '--kp'), ('controller', 'plant_rate:=2000.0', '--plant-rate')])
+def test_a_node_argument_the_run_sets_itself_is_refused_naming_the_option_that_sets_it(node, item, option):
+    # Each reached one node alone, exit 0: a 0.5 s plant in a 0.2 s run, a 2 kHz plant under a
+    # controller dividing 1 kHz, a realtime controller answering a lockstep plant (12 s of wall).
+    with pytest.raises(FlexcartError, match=f'^--{node}-arg {item.split(":=")[0]}: the run sets it itself.*{option}'):
+        run_graph(KP, KD, STEP, 0.2, progress=False, **{f'{node}_args': [item]})
+
+
+def test_flexcart_run_at_other_rates_runs_both_nodes_and_describes_the_bag_at_them(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+    proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'run', '--kp', '20', '--kd', '1', '--duration', '0.2',
+                           '--plant-rate', '2000', '--controller-rate', '250', '--bag', str(tmp_path / 'run')],
+                          capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr
+    d = load_run(tmp_path / 'run')
+    # 0.2 s: samples 0..400 of a 2 kHz plant, a command for every 8th (D = 2000 / 250)
+    assert d.samples['/encoder'] == 401 and d.samples['/motor_command'] == 51, d.samples
+    assert d.meta_float('plant_rate') == 2000.0 and d.meta_float('controller_rate') == 250.0
+    proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'run', '--kp', '20', '--kd', '1', '--duration', '0.2',
+                           '--plant-rate', '1000', '--controller-rate', '300'], capture_output=True, text=True,
+                          timeout=120, env=env)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines()[-1] == (
+        'flexcart: error: --plant-rate must be a whole multiple of --controller-rate, got 1000 and 300 Hz')
 
 
 def test_a_node_that_exits_is_reported_with_its_last_error_line_even_after_much_output(tmp_path):

@@ -14,6 +14,7 @@ def register(subparsers) -> None:
     common.add_reference_args(p, setpoint_default=0.01)
     p.add_argument('--duration', type=float, default=10.0, help='simulated seconds (default 10)')
     p.add_argument('--mode', choices=['lockstep', 'realtime'], default='lockstep')
+    common.add_rate_args(p)
     p.add_argument('--bag', metavar='DIR', help='record a rosbag2 bag into DIR (must not exist)')
     p.add_argument('--storage', choices=['mcap', 'sqlite3'], default='mcap',
                    help='rosbag2 storage of the bag (default mcap: opens in Foxglove/Lichtblick)')
@@ -41,6 +42,7 @@ def run(args) -> int:
     common.check_controller_args(args)
     common.check_reference_args(args, step=False)
     common.check_carts(args)
+    common.check_rates(args)
     if args.composed:
         from ..graph.composed import check_composed
         check_composed(args.mode, 'events', None, None, args.pin_cpus)
@@ -73,7 +75,8 @@ def _start_live(args):
 def _run(args, run_graph, live):
     return run_graph(args.kp, args.kd, args.setpoint, args.duration, mode=args.mode, bag=args.bag,
                        domain_id=args.domain_id, params_file=args.params, n_carts=args.carts, tau=args.tau,
-                       pd_form=args.pd_form, derivative_on=args.derivative_on, plant_args=args.plant_arg,
+                       pd_form=args.pd_form, derivative_on=args.derivative_on, plant_rate=args.plant_rate,
+                       controller_rate=args.controller_rate, plant_args=args.plant_arg,
                        controller_args=args.controller_arg, progress=not args.json, storage=args.storage,
                        extra_readers=1 if live is not None else 0, composed=args.composed,
                        pin_cpus=args.pin_cpus)

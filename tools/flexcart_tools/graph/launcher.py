@@ -193,6 +193,8 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     from flexcart_core.params import load_params
     params = load_params(params_file, n_carts=n_carts)
     plant_items, controller_items = node_args.param_items(plant_args), node_args.param_items(controller_args)
+    node_args.check_extra_items('plant', plant_items, pin_cpus)
+    node_args.check_extra_items('controller', controller_items, pin_cpus)
     readers = 2 if bag_path is not None else 1
     clock_readers = int(bag_path is not None)     # the recorder's: nothing else of the run reads /clock
     argvs = {'plant': [str(PLANT_EXE)] + node_args.ros_args(node_args.plant_parameters(

@@ -30,6 +30,33 @@ def parse_plant_arg(item: str) -> tuple[str, str]:
     return name, value
 
 
+# The node parameters a run sets from its own arguments (-> the option of `flexcart run` that does;
+# None: from the readers of the run). A --plant-arg or --controller-arg of one would reach one node
+# and leave the other, the launcher's bookkeeping and the bag's description at the old value: a
+# plant at 2 kHz under a controller dividing 1 kHz, a 0.5 s plant in a run the launcher ends at
+# 0.2 s, a realtime controller answering a lockstep plant. The controller's voltage_limit and
+# encoder_resolution (from the rig parameters) stay open: a controller set up unlike its rig.
+RUN_OWNED = {
+    'plant': {'mode': '--mode', 'rate': '--plant-rate', 'controller_rate': '--controller-rate',
+              'duration': '--duration', 'n_carts': '--carts', 'params_file': '--params',
+              'wait_subscribers': None, 'wait_clock_subscribers': None, 'progress': None},
+    'controller': {'mode': '--mode', 'kp': '--kp', 'kd': '--kd', 'tau': '--tau', 'pd_form': '--pd-form',
+                   'derivative_on': '--derivative-on', 'setpoint': '--setpoint', 'rate': '--controller-rate',
+                   'plant_rate': '--plant-rate', 'n_carts': '--carts', 'wait_subscribers': None}}
+
+
+def check_extra_items(node: str, items: list[str], pinned: bool) -> None:
+    """Refuse an extra parameter of `node` ('plant' or 'controller') that the run sets itself."""
+    for item in items:
+        name = item.partition(':=')[0]
+        if name in RUN_OWNED[node]:
+            option = RUN_OWNED[node][name]
+            raise FlexcartError(f'--{node}-arg {name}: the run sets it itself'
+                                + (f'; use {option}' if option else ', from the readers it starts'))
+        if pinned and name == 'cpu_affinity':
+            raise FlexcartError(f'--{node}-arg cpu_affinity: --pin-cpus sets it; give one of the two')
+
+
 def param_items(items) -> list[str]:
     """Extra node parameters, a dict or 'name:=value' strings, as 'name:=value' strings."""
     if isinstance(items, dict):
