@@ -290,6 +290,22 @@ def test_a_recorder_stopped_longer_than_the_blocking_time_fails_the_lockstep_run
     assert any('ends at' in p for p in d.problems), d.problems
 
 
+@pytest.mark.parametrize('option, value, reason', [
+    ('--poll-period', '0', '--poll-period must be in (0, 1] s, got 0.0'),
+    ('--poll-period', '-1', '--poll-period must be in (0, 1] s, got -1.0'),
+    ('--poll-period', 'nan', '--poll-period must be in (0, 1] s, got nan'),
+    ('--poll-period', '5', '--poll-period must be in (0, 1] s, got 5.0'),
+    ('--flush-interval', 'inf', '--flush-interval must be a finite number of s > 0, got inf')])
+def test_the_recorder_refuses_a_poll_period_or_flush_interval_it_cannot_keep_in_one_line(tmp_path, option, value,
+                                                                                          reason):
+    # A poll period of 0 or less was taken as "no wait": the recorder span a core at 100 % with
+    # nothing to record; an infinite flush interval never flushed, so a kill lost the whole bag.
+    proc = subprocess.run([sys.executable, '-m', 'flexcart_recorder.recorder', '--bag', str(tmp_path / 'rec'),
+                           option, value], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stderr.strip() == f'recorder: error: {reason}', proc.stderr
+    assert not (tmp_path / 'rec').exists()
+
+
 @pytest.mark.parametrize('policy, expected', [(None, os.SCHED_BATCH), ('normal', os.SCHED_OTHER)])
 def test_recorder_threads_run_at_sched_batch_unless_asked_otherwise(tmp_path, policy, expected):
     """Every thread of the recorder, the middleware's included (made after the policy was set),

@@ -50,6 +50,7 @@ watcher process starts beside the nodes.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sqlite3
@@ -66,6 +67,7 @@ GRAPH_PERIOD = 0.5      # s between looks for best-effort writers
 QOS_PERIOD = 1.0        # s between updates of the topics' publishers (metadata lists them all)
 CATCH_UP_BATCH = 200    # messages in one take that mean the recorder is behind: take again at once
 DRAIN_IDLE = 0.2        # s with nothing taken that ends the drain after a stop
+MAX_POLL_PERIOD = 1.0   # s, the longest --poll-period (see options)
 
 
 def _message_class(msgtype: str):
@@ -363,6 +365,13 @@ def options(argv=None):
         raise ValueError(f'parent directory {bag.parent} does not exist')
     if not args.flush_interval > 0:
         raise ValueError('--flush-interval must be > 0')
+    if not math.isfinite(args.flush_interval):
+        # Never flushed: a recorder killed would leave nothing of the run.
+        raise ValueError(f'--flush-interval must be a finite number of s > 0, got {args.flush_interval}')
+    if not 0 < args.poll_period <= MAX_POLL_PERIOD:
+        # 0 or less spun a core with nothing to take; a longer wait lets a lockstep run at several
+        # times real time fill a keep-all reader's 5000 samples between two takes.
+        raise ValueError(f'--poll-period must be in (0, {MAX_POLL_PERIOD:g}] s, got {args.poll_period}')
     for topic in args.topics:
         if topic not in MSG_TYPES:
             raise ValueError(f'unknown topic {topic} (known: {", ".join(MSG_TYPES)})')
