@@ -358,6 +358,17 @@ BESIDE = {'with recorder, single executor': ('events', 2, 'udp'),
 BESIDE_RUNS: dict = {}  # graph label -> [(floor s per round trip before, speed, floor s per round trip after)]
 
 
+def _figure(value: float, meets) -> str:
+    """`value` with 2 decimals, or as many more (up to 6) as it takes for the printed figure to be
+    on the same side of its target as the value (`meets`: the target's test): 0.597, not 0.60, for
+    a ratio that misses 0.6."""
+    for digits in range(2, 7):
+        text = f'{value:.{digits}f}'
+        if meets(float(text)) == meets(value):
+            return text
+    return text
+
+
 def target_verdicts(results: dict, floors: dict, startup: dict) -> list[str]:
     """One line per target of issue 10 that this run measured: the figure, the target, met or not
     (a ratio target whose runs had their floor measured beside them, BESIDE_RUNS, gets a second
@@ -367,22 +378,28 @@ def target_verdicts(results: dict, floors: dict, startup: dict) -> list[str]:
     for what, label, floor, least in TARGETS:
         if label not in results or (floor is not None and floor not in floors):
             continue
+        def at_least(v, least=least):
+            return v >= least
         if floor is None:
-            value, shown = results[label], f'{results[label]:.2f}x, target >= {least:g}x'
+            value = results[label]
+            shown = f'{_figure(value, at_least)}x, target >= {least:g}x'
         else:
             value = results[label] / (2e-3 / floors[floor])
-            shown = f'{value:.2f}, target >= {least:g}'
-        lines.append(f'  {what}: {shown}: ' + ('met' if value >= least else 'NOT met'))
+            shown = f'{_figure(value, at_least)}, target >= {least:g}'
+        lines.append(f'  {what}: {shown}: ' + ('met' if at_least(value) else 'NOT met'))
         if label in BESIDE_RUNS and BESIDE[label] == floor:    # a ratio target, its floor beside each run
             value = float(np.median(beside_ratios(label)))
-            lines.append(f'  {what}, over the floor measured beside each run: {value:.2f}, target >= {least:g}: '
-                         + ('met' if value >= least else 'NOT met'))
+            lines.append(f'  {what}, over the floor measured beside each run: '
+                         f'{_figure(value, at_least)}, target >= {least:g}: '
+                         + ('met' if at_least(value) else 'NOT met'))
     for what, k, most in (('start-up', 0, STARTUP_TARGET_S), ('shutdown', 1, SHUTDOWN_TARGET_S)):
         if not startup:
             break
+        def at_most(v, most=most):
+            return v <= most
         slowest = max(float(np.median([run[k] for run in runs])) for runs in startup.values())
-        lines.append(f"  item 5: {what}, the slowest configuration's median {slowest:.2f} s, target <= "
-                     f'{most:g} s: ' + ('met' if slowest <= most else 'NOT met'))
+        lines.append(f"  item 5: {what}, the slowest configuration's median {_figure(slowest, at_most)} s, "
+                     f'target <= {most:g} s: ' + ('met' if at_most(slowest) else 'NOT met'))
     return lines
 
 

@@ -110,6 +110,30 @@ def test_bench_graph_says_which_of_issue_10s_targets_its_run_met():
     assert lines[-1] == "['  item 2: separate, with recorder, default nodes: 4.99x, target >= 5x: NOT met']"
 
 
+EDGE_PROBE = '''
+import sys
+sys.path.insert(0, "bench")
+import bench_graph as b
+results = {"with recorder, single executor": 9.55, "composed, with recorder, events executor": 19.999}
+for line in b.target_verdicts(results, {("events", 2, "udp"): 1.25e-4}, {"a": [(1.503, 0.2)]}):
+    print(line)
+'''
+
+
+def test_a_verdict_line_never_rounds_its_figure_across_the_target():
+    # bench run of 2026-12-25 04:01 printed "0.60, target >= 0.6: NOT met" for a median of ~0.597.
+    # Hand-worked: 9.55x over a 16x floor is 0.596875; 19.999x composed; a 1.503 s start-up.
+    out = subprocess.run([sys.executable, '-c', EDGE_PROBE], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.rstrip().splitlines() == [
+        '  item 2: separate, with recorder, default nodes: 9.55x, target >= 5x: met',
+        '  item 2: the same over the two-process EventsExecutor floor: 0.597, target >= 0.6: NOT met',
+        '  item 3: composed, with recorder: 19.999x, target >= 20x: NOT met',
+        "  item 5: start-up, the slowest configuration's median 1.503 s, target <= 1.5 s: NOT met",
+        "  item 5: shutdown, the slowest configuration's median 0.20 s, target <= 0.5 s: met"]
+
+
 BESIDE_PROBE = '''
 import sys
 sys.path.insert(0, "bench")
