@@ -7,8 +7,10 @@ PlantState positions of the same sample (rig.position_to_counts, no noise by def
 """
 import errno
 import os
+import shutil
 import signal
 import sqlite3
+import struct
 import subprocess
 import sys
 import time
@@ -565,3 +567,37 @@ def test_bag_commands_give_one_line_errors(tmp_path):
                  ('recover', tmp_path)):
         out = _flexcart('bag', *args)
         assert out.returncode == 2 and out.stderr.count('\n') == 1 and out.stderr.startswith('flexcart: error:'), out
+
+
+def _first_record(data: bytes, opcode: int) -> int:
+    """Byte offset of the body of the first record with `opcode` in an MCAP file's bytes."""
+    pos = 8
+    while pos + 9 <= len(data):
+        length = struct.unpack_from('<Q', data, pos + 1)[0]
+        if data[pos] == opcode:
+            return pos + 9
+        pos += 9 + length
+    raise AssertionError(f'no record 0x{opcode:02x}')
+
+
+def test_a_corrupt_mcap_file_is_refused_naming_what_is_corrupt_never_analysed(mcap_run, tmp_path):
+    """One flipped byte. In a message payload it went unnoticed: the reader ignored the chunks' CRCs
+    (which the writer computes), and analyze reported figures from the damaged samples. In the
+    header's profile name it failed with "'utf-8' codec can't decode byte ...". Both are refused
+    now, in one line: the chunk whose CRC fails, the record that does not parse."""
+    original = next(mcap_run.glob('*.mcap')).read_bytes()
+    chunk = _first_record(original, 0x06)
+    for name, offset, reason in (
+            # 50 bytes before the chunk's first message index: inside its last message
+            ('payload', _first_record(original, 0x07) - 9 - 50, f'the chunk at byte {chunk - 9} fails its CRC'),
+            ('header', _first_record(original, 0x01) + 4, 'the record at byte 8 does not parse')):
+        bag = tmp_path / name
+        shutil.copytree(mcap_run, bag)
+        data = bytearray(original)
+        data[offset] ^= 0xA5
+        next(bag.glob('*.mcap')).write_bytes(bytes(data))
+        for verb in (('analyze', bag), ('bag', 'info', bag), ('bag', 'export', bag, '--format', 'csv')):
+            out = _flexcart(*verb)
+            assert out.returncode == 2 and out.stderr.count('\n') == 1, (name, verb, out.stderr, out.stdout[-300:])
+            assert out.stderr.startswith('flexcart: error: ') and 'is corrupt' in out.stderr, (name, verb, out.stderr)
+            assert reason in out.stderr, (name, verb, out.stderr)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import mmap
 import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -126,7 +127,8 @@ def _parse_channel(b, p: int) -> Channel:
 
 
 def scan(path) -> McapScan:
-    """Walk an MCAP file (see the module doc). Raises McapFormatError when it is not MCAP at all."""
+    """Walk an MCAP file (see the module doc). Raises McapFormatError when it is not MCAP at all,
+    or is corrupt: a record that does not parse, an uncompressed chunk that fails its CRC."""
     path = Path(path)
     size = path.stat().st_size
     if size < len(MAGIC):
@@ -140,55 +142,61 @@ def scan(path) -> McapScan:
     pos = 8
     chunk = None                 # (records start, records end, channel ids indexed)
     chunks = []                  # every chunk's (records start, records end, compression)
-    while pos + 9 <= size:
-        op = b[pos]
-        length = struct.unpack_from('<Q', b, pos + 1)[0]
-        body = pos + 9
-        if body + length > size:
-            break                # a record cut off by the end of the file
-        if op == OP_HEADER:
-            s.profile, p = _str(b, body)
-            s.library, _ = _str(b, p)
-        elif op == OP_SCHEMA:
-            sc = _parse_schema(b, body)
-            s.schemas[sc.id] = sc
-        elif op == OP_CHANNEL:
-            ch = _parse_channel(b, body)
-            s.channels[ch.id] = ch
-        elif op == OP_CHUNK:
-            if chunk is not None:
-                _finish_chunk(s, chunk)
-            p = body + 8 + 8 + 8 + 4
-            comp, p = _str(b, p)
-            rec_len = struct.unpack_from('<Q', b, p)[0]
-            start = p + 8
-            if comp:
-                s.compressed = True
-            chunk = [start, start + rec_len, set(), comp]
-            chunks.append((start, start + rec_len, comp))
-            s.chunks += 1
-        elif op == OP_MESSAGE_INDEX and chunk is not None:
-            cid = struct.unpack_from('<H', b, body)[0]
-            n = struct.unpack_from('<I', b, body + 2)[0]
-            if not chunk[3]:
-                pairs = np.frombuffer(mm, dtype='<u8', count=n // 8, offset=body + 6).reshape(-1, 2)
-                s.offsets.setdefault(cid, []).append(pairs[:, 1].astype(np.int64) + chunk[0])
-            chunk[2].add(cid)
-        elif op == OP_MESSAGE:
-            cid = struct.unpack_from('<H', b, body)[0]
-            s.offsets.setdefault(cid, []).append(np.array([pos], np.int64))
-        elif op == OP_METADATA:
-            name, p = _str(b, body)
-            s.metadata[name], _ = _map(b, p)
-        elif op == OP_DATA_END:
-            if chunk is not None:
-                _finish_chunk(s, chunk)
-                chunk = None
-            s.data_end = body + length
-            s.complete = size >= s.data_end + 9 + 20 + 8 and b[size - 8:size] == MAGIC
-            break
-        pos = body + length
-        s.data_end = pos
+    try:
+        while pos + 9 <= size:
+            op = b[pos]
+            length = struct.unpack_from('<Q', b, pos + 1)[0]
+            body = pos + 9
+            if body + length > size:
+                break                # a record cut off by the end of the file
+            if op == OP_HEADER:
+                s.profile, p = _str(b, body)
+                s.library, _ = _str(b, p)
+            elif op == OP_SCHEMA:
+                sc = _parse_schema(b, body)
+                s.schemas[sc.id] = sc
+            elif op == OP_CHANNEL:
+                ch = _parse_channel(b, body)
+                s.channels[ch.id] = ch
+            elif op == OP_CHUNK:
+                if chunk is not None:
+                    _finish_chunk(s, chunk)
+                p = body + 8 + 8 + 8 + 4
+                comp, p = _str(b, p)
+                rec_len = struct.unpack_from('<Q', b, p)[0]
+                start = p + 8
+                if comp:
+                    s.compressed = True
+                else:
+                    _check_crc(path, mm, pos, start, rec_len, struct.unpack_from('<I', b, body + 24)[0])
+                chunk = [start, start + rec_len, set(), comp]
+                chunks.append((start, start + rec_len, comp))
+                s.chunks += 1
+            elif op == OP_MESSAGE_INDEX and chunk is not None:
+                cid = struct.unpack_from('<H', b, body)[0]
+                n = struct.unpack_from('<I', b, body + 2)[0]
+                if not chunk[3]:
+                    pairs = np.frombuffer(mm, dtype='<u8', count=n // 8, offset=body + 6).reshape(-1, 2)
+                    s.offsets.setdefault(cid, []).append(pairs[:, 1].astype(np.int64) + chunk[0])
+                chunk[2].add(cid)
+            elif op == OP_MESSAGE:
+                cid = struct.unpack_from('<H', b, body)[0]
+                s.offsets.setdefault(cid, []).append(np.array([pos], np.int64))
+            elif op == OP_METADATA:
+                name, p = _str(b, body)
+                s.metadata[name], _ = _map(b, p)
+            elif op == OP_DATA_END:
+                if chunk is not None:
+                    _finish_chunk(s, chunk)
+                    chunk = None
+                s.data_end = body + length
+                s.complete = size >= s.data_end + 9 + 20 + 8 and b[size - 8:size] == MAGIC
+                break
+            pos = body + length
+            s.data_end = pos
+    except (UnicodeDecodeError, struct.error) as exc:
+        raise McapFormatError(f'{path.name} is corrupt: the record at byte {pos} does not parse '
+                              f'({type(exc).__name__})') from None
     if chunk is not None:
         _finish_chunk(s, chunk, last=True)
     if any(cid not in s.channels for cid in s.offsets):
@@ -196,6 +204,13 @@ def scan(path) -> McapScan:
     if s.compressed:
         _read_compressed(s)
     return s
+
+
+def _check_crc(path: Path, mm, pos: int, start: int, length: int, crc: int) -> None:
+    """An uncompressed chunk's records against the CRC-32 its writer put in its header (0: none
+    computed). A flipped byte in a payload parses as well as the right one: only this catches it."""
+    if crc and zlib.crc32(memoryview(mm)[start:start + length]) != crc:
+        raise McapFormatError(f'{path.name} is corrupt: the chunk at byte {pos} fails its CRC')
 
 
 def _records(b, pos: int, end: int):
