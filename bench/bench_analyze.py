@@ -52,7 +52,9 @@ def build_messages(minutes: float):
     enc_t = ts.serialize_cdr(E(header=h, sample=0, counts=np.zeros(2, np.int32)), bags.ENCODER)
     st_t = ts.serialize_cdr(S(header=h, sample=0, position=np.zeros(2), velocity=np.zeros(2), current=0.0,
                               voltage=0.0, power=0.0, commanded_voltage=0.0,
-                              at_end_stop=np.zeros(2, bool), command_timed_out=False, rejected_commands=0),
+                              at_end_stop=np.zeros(2, bool), command_timed_out=False, rejected_commands=0,
+                              foreign_commands=0, implausible_commands=0, command_sample=-1,
+                              command_age=float('nan')),
                             bags.STATE)
     cmd_t = ts.serialize_cdr(C(header=h, voltage=0.0, sample=0), bags.COMMAND)
     clk_t = ts.serialize_cdr(K(clock=Time(sec=0, nanosec=0)), bags.CLOCK)

@@ -161,3 +161,33 @@ def test_bench_graph_also_judges_item_2_over_the_floor_measured_beside_each_run(
         '  item 2: the same over the two-process EventsExecutor floor: 0.50, target >= 0.6: NOT met',
         '  item 2: the same over the two-process EventsExecutor floor, over the floor measured beside each run: '
         '0.65, target >= 0.6: met']
+
+
+ANALYZE_PROBE = '''
+import sys, tempfile
+from pathlib import Path
+import numpy as np
+sys.path.insert(0, "bench")
+import bench_analyze
+from flexcart_tools.bags import load_run
+topics = bench_analyze.build_messages(0.005)
+with tempfile.TemporaryDirectory() as d:
+    count, _ = bench_analyze.write_bag(Path(d) / "bag", topics, "mcap")
+    run = load_run(Path(d) / "bag")
+    print(count, sorted(run.samples.items()))
+    k = np.array([0, 100, 300])
+    print(np.max(np.abs(run.state["position"][k, 1] - 0.01 * (1 - np.exp(-k * 1e-3 / 0.3)))))
+'''
+
+
+def test_bench_analyze_builds_the_synthetic_run_it_times():
+    # 0.005 min of the synthetic run: samples 0..300 at 1 kHz of encoder, plant_state and /clock,
+    # 151 commands at 500 Hz; the passive cart on 0.01 (1 - exp(-t / 0.3)) m (its docstring). The
+    # bench had broken when PlantState gained its command fields, unnoticed: no test ran it.
+    out = subprocess.run([sys.executable, '-c', ANALYZE_PROBE], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    counts, error = out.stdout.strip().splitlines()[-2:]
+    assert counts == ("1054 [('/clock', 301), ('/encoder', 301), ('/motor_command', 151), "
+                      "('/plant_state', 301)]")
+    assert float(error) < 1e-15
