@@ -24,6 +24,7 @@ from flexcart_tools.graph.launcher import run_graph  # noqa: E402
 
 KP, KD, STEP = 20.0, 1.0, 0.01
 TRANSPORTS = {'udp': False, 'shared memory': True}
+REALTIME_SETTLE = 2.0    # s of a realtime run left out of the ages (start-up)
 
 
 def lockstep_speed(seconds: float, bag: Path, shared_memory: bool) -> float:
@@ -42,7 +43,7 @@ def realtime_figures(seconds: float, bag: Path, shared_memory: bool) -> tuple[fl
         raise RuntimeError(f'realtime run failed: {r.failed}: {r.message}')
     d = load_run(bag)
     enc, cmd = d.encoder, d.command
-    mask = (cmd['t'] > 2.0) & (cmd['t'] <= enc['t'][-1])
+    mask = (cmd['t'] > REALTIME_SETTLE) & (cmd['t'] <= enc['t'][-1])
     stamp_of = dict(zip(enc['sample'].tolist(), enc['t'].tolist()))
     ages = [tc - stamp_of[k] for tc, k in zip(cmd['t'][mask], cmd['sample'][mask]) if k in stamp_of]
     after = d.state['timed_out'][d.state['t'] > 1.0]
@@ -55,6 +56,9 @@ def main() -> int:
     ap.add_argument('--lockstep-seconds', type=float, default=10.0)
     ap.add_argument('--realtime-seconds', type=float, default=10.0)
     args = ap.parse_args()
+    if 0 < args.realtime_seconds <= REALTIME_SETTLE:
+        ap.error(f'--realtime-seconds must be over {REALTIME_SETTLE:g} (the ages are taken after the first '
+                 f'{REALTIME_SETTLE:g} s), or 0 to skip the realtime runs')
     speeds = {k: [] for k in TRANSPORTS}
     ages = {k: [] for k in TRANSPORTS}
     with tempfile.TemporaryDirectory() as tmp:

@@ -191,3 +191,12 @@ def test_bench_analyze_builds_the_synthetic_run_it_times():
     assert counts == ("1054 [('/clock', 301), ('/encoder', 301), ('/motor_command', 151), "
                       "('/plant_state', 301)]")
     assert float(error) < 1e-15
+
+
+def test_bench_transport_refuses_a_realtime_run_too_short_to_have_ages():
+    # The first 2 s are left out of the ages: a 2 s run ended in numpy's IndexError after its runs.
+    out = subprocess.run([sys.executable, 'bench/bench_transport.py', '--realtime-seconds', '2'], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and out.stderr.strip().splitlines()[-1] == (
+        'bench_transport.py: error: --realtime-seconds must be over 2 (the ages are taken after the first 2 s), '
+        'or 0 to skip the realtime runs'), out.stderr[-2000:]
