@@ -1,6 +1,11 @@
 """Test isolation: every test process keeps DDS on loopback, on a domain of its own, with
-ROS logs in a temporary folder. Set before anything imports rclpy."""
+ROS logs in a temporary folder. Set before anything imports rclpy.
+
+Every temporary file of the run, the suite's and its children's (each `flexcart run` keeps its
+node logs in a folder of its own, ~250 of them a suite run), goes into one folder, removed when
+the suite passes and kept, its path printed, when it does not."""
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -8,6 +13,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+SUITE_TMP = tempfile.mkdtemp(prefix='flexcart-tests-')
+os.environ['TMPDIR'] = tempfile.tempdir = SUITE_TMP
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
 os.environ.setdefault('ROS_LOG_DIR', tempfile.mkdtemp(prefix='flexcart-test-roslog-'))
@@ -24,3 +31,10 @@ def ros_context():
     rclpy.init(context=context)
     yield context
     rclpy.shutdown(context=context)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if exitstatus == 0:
+        shutil.rmtree(SUITE_TMP, ignore_errors=True)
+    else:
+        print(f"\nthe run's temporary files (node logs, bags) are kept in {SUITE_TMP}", file=sys.stderr)
