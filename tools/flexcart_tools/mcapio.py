@@ -152,12 +152,8 @@ def scan(path) -> McapScan:
             if op == OP_HEADER:
                 s.profile, p = _str(b, body)
                 s.library, _ = _str(b, p)
-            elif op == OP_SCHEMA:
-                sc = _parse_schema(b, body)
-                s.schemas[sc.id] = sc
-            elif op == OP_CHANNEL:
-                ch = _parse_channel(b, body)
-                s.channels[ch.id] = ch
+            elif _definition(s, b, op, body):
+                pass
             elif op == OP_CHUNK:
                 if chunk is not None:
                     _finish_chunk(s, chunk)
@@ -236,17 +232,28 @@ def _find_channels(s: McapScan, chunks) -> None:
         _definitions(s, raw, start, end)
 
 
+def _definition(s: McapScan, raw, op: int, body: int, replace: bool = True) -> bool:
+    """A schema or channel record at `body` into `s` (replace=False: only if its id is new);
+    False for a record of another kind."""
+    if op == OP_SCHEMA:
+        sc = _parse_schema(raw, body)
+        table, key, value = s.schemas, sc.id, sc
+    elif op == OP_CHANNEL:
+        ch = _parse_channel(raw, body)
+        table, key, value = s.channels, ch.id, ch
+    else:
+        return False
+    if replace or key not in table:
+        table[key] = value
+    return True
+
+
 def _definitions(s: McapScan, raw, pos: int, end: int) -> None:
     """The schema and channel records in raw[pos:end] not known yet (up to a footer)."""
     for op, body in _records(raw, pos, end):
         if op == OP_FOOTER:
             return
-        if op == OP_SCHEMA:
-            sc = _parse_schema(raw, body)
-            s.schemas.setdefault(sc.id, sc)
-        elif op == OP_CHANNEL:
-            ch = _parse_channel(raw, body)
-            s.channels.setdefault(ch.id, ch)
+        _definition(s, raw, op, body, replace=False)
 
 
 def _finish_chunk(s: McapScan, chunk, last: bool = False) -> None:
@@ -260,13 +267,9 @@ def _finish_chunk(s: McapScan, chunk, last: bool = False) -> None:
         return
     raw = memoryview(s.buf)
     for op, body in _records(raw, start, end):
-        if op == OP_SCHEMA:
-            sc = _parse_schema(raw, body)
-            s.schemas[sc.id] = sc
-        elif op == OP_CHANNEL:
-            ch = _parse_channel(raw, body)
-            s.channels[ch.id] = ch
-        elif op == OP_MESSAGE:
+        if _definition(s, raw, op, body):
+            continue
+        if op == OP_MESSAGE:
             cid = struct.unpack_from('<H', raw, body)[0]
             if cid not in indexed:
                 s.offsets.setdefault(cid, []).append(np.array([body - 9], np.int64))   # the record's start
