@@ -150,6 +150,22 @@ def test_row7_commands_beyond_the_dac_range_are_counted_as_implausible_not_clipp
     assert states[-1].voltage == 410 * LSB                    # the last valid command, not +-5 V
 
 
+def test_a_command_answering_a_sample_the_plant_never_published_is_refused_not_a_crash(h):
+    """MotorCommand.sample is a uint64 and PlantState.command_sample an int64: 2^63 from the
+    owner once ended the realtime plant in struct.error. No controller can answer a sample the
+    plant has not yet published, so such a command is implausible."""
+    node, pub, states = realtime_plant(h, command_timeout=0.5)
+    feed(pub, lambda: cmd(2.0), 0.1)
+    for sample in (2**63, 2**64 - 1, 10**9):
+        pub.publish(cmd(-3.0, sample=sample))
+    assert h.wait_for(lambda: states[-1].implausible_commands == 3)
+    n = len(states)
+    assert h.wait_for(lambda: len(states) > n + 20)          # the plant runs on
+    assert states[-1].rejected_commands == 3
+    assert all(s.commanded_voltage == 2.0 for s in states if not s.command_timed_out)
+    assert all(0 <= s.command_sample <= s.sample for s in states if s.command_sample != -1)
+
+
 def test_row8_stamp_sec_minus_2_31_is_refused_and_the_bag_stays_sane(h, tmp_path):
     node, pub, states = realtime_plant(h, command_timeout=0.5)
     feed(pub, lambda: cmd(1.0), 0.1)

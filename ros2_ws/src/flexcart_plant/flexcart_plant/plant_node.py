@@ -253,7 +253,7 @@ class PlantNode(Node):
         nothing for `owner_timeout` s (it died, or stopped), the next source heard owns it; by
         then the amplifier is already at 0 V (command_timeout <= owner_timeout).
         """
-        bad = implausible_command(msg, self.rig_params.dac_range,
+        bad = implausible_command(msg, self.rig_params.dac_range, self.rig.sample,
                                   (self.start_ns, self.command_timeout) if self.mode == 'realtime' else None)
         if bad is not None:
             self.implausible += 1
