@@ -457,6 +457,30 @@ def test_a_parameter_the_node_does_not_have_is_refused_in_one_line_with_the_name
         assert 'did you mean' not in lines[0]
 
 
+@pytest.mark.parametrize('package, executable', [('flexcart_plant', 'plant_node'),
+                                                 ('flexcart_controller', 'pd_controller')])
+@pytest.mark.parametrize('ros_args, expected', [
+    (['-p', 'kp'], "Couldn't parse parameter override rule: '-p kp'"),
+    (['-p', 'kp:=[1,'], "Couldn't parse parameter override rule"),
+    (['--bogus'], 'unknown ROS argument --bogus'),
+    (['-r'], "Couldn't parse trailing -r flag"),
+    (['--params-file', '/nonexistent/flexcart.yaml'], "Couldn't parse params file"),
+    (['--params-file', 'SEQUENCE_KEYS'], 'Sequences can only be values and not keys in params')])
+def test_ros_arguments_rcl_cannot_parse_are_refused_in_one_line(package, executable, ros_args, expected, tmp_path):
+    """rcl parses --ros-args in rclpy.init, before any node exists: its RCLError (or
+    UnknownROSArgsError) once came out as a traceback with exit 1."""
+    bad_yaml = tmp_path / 'bad.yaml'
+    bad_yaml.write_text('a: [\n')
+    ros_args = [str(bad_yaml) if a == 'SEQUENCE_KEYS' else a for a in ros_args]
+    exe = ROOT / 'ros2_ws' / 'install' / package / 'lib' / package / executable
+    proc = subprocess.run([str(exe), '--ros-args', *ros_args], capture_output=True, text=True, timeout=60,
+                          env={k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'})
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 2 and 'Traceback' not in proc.stderr, proc.stderr
+    assert len(lines) == 1 and lines[0].startswith(f'{executable}: error: ') and expected in lines[0], proc.stderr
+    assert '/project/src' not in lines[0]          # rcl's own source locations say nothing to a user
+
+
 def silent_controller_run(h, plant_state_reader=True):
     """A 0.1 s lockstep plant whose controller answers sample 0 and then dies: (plant, PlantStates
     received, or None without a reader), once the plant has finished."""

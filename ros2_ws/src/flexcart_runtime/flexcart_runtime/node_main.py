@@ -17,10 +17,12 @@ start-up objects are frozen out of the garbage collector's reach.
 """
 from __future__ import annotations
 
+import ast
 import gc
 import os
 import select
 import sys
+import tempfile
 
 import rclpy
 from rclpy.clock import ClockType
@@ -108,12 +110,49 @@ def apply_realtime_scheduling(node) -> None:
         diagnostics.info['scheduling'] = node.scheduling.summary()
 
 
+def init_rclpy(args) -> str | None:
+    """rclpy.init; None, or one line saying what rcl could not parse in --ros-args.
+
+    rcl logs its own "Failed to parse global arguments" to stderr first: what it writes during
+    init is held back and written out only when init succeeds, so a refusal is one line."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        except _rclpy.UnknownROSArgsError as exc:
+            return f'unknown ROS argument {_unknown_arguments(exc)}'
+        except _rclpy.RCLError as exc:
+            text = str(exc).removeprefix('failed to initialize rcl: ')
+            return 'bad ROS arguments: ' + ' '.join(text.split(', at /')[0].split())
+        else:
+            held.seek(0)
+            os.write(saved, held.read())
+            return None
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def _unknown_arguments(exc) -> str:
+    # rclpy gives the list as its repr, "['--bogus']"
+    try:
+        names = ast.literal_eval(str(exc))
+    except (ValueError, SyntaxError):
+        return str(exc)
+    return ', '.join(map(str, names)) if isinstance(names, list) else str(names)
+
+
 def run_node(factory, prog: str, args=None) -> int:
     """Create the node with factory() and spin it until a signal or node.finished; exit code."""
     stop = record_signals()     # also when started as `python -m` (not through node_entry)
     if stop:
         return 0
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    error = init_rclpy(args)
+    if error is not None:
+        print(f'{prog}: error: {error}', file=sys.stderr, flush=True)
+        return 2
     node = executor = None
     try:
         try:
