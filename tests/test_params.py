@@ -5,7 +5,9 @@ import math
 import pytest
 import yaml
 
-from flexcart_core.params import ParamsError, load_params, params_from_dict, with_n_carts
+from flexcart_core.params import ParamsError, default_params_path, load_params, params_from_dict, with_n_carts
+
+ROOT_RIG = default_params_path()
 
 
 @pytest.fixture(scope='module')
@@ -157,3 +159,59 @@ def test_params_from_dict_round_trips_as_dict(shipped):
     again = params_from_dict(shipped.as_dict())
     assert again == shipped
     assert all(math.isfinite(v) for v in again.masses)
+
+
+def test_a_file_that_is_not_text_or_has_no_end_is_refused_in_one_line(tmp_path):
+    """Untrusted input: bytes that are no UTF-8 text once gave UnicodeDecodeError (a traceback in
+    the plant, 'internal error' in the CLI); /dev/zero was read until memory ran out."""
+    binary = tmp_path / 'binary.yaml'
+    binary.write_bytes(b'\x7fELF\x02\x01\x01\x00' + bytes(range(128, 256)))
+    with pytest.raises(ParamsError, match='not UTF-8 text') as info:
+        load_params(binary)
+    assert '\n' not in str(info.value)
+    with pytest.raises(ParamsError, match='larger than 1 MiB'):
+        load_params('/dev/zero')
+    big = tmp_path / 'big.yaml'
+    big.write_text('# ' + 'x' * (1 << 20) + '\n')
+    with pytest.raises(ParamsError, match='larger than 1 MiB'):
+        load_params(big)
+
+
+@pytest.mark.parametrize('key,value,words', [
+    ('encoder_bits', 33, ('encoder_bits', '<= 32', 'int32')),
+    ('encoder_bits', 2000, ('encoder_bits', '<= 32')),
+    ('dac_bits', 33, ('dac_bits', '<= 32')),
+    ('dac_bits', 2000, ('dac_bits', '<= 32')),
+    ('dac_range', 1e9, ('dac_range', '<= 100')),
+])
+def test_counter_and_dac_sizes_no_rig_has_are_refused(tmp_path, shipped, key, value, words):
+    """An encoder counter wider than EncoderCounts' int32 ended the plant mid-run (struct.error);
+    dac_bits 2000 ended simulate in OverflowError; a 1e9 V D/A range (a step of ~0.5 MV: 5 V
+    rounds to 0) gave a plant that never moved, silently."""
+    data = shipped.as_dict()
+    data[key] = value
+    expect_one_line_error(tmp_path, data, *words)
+
+
+def test_the_widest_counters_and_dac_range_allowed_load(tmp_path, shipped):
+    data = shipped.as_dict()
+    data.update(encoder_bits=32, dac_bits=32, dac_range=100.0)
+    p = load_params(write(tmp_path, data))
+    assert (p.encoder_bits, p.dac_bits, p.dac_range) == (32, 32, 100.0)
+
+
+def test_numbers_in_exponent_notation_are_numbers(tmp_path, shipped):
+    """YAML 1.1 (PyYAML) reads 1e-4 and 1.0e300 as text, YAML 1.2 and rcl's parser as numbers: a
+    user who writes armature_inductance: 1.8e-4 means the number."""
+    text = (ROOT_RIG.read_text()
+            .replace('armature_inductance: 0.00018', 'armature_inductance: 1.8e-4')
+            .replace('armature_resistance: 2.6', 'armature_resistance: 26e-1')
+            .replace('motor_inertia: 3.9e-07', 'motor_inertia: 39E-8'))
+    assert '1.8e-4' in text and '26e-1' in text
+    path = tmp_path / 'exp.yaml'
+    path.write_text(text)
+    p = load_params(path)
+    assert (p.armature_inductance, p.armature_resistance, p.motor_inertia) == (1.8e-4, 2.6, 3.9e-7)
+    path.write_text(text.replace('travel: 0.814', "travel: '8.14e-1'"))
+    with pytest.raises(ParamsError, match='travel: expected a number, got str'):
+        load_params(path)                      # a quoted string is still text

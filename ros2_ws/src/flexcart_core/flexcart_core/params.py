@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,6 +44,31 @@ _SPEC: dict[str, tuple[str, str]] = {
     'voltage_limit': ('float', 'pos'),
     'max_current': ('float', 'pos'),
 }
+
+
+# What no rig has, refused before it reaches a node: the plant sends counts as int32
+# (EncoderCounts.counts), and a D/A's step is 2 dac_range / 2^dac_bits.
+_MAXIMA: dict[str, tuple[float, str]] = {
+    'encoder_bits': (32, 'EncoderCounts carries each counter as an int32'),
+    'dac_bits': (32, 'no D/A converter has more bits'),
+    'dac_range': (100.0, 'no lab D/A outputs more; the Q8 outputs +-10 V'),
+}
+
+# The file's maximum size: the shipped rig.yaml has 1.5 KB; /dev/zero would be read forever.
+MAX_FILE_BYTES = 1 << 20
+
+
+class _Loader(getattr(yaml, 'CSafeLoader', yaml.SafeLoader)):
+    """libyaml's safe loader when PyYAML has it (the PyPI wheels do): the same documents and
+    errors, ~10x faster to parse (every node parses this file at start-up); numbers in exponent
+    notation are numbers, as in YAML 1.2 and rcl's parser (YAML 1.1 reads 1e-4 and 1.0e300 as
+    text)."""
+
+
+_Loader.add_implicit_resolver(
+    'tag:yaml.org,2002:float',
+    re.compile(r'^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$'),
+    list('-+0123456789.'))
 
 
 @dataclass(frozen=True)
@@ -132,6 +158,9 @@ def params_from_dict(data: dict) -> RigParams:
     if values['voltage_limit'] > values['dac_range'] * values['amplifier_gain']:
         raise ParamsError('parameter voltage_limit: exceeds dac_range * amplifier_gain, the most the '
                           'D/A and amplifier can deliver')
+    for key, (limit, why) in _MAXIMA.items():
+        if values[key] > limit:
+            raise ParamsError(f'parameter {key}: must be <= {limit:g}, got {values[key]!r} ({why})')
     return RigParams(**values)
 
 
@@ -151,15 +180,20 @@ def load_params(path: str | os.PathLike | None = None, n_carts: int | None = Non
     """
     path = Path(path) if path is not None else default_params_path()
     try:
-        text = path.read_text()
+        with open(path, 'rb') as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
     except FileNotFoundError:
         raise ParamsError(f'parameters file {path} does not exist') from None
     except OSError as exc:
         raise ParamsError(f'parameters file {path} cannot be read: {exc.strerror}') from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ParamsError(f'parameters file {path} is larger than 1 MiB: not a rig parameters file')
     try:
-        # libyaml's loader when PyYAML has it (the PyPI wheels do): the same documents and errors,
-        # ~10x faster to parse (every node parses this file at start-up).
-        data = yaml.load(text, Loader=getattr(yaml, 'CSafeLoader', yaml.SafeLoader))
+        text = raw.decode('utf-8')
+    except UnicodeDecodeError as exc:
+        raise ParamsError(f'parameters file {path} is not UTF-8 text (byte {exc.start})') from None
+    try:
+        data = yaml.load(text, Loader=_Loader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
         where = f' at line {mark.line + 1}' if mark is not None else ''
