@@ -172,6 +172,24 @@ def test_flexcart_run_refuses_a_plant_argument_the_plant_does_not_have(tmp_path)
     assert 'Traceback' not in proc.stderr
 
 
+def test_the_controller_limits_the_setpoint_by_the_travel_of_the_run_s_rig(tmp_path):
+    """A rig with 0.3 m of travel (end stops at +-0.15 m) leaves +-0.13 m for the setpoint. The
+    controller judged it by the shipped rig's 0.814 m: a 0.3 m step drove both carts into the
+    end stops (sse 50 %), exit 0."""
+    rig = (ROOT / 'ros2_ws/src/flexcart_core/flexcart_core/config/rig.yaml').read_text()
+    short = tmp_path / 'short.yaml'
+    short.write_text('\n'.join('travel: 0.3' if ln.startswith('travel:') else ln for ln in rig.splitlines()))
+    env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+    proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'run', '--kp', '20', '--kd', '1', '--duration', '0.2',
+                           '--setpoint', '0.14', '--params', str(short)],
+                          capture_output=True, text=True, timeout=120, env=env)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith('flexcart:')]
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert 'controller failed' in lines[0] and 'setpoint' in lines[0] and '0.3 m travel' in lines[0], lines[0]
+    result = run_graph(KP, KD, 0.12, 0.2, progress=False, params_file=str(short))
+    assert result.ok                                  # within 0.13 m: runs
+
+
 @pytest.mark.parametrize('node,item,option', [
     ('plant', 'duration:=0.5', '--duration'), ('plant', 'rate:=2000.0', '--plant-rate'),
     ('plant', 'wait_subscribers:=0', 'from the readers it starts'), ('controller', 'mode:=realtime', '--mode'),
@@ -181,6 +199,12 @@ def test_a_node_argument_the_run_sets_itself_is_refused_naming_the_option_that_s
     # controller dividing 1 kHz, a realtime controller answering a lockstep plant (12 s of wall).
     with pytest.raises(FlexcartError, match=f'^--{node}-arg {item.split(":=")[0]}: the run sets it itself.*{option}'):
         run_graph(KP, KD, STEP, 0.2, progress=False, **{f'{node}_args': [item]})
+
+
+def test_a_controller_argument_without_a_value_is_refused_naming_its_option():
+    # It said "--plant-arg expects name:=value" for a --controller-arg.
+    with pytest.raises(FlexcartError, match="^--controller-arg expects name:=value, got 'tau'$"):
+        run_graph(KP, KD, STEP, 0.2, progress=False, controller_args=['tau'])
 
 
 def test_flexcart_run_at_other_rates_runs_both_nodes_and_describes_the_bag_at_them(tmp_path):

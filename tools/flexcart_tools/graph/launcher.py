@@ -192,7 +192,7 @@ def run_graph(kp: float, kd: float, setpoint: float, duration: float, *, mode: s
     log_dir.mkdir(parents=True, exist_ok=True)
     from flexcart_core.params import load_params
     params = load_params(params_file, n_carts=n_carts)
-    plant_items, controller_items = node_args.param_items(plant_args), node_args.param_items(controller_args)
+    plant_items, controller_items = node_args.param_items(plant_args), node_args.param_items(controller_args, 'controller')
     node_args.check_extra_items('plant', plant_items, pin_cpus)
     node_args.check_extra_items('controller', controller_items, pin_cpus)
     readers = 2 if bag_path is not None else 1

@@ -23,10 +23,10 @@ def format_param(name: str, value) -> str:
     return f'{name}:={text}'
 
 
-def parse_plant_arg(item: str) -> tuple[str, str]:
+def parse_node_arg(item: str, node: str = 'plant') -> tuple[str, str]:
     name, sep, value = item.partition(':=')
     if not sep or not name:
-        raise FlexcartError(f'--plant-arg expects name:=value, got {item!r}')
+        raise FlexcartError(f'--{node}-arg expects name:=value, got {item!r}')
     return name, value
 
 
@@ -34,8 +34,8 @@ def parse_plant_arg(item: str) -> tuple[str, str]:
 # None: from the readers of the run). A --plant-arg or --controller-arg of one would reach one node
 # and leave the other, the launcher's bookkeeping and the bag's description at the old value: a
 # plant at 2 kHz under a controller dividing 1 kHz, a 0.5 s plant in a run the launcher ends at
-# 0.2 s, a realtime controller answering a lockstep plant. The controller's voltage_limit and
-# encoder_resolution (from the rig parameters) stay open: a controller set up unlike its rig.
+# 0.2 s, a realtime controller answering a lockstep plant. The controller's voltage_limit,
+# encoder_resolution and travel (from the rig parameters) stay open: a controller set up unlike its rig.
 RUN_OWNED = {
     'plant': {'mode': '--mode', 'rate': '--plant-rate', 'controller_rate': '--controller-rate',
               'duration': '--duration', 'n_carts': '--carts', 'params_file': '--params',
@@ -57,11 +57,11 @@ def check_extra_items(node: str, items: list[str], pinned: bool) -> None:
             raise FlexcartError(f'--{node}-arg cpu_affinity: --pin-cpus sets it; give one of the two')
 
 
-def param_items(items) -> list[str]:
-    """Extra node parameters, a dict or 'name:=value' strings, as 'name:=value' strings."""
+def param_items(items, node: str = 'plant') -> list[str]:
+    """Extra parameters of `node`, a dict or 'name:=value' strings, as 'name:=value' strings."""
     if isinstance(items, dict):
         return [format_param(k, v) for k, v in items.items()]
-    return [f'{n}:={v}' for n, v in map(parse_plant_arg, items)]
+    return ['{}:={}'.format(*parse_node_arg(item, node)) for item in items]
 
 
 def ros_args(values: dict, more: list[str], namespace: str = '') -> list[str]:
@@ -100,8 +100,8 @@ def controller_parameters(params, mode: str, kp: float, kd: float, tau: float, p
     return dict(mode=mode, kp=float(kp), kd=float(kd), tau=float(tau), pd_form=pd_form,
                 derivative_on=derivative_on, setpoint=float(setpoint), rate=float(controller_rate),
                 plant_rate=float(plant_rate), voltage_limit=float(params.voltage_limit),
-                encoder_resolution=float(params.encoder_resolution), n_carts=params.n_carts,
-                wait_subscribers=readers)
+                encoder_resolution=float(params.encoder_resolution), travel=float(params.travel),
+                n_carts=params.n_carts, wait_subscribers=readers)
 
 
 def recorder_argv(bag_path: Path, storage: str, meta: dict, namespace: str = '') -> list[str]:

@@ -68,7 +68,7 @@ ACK_TIMEOUT = 2.0                # s at most the node waits at its end for its c
 SETPOINT_MARGIN = 0.02           # m kept free before the end stops: |setpoint| <= travel / 2 - this
 JUMP_MARGIN = 50                 # counts allowed beyond max_speed between two samples (noise, quantization)
 DOUBLE_PARAMETERS = ('kp', 'kd', 'tau', 'setpoint', 'rate', 'voltage_limit', 'encoder_timeout',
-                     'encoder_resolution', 'plant_rate', 'rate_limit', 'prefilter_tau', 'max_speed',
+                     'encoder_resolution', 'travel', 'plant_rate', 'rate_limit', 'prefilter_tau', 'max_speed',
                      'max_sample_age')
 
 
@@ -193,7 +193,8 @@ class PDControllerNode(Node):
         self.setpoint = self._declare('setpoint', 0.0, 'reference position of the last cart, from its '
                                       'start-up position (m); |setpoint| <= travel / 2 - '
                                       f'{SETPOINT_MARGIN:g} m', floats=SETPOINT_RANGE, read_only=False)
-        self.travel = float(rig.travel)
+        self.travel = self._declare('travel', float(rig.travel), "the rig's travel between its end stops "
+                                    '(m): bounds the setpoint and the encoder counts', floats=(1e-3, 100.0))
         self.max_sample_age = self._declare(
             'max_sample_age', 0.0, 'realtime: a tick whose newest encoder sample is older than this (by '
             'its stamp) is skipped (s); 0 = one controller period', floats=(0.0, 3600.0))
