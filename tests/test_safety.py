@@ -127,6 +127,24 @@ def test_row2_rogue_publisher_at_1khz_is_refused_and_counted(h):
     assert node.owner == 'controller'
 
 
+def test_a_source_name_of_a_megabyte_is_logged_shortened(h, capfd):
+    """frame_id is the sender's to choose: a refusal once copied a 1 MB one into one log line of
+    1,000,210 characters (and the owner's into its 'motor owned by' line)."""
+    node, pub, states = realtime_plant(h, command_timeout=0.5)
+    huge_owner, huge_stray = 'O' * 1_000_000, 'X' * 1_000_000
+    feed(pub, lambda: cmd(0.0, huge_owner), 0.1)
+    pub.publish(cmd(1.0, huge_stray))
+    assert h.wait_for(lambda: states[-1].foreign_commands == 1)
+    assert node.owner == huge_owner                      # the whole name still decides
+    err = capfd.readouterr().err
+    owned = [ln for ln in err.splitlines() if 'motor owned by' in ln]
+    refused = [ln for ln in err.splitlines() if 'refused MotorCommand from a source' in ln]
+    assert len(owned) == 1 and len(refused) == 1, err[-2000:]
+    assert "'OOOOOOOO" in owned[0] and '(1000000 characters)' in owned[0]
+    assert "'XXXXXXXX" in refused[0] and '(1000000 characters)' in refused[0]
+    assert max(len(owned[0]), len(refused[0])) < 400
+
+
 def test_owner_silent_longer_than_owner_timeout_hands_over_to_the_next_source(h):
     node, pub, states = realtime_plant(h, command_timeout=0.05, owner_timeout=0.2)
     feed(pub, lambda: cmd(1.0, 'old'), 0.1)

@@ -45,7 +45,7 @@ from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
 from flexcart_runtime.node_main import run_node
 from flexcart_runtime.node_params import (NodeConfigError, accept_integers_for_doubles, declare_checked,
                                           declare_realtime_parameters, refuse_unknown_parameters)
-from flexcart_runtime.ratelog import RateLimitedLog
+from flexcart_runtime.ratelog import RateLimitedLog, shown
 from flexcart_runtime.wire import EncoderSample, MotorCommandWire, read_encoder_counts
 
 from flexcart_core.params import load_params
@@ -296,15 +296,15 @@ class PDControllerNode(Node):
         if source != self.plant_source:
             if self.plant_source is None or now - self.plant_heard > self.encoder_timeout:
                 if self.plant_source is not None:
-                    self.get_logger().warning(f'following encoder source {source!r} (the previous one, '
-                                              f'{self.plant_source!r}, silent for {now - self.plant_heard:.3f} s)')
+                    self.get_logger().warning(f'following encoder source {shown(source)} (the previous one, '
+                                              f'{shown(self.plant_source)}, silent for {now - self.plant_heard:.3f} s)')
                 self.plant_source = source
                 self.last_accepted = None
             else:
                 self.rejected += 1
                 self.foreign += 1
                 self.refusals.refuse('EncoderCounts from another source than the plant followed',
-                                     f'source {source!r} (following {self.plant_source!r}, sample {msg.sample})')
+                                     f'source {shown(source)} (following {shown(self.plant_source)}, sample {msg.sample})')
                 return False
         bad = self._implausible(msg)
         if bad is not None:

@@ -64,7 +64,7 @@ from flexcart_runtime import wire
 from .command_checks import implausible_command
 from .parameters import declare_plant_parameters
 from flexcart_core.params import ParamsError
-from flexcart_runtime.ratelog import RateLimitedLog
+from flexcart_runtime.ratelog import RateLimitedLog, shown
 from flexcart_core.rig import Rig
 
 # Realtime: reliable keep-last DATA_DEPTH; lockstep: keep-all (flexcart_runtime.data_qos).
@@ -264,16 +264,16 @@ class PlantNode(Node):
         if source != self.owner:
             if self.owner is None or now - self.owner_heard > self.owner_timeout:
                 if self.owner is None:
-                    self.get_logger().info(f'motor owned by command source {source!r}')
+                    self.get_logger().info(f'motor owned by command source {shown(source)}')
                 else:
                     self.get_logger().warning(
-                        f'motor handed over from command source {self.owner!r} (silent for '
-                        f'{now - self.owner_heard:.3f} s) to {source!r}')
+                        f'motor handed over from command source {shown(self.owner)} (silent for '
+                        f'{now - self.owner_heard:.3f} s) to {shown(source)}')
                 self.owner = source
             else:
                 self.foreign += 1
                 self.refusals.refuse('MotorCommand from a source that does not own the motor',
-                                     f'source {source!r}, {msg.voltage:g} V (owner {self.owner!r})')
+                                     f'source {shown(source)}, {msg.voltage:g} V (owner {shown(self.owner)})')
                 return False
         self.owner_heard = now
         return True

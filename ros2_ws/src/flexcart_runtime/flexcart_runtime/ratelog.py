@@ -11,6 +11,15 @@ from __future__ import annotations
 import time
 
 LOG_PERIOD = 2.0    # s between summary lines of one kind of refusal
+SHOWN_CHARACTERS = 48   # of a name a sender chose (a frame_id), in a log line
+
+
+def shown(name: str, limit: int = SHOWN_CHARACTERS) -> str:
+    """repr(name), its start only when it is long: a sender's frame_id is untrusted, and a 1 MB
+    one made a 1 MB log line."""
+    if len(name) <= limit:
+        return repr(name)
+    return f'{name[:limit]!r}... ({len(name)} characters)'
 
 
 class RateLimitedLog:
