@@ -214,6 +214,31 @@ def test_row8_stamp_sec_minus_2_31_is_refused_and_the_bag_stays_sane(h, tmp_path
     assert info['message_count'] == 5                         # every message is in the bag
 
 
+def test_a_stamp_far_behind_the_run_leaves_the_bag_s_start_and_end_the_run_s(tmp_path):
+    """`ros2 topic pub` stamps 0; sec -1 with nanosec 2^32-1 reads as +3.29 s. Either, once in a
+    realtime run, made the bag start in 1970 (duration 1.8e9 s): only negative stamps and those
+    a minute ahead were judged."""
+    from rclpy.serialization import serialize_message
+    from flexcart_recorder.bag import BagWriter
+    from flexcart_recorder.ordering import Orderer
+    writer = BagWriter(tmp_path / 'bag')
+    rec = Orderer(writer, lambda topic, timeout: {})
+    rec.msgtypes['/motor_command'] = 'flexcart_msgs/msg/MotorCommand'
+    t0 = time.time_ns()
+    zero = cmd(0.5, t_ns=0)
+    wrapped = cmd(0.5)
+    wrapped.header.stamp.sec, wrapped.header.stamp.nanosec = -1, 2**32 - 1
+    for m in (cmd(0.5, t_ns=t0), zero, cmd(0.5, t_ns=t0 + 10**6), wrapped, cmd(0.5, t_ns=t0 + 2 * 10**6)):
+        rec.add(0, '/motor_command', serialize_message(m), {}, time.monotonic())
+    rec.release(time.monotonic(), final=True)
+    writer.close()
+    import yaml
+    info = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert info['starting_time']['nanoseconds_since_epoch'] == t0
+    assert info['duration']['nanoseconds'] == 2 * 10**6
+    assert info['message_count'] == 5
+
+
 def test_row6_interleaved_invalid_messages_are_logged_rate_limited(h, capfd):
     node, pub, states = realtime_plant(h, command_timeout=0.5)
     ctl = h.add(PDControllerNode(context=h.ctx, parameter_overrides=[P('mode', 'lockstep'), P('kd', 0.0)]))

@@ -65,8 +65,9 @@ class Orderer:
         message recorded (the recorder's poll was ~40 % of a composed run's profile).
 
         The bag timestamp of a message is its header stamp, unless that is negative or more than
-        a minute ahead of the last one (a forged or broken stamp, issue 13): then the last bag
-        time, so the bag's start and end stay those of the run. The payload is kept as sent."""
+        a minute off the last one, ahead or behind (a forged or broken stamp, issue 13; a by-hand
+        publisher's 0): then the last bag time, so the bag's start and end stay those of the run.
+        The payload is kept as sent."""
         if topic not in self.writer.topics and topic not in self.first_qos:
             # The publishers' QoS at the topic's first message taken, while its writer is surely
             # there: released a round later, the last messages of a run were written after their
@@ -80,7 +81,7 @@ class Orderer:
         dedup = topic in self.dedup_topics
         for raw, info in taken:
             stamp = stamp_ns(raw)
-            if stamp < 0 or (last_time and stamp > last_time + ahead):
+            if stamp < 0 or (last_time and not last_time - ahead <= stamp <= last_time + ahead):
                 stamp = last_time
             elif stamp > last_time:
                 last_time = stamp
