@@ -457,3 +457,57 @@ def test_the_orderer_writes_up_to_the_watermark_inclusive_and_equal_stamps_in_ar
     assert writer.written == ['a5', 'b5', 'a7', 'b7 first', 'b7 second']
     assert orderer.release(100.01, final=True) == 1
     assert writer.written[-1] == 'b9' and orderer.late == 0
+
+
+def write_two_controller_bag(path, mode='realtime'):
+    """A run in which the plant applied only the commands of 'pd#1-aaaa' (its PlantState says
+    which: the sample, stamp and voltage of the command applied at each sample), while 'pd#2-bbbb'
+    (a token of the same length) sent 9 V and 'rogue' (another length) 7 V, all refused."""
+    ts = typestore()
+    E, C, S = (ts.types[t] for t in (ENC, CMD, ST))
+    t_of = lambda k: 5 * 10**9 + k * 10**6                       # noqa: E731
+    with Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        w.set_custom_data('mode', mode)
+        w.set_custom_data('recording', 'complete')
+        conns = {t: w.add_connection('/' + {ENC: 'encoder', CMD: 'motor_command', ST: 'plant_state'}[t], t,
+                                     typestore=ts) for t in (ENC, CMD, ST)}
+        for k in range(100):
+            h = _header(ts, t_of(k), '')
+            w.write(conns[ENC], t_of(k), ts.serialize_cdr(E(header=h, sample=k, counts=np.array([k, k], dtype=np.int32)), ENC))
+            a = k - (k % 2) - 2                                     # the command applied at sample k
+            applied = a >= 0
+            m = S(header=h, sample=k, position=np.array([k * 1e-4, k * 1e-4]), velocity=np.zeros(2), current=0.0,
+                  voltage=0.0, power=0.0, commanded_voltage=2.0 + a / 100 if applied else 0.0,
+                  at_end_stop=np.zeros(2, dtype=bool), command_timed_out=False, rejected_commands=k,
+                  foreign_commands=k, implausible_commands=0, command_sample=a if applied else -1,
+                  command_age=(t_of(k) - t_of(a)) * 1e-9 if applied else float('nan'))
+            w.write(conns[ST], t_of(k), ts.serialize_cdr(m, ST))
+            if k % 2 == 0:
+                for source, v, late in (('pd#1-aaaa', 2.0 + k / 100, 0), ('pd#2-bbbb', 9.0, 300_000),
+                                        ('rogue', 7.0, 600_000)):
+                    c = C(header=_header(ts, t_of(k) + (0 if mode == 'lockstep' else late), source),
+                          voltage=v, sample=k)
+                    w.write(conns[CMD], t_of(k) + late, ts.serialize_cdr(c, CMD))
+    return path
+
+
+@pytest.mark.parametrize('mode', ['realtime', 'lockstep'])
+def test_commands_the_plant_never_applied_are_not_the_run_s_commands(tmp_path, mode):
+    """A second controller's refused 9 V once made analyze report |command| 9.000 V (every
+    message of the first one's length was taken as the run's), and a source of another token
+    length was dropped from the bag's tables without a word."""
+    from flexcart_tools.analysis import analyze_run
+    from flexcart_tools.bagfiles import export
+    bag = write_two_controller_bag(tmp_path / 'b', mode)
+    d = load_run(bag)
+    out = analyze_run(d, 0.01)
+    assert out['peaks']['command'] == pytest.approx(2.98, abs=1e-12)      # pd#1's largest, sample 98
+    assert d.command['voltage'][d.command['applied']].max() == pytest.approx(2.98, abs=1e-12)
+    assert d.command['sources'] == ['pd#1-aaaa', 'pd#2-bbbb', 'rogue']
+    assert not any('layout' in p for p in d.problems), d.problems
+    csv = export(bag, 'csv', tmp_path / 'x')
+    rows = np.genfromtxt(tmp_path / 'x' / 'motor_command.csv', delimiter=',', names=True)
+    assert rows.size == 150                                               # every command, as sent
+    assert rows['source_applied'].sum() == 50
+    assert set(rows['voltage_V'][rows['source_applied'] == 1]) == {2.0 + k / 100 for k in range(0, 100, 2)}
+    assert csv

@@ -38,8 +38,8 @@ def analyze_run(data, setpoint: float, params=None) -> dict:
     out['peaks'] = {'voltage': float(np.max(np.abs(st['voltage']))),
                     'current': float(np.max(np.abs(st['current']))),
                     'power': float(np.max(np.abs(st['power'])))}
-    if data.command is not None and data.command['voltage'].size:
-        out['peaks']['command'] = float(np.max(np.abs(data.command['voltage'])))
+    if data.command is not None and data.command['applied'].any():
+        out['peaks']['command'] = float(np.max(np.abs(data.command['voltage'][data.command['applied']])))
     out['end_stop_samples'] = int(np.count_nonzero(st['at_end_stop'].any(axis=1)))
     out['timed_out_samples'] = int(np.count_nonzero(st['timed_out'][1:]))
     out['rejected_commands'] = int(st['rejected'][-1])
@@ -115,7 +115,7 @@ def safety_report(data) -> dict:
          'zero_volts_at': None, 'time_to_zero_volts': None, 'at_rest_at': None}
     if fault.get('mode') == 'realtime' and fault.get('detected_unix_ns'):
         f['detected_at'] = (int(fault['detected_unix_ns']) - t0_ns) * 1e-9   # bag time (system clock)
-    before = cmd['t'] if cmd is not None else np.array([])
+    before = cmd['t'][cmd['applied']] if cmd is not None else np.array([])
     if f['detected_at'] is not None:
         before = before[before <= f['detected_at'] + 0.05]
     if before.size:

@@ -138,7 +138,7 @@ def topic_tables(data, resolution: float) -> dict:
     if data.command is not None:
         c = data.command
         tables['motor_command'] = {'t_s': c['t'], 'stamp_ns': c['stamp'], 'sample': c['sample'],
-                                   'voltage_V': c['voltage']}
+                                   'voltage_V': c['voltage'], 'source_applied': c['applied']}
     return tables
 
 

@@ -40,7 +40,9 @@ class RunData:
     encoder: t, sample (T,), counts (T, N) int64; state: t, sample, position/velocity (T, N),
     current, voltage, power, commanded_voltage, timed_out, rejected, foreign, implausible,
     command_sample, command_age (T,), at_end_stop (T, N);
-    command: t, sample, voltage (C,). Sorted by sample, duplicates (re-published samples) dropped.
+    command: t, sample, voltage, source (index into sources, the frame_ids), applied (the plant
+    applied commands of that source: applied_sources) (C,), every source's. Sorted by stamp;
+    in lockstep one per sample and source (re-published samples dropped).
     diagnostics: the nodes' DiagnosticStatus messages in bag order, each a dict t (s), name,
     level, message, values ({key: text}); empty for bags recorded before the nodes had them.
     """
@@ -173,13 +175,93 @@ def decode_encoder(raws: list[bytes], *, in_order: bool = False) -> dict:
 
 
 def decode_command(raws: list[bytes]) -> dict:
-    raws, lay, odd = _by_layout(raws, command_layout)
-    m = _matrix(raws, lay['size'])
-    sample = _field(m, lay['sample'], '<u8').astype(np.int64)
-    stamp = _stamps(m)
-    voltage = _field(m, lay['voltage'], '<f8')
-    order = np.argsort(stamp, kind='stable')  # realtime commands repeat samples: keep them all
-    return {'stamp': stamp[order], 'sample': sample[order], 'voltage': voltage[order], 'odd': odd}
+    """Columns of MotorCommand messages by stamp, of every source: 'source' indexes 'sources'
+    (the frame_ids, in the order first seen). Sources whose frame_ids differ in length have
+    messages of other sizes, so each size is decoded with its own layout."""
+    if isinstance(raws, np.ndarray):
+        groups = [raws]
+    else:
+        by_size: dict[int, list] = {}
+        for r in raws:
+            by_size.setdefault(len(r), []).append(r)
+        groups = list(by_size.values())
+    names: dict[str, int] = {}
+    cols: dict[str, list] = {'stamp': [], 'sample': [], 'voltage': [], 'source': []}
+    odd = 0
+    for group in groups:
+        lay = command_layout(bytes(group[0]))
+        if len(group[0]) != lay['size']:
+            odd += len(group)
+            continue
+        m = _matrix(group, lay['size'])
+        cols['stamp'].append(_stamps(m))
+        cols['sample'].append(_field(m, lay['sample'], '<u8').astype(np.int64))
+        cols['voltage'].append(_field(m, lay['voltage'], '<f8'))
+        cols['source'].append(_sources(m, lay['voltage'], names))
+    if not cols['stamp']:
+        raise ValueError('no MotorCommand message has the MotorCommand layout')
+    out = {k: np.concatenate(v) for k, v in cols.items()}
+    order = np.argsort(out['stamp'], kind='stable')   # realtime commands repeat samples: keep them all
+    out = {k: v[order] for k, v in out.items()}
+    # Sources numbered in the order their first commands are stamped
+    seen, first = np.unique(out['source'], return_index=True)
+    renumber = np.empty(len(names), dtype=np.int64)
+    renumber[seen[np.argsort(first)]] = np.arange(seen.size)
+    out['source'] = renumber[out['source']]
+    by_index = list(names)
+    out['sources'] = [by_index[i] for i in seen[np.argsort(first)]]
+    out['odd'] = odd
+    return out
+
+
+def _sources(m: np.ndarray, end: int, names: dict) -> np.ndarray:
+    """Index into `names` (frame_id -> index, extended) of each message's header.frame_id; the
+    string's bytes are those before `end` (its padding zeroed: rclpy leaves it unwritten)."""
+    length = _field(m, 8, '<u4').astype(np.int64)
+    region = np.array(m[:, 16:4 + end])
+    region[np.arange(region.shape[1])[None, :] >= (length - 1)[:, None]] = 0
+    if (region == region[0]).all():            # one source (a run without strays): no sorting
+        rows, inverse = region[:1], np.zeros(len(region), dtype=np.int64)
+    else:
+        # A 64-bit hash per row, then unique of those: np.unique(axis=0) of the rows took ~3 s
+        # for 300,000 commands.
+        weights = np.random.default_rng(0).integers(1, 2**63, region.shape[1], dtype=np.uint64) | np.uint64(1)
+        with np.errstate(over='ignore'):
+            hashes = (region.astype(np.uint64) * weights).sum(axis=1, dtype=np.uint64)
+        _, first, inverse = np.unique(hashes, return_index=True, return_inverse=True)
+        rows = region[first]
+    index = np.array([names.setdefault(bytes(r).rstrip(b'\0').decode('utf-8', 'replace'), len(names))
+                      for r in rows], dtype=np.int64)
+    return index[inverse.reshape(-1)]
+
+
+def applied_sources(command: dict, state: dict | None) -> np.ndarray:
+    """Per source of `command`, whether the plant applied any of its commands: PlantState names
+    the command applied at each sample (its sample, stamp = the state's stamp - command_age, and
+    commanded_voltage), and a command is that one when all three agree (the stamp to 2 ns: the
+    age is a float). Without that record (no plant_state, nothing applied) every source counts."""
+    n = len(command['sources'])
+    if n == 1 or state is None or 'command_sample' not in state:
+        return np.ones(n, dtype=bool)
+    ok = (state['command_sample'] >= 0) & np.isfinite(state['command_age'])
+    if not ok.any():
+        return np.ones(n, dtype=bool)
+    applied_stamp = state['stamp'][ok] - np.round(state['command_age'][ok] * 1e9).astype(np.int64)
+    applied = _command_keys(state['command_sample'][ok], applied_stamp // 1000, state['commanded_voltage'][ok])
+    hit = np.zeros(command['stamp'].size, dtype=bool)
+    for slack in (-2, 2):
+        hit |= np.isin(_command_keys(command['sample'], (command['stamp'] + slack) // 1000, command['voltage']),
+                       applied)
+    out = np.zeros(n, dtype=bool)
+    out[np.unique(command['source'][hit])] = True
+    return out
+
+
+def _command_keys(sample, stamp_us, voltage) -> np.ndarray:
+    # (sample, stamp in us, voltage's bits) as one comparable 24-byte value per command
+    keys = np.empty(sample.size, dtype=[('s', '<i8'), ('t', '<i8'), ('v', '<i8')])
+    keys['s'], keys['t'], keys['v'] = sample, stamp_us, np.ascontiguousarray(voltage, dtype='<f8').view('<i8')
+    return keys.view('V24')
 
 
 def decode_state(raws: list[bytes], *, in_order: bool = False) -> dict:
@@ -240,10 +322,15 @@ def load_run(path, need=tuple(NEEDED)) -> RunData:
         command = decode_command(raws[COMMAND]) if _has(raws, COMMAND) else None
     except (ValueError, IndexError) as exc:
         raise BagError(f'bag {path}: messages do not decode as flexcart messages ({exc})') from None
-    if command is not None and meta.get('mode') == 'lockstep':
-        # Lockstep answers a re-published sample again (same value): keep one per sample.
-        idx = _dedup(command['sample'])
-        command = {k: (v[idx] if isinstance(v, np.ndarray) else v) for k, v in command.items()}
+    if command is not None:
+        if meta.get('mode') == 'lockstep':
+            # Lockstep answers a re-published sample again (same value): one per sample and source.
+            _, idx = np.unique(np.stack([command['source'], command['sample']]), axis=1, return_index=True)
+            idx.sort()
+            command = {k: (v[idx] if isinstance(v, np.ndarray) else v) for k, v in command.items()}
+        # A second controller's or a stray publisher's commands are in the bag as sent; the run's
+        # are those of the sources the plant applied.
+        command['applied'] = applied_sources(command, state)[command['source']]
     complete = meta.get('recording') == 'complete'
     data = RunData(path, meta, samples, encoder, state, command, complete, list(problems))
     try:
@@ -397,6 +484,6 @@ def _find_problems(data: RunData) -> None:
         d = int(round(rate / data.meta_float('controller_rate', 500.0)))
         last = int(data.encoder['sample'][-1])
         expected = last // d + 1 if last % d else last // d
-        ticks = np.unique(c['sample'])
+        ticks = np.unique(c['sample'][c['applied']])
         if ticks.size < expected:
             p.append(f'motor_command: {expected - ticks.size} of {expected} controller ticks missing')

@@ -68,7 +68,8 @@ def from_run(data, setpoint: float, params, prediction=None) -> Signals:
                            'active cart, linear prediction', dict(color='0.4', ls=':', lw=0.9))]
     demand = None
     if data.command is not None:
-        demand = Curve(data.command['t'], data.command['voltage'], 'commanded', dict(lw=0.6))
+        mine = data.command['applied']
+        demand = Curve(data.command['t'][mine], data.command['voltage'][mine], 'commanded', dict(lw=0.6))
     return Signals(st['t'], st['position'] - st['position'][0], st['voltage'], st['current'], st['power'],
                    setpoint, params.voltage_limit, params.max_current, demand=demand, overlays=overlays,
                    cart_note=' (truth)', position_label='displacement (m)')
