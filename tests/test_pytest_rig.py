@@ -214,3 +214,106 @@ def test_the_readme_example_passes_as_printed_from_a_directory_of_its_own(tmp_pa
                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
     assert re.search(r'\b1 passed\b', out.stdout), out.stdout[-2000:]
+
+
+# ----------------------------------------------------------------------- misuse a user can make
+
+class Misbehaving(MyPController):
+    """Answers like MyPController except at one sample: with `value` (NaN, 50 V), after sleeping
+    `sleep` s in its callback, or not at all (`silent_from`: that sample and every later one)."""
+
+    def __init__(self, context, at=10, value=None, sleep=0.0, silent_from=None):
+        super().__init__(context, 20.0, 0.01)
+        self.at, self.value, self.sleep, self.silent_from = at, value, sleep, silent_from
+
+    def on_encoder(self, msg):
+        if self.silent_from is not None and msg.sample >= self.silent_from:
+            return
+        if msg.sample == self.at and self.sleep:
+            time.sleep(self.sleep)
+        if msg.sample == self.at and self.value is not None:
+            self.pub.publish(MotorCommand(voltage=self.value, sample=msg.sample))
+            return
+        super().on_encoder(msg)
+
+
+@pytest.mark.parametrize('seconds', [0.0004, 1e-9])
+def test_a_run_shorter_than_one_plant_period_is_refused_not_a_hang(flexcart_rig, seconds):
+    # round(seconds * rate) = 0 samples meant "run forever" to the plant.
+    flexcart_rig.add_node(MyPController(flexcart_rig.context, 20.0, 0.01))
+    with pytest.raises(RigError, match=r'run length .* is shorter than one plant period \(0\.001 s\)'):
+        flexcart_rig.run(seconds)
+
+
+@pytest.mark.parametrize('value, reason', [(float('nan'), 'non-finite voltage'), (50.0, 'beyond the D/A range')])
+def test_an_answer_the_plant_refuses_fails_the_run_at_once_with_the_plant_s_reason(flexcart_rig, value, reason):
+    # The plant refused it and waited its 60 s lockstep timeout; the run then passed, with the
+    # refused value in run.commands.
+    flexcart_rig.add_node(Misbehaving(flexcart_rig.context, at=10, value=value))
+    t0 = time.monotonic()
+    with pytest.raises(RigError, match=f'the plant refused the answer to sample 10: .*{reason}'):
+        flexcart_rig.run(0.2, answer_timeout=1.0)
+    assert time.monotonic() - t0 < 30.0
+
+
+def test_a_controller_silent_at_the_last_sample_fails_naming_it(flexcart_rig):
+    # The plant waits for the answer to a last sample on a controller tick (200 of a 0.2 s run);
+    # the watchdog did not, so the run took the plant's 60 s and passed.
+    flexcart_rig.add_node(Misbehaving(flexcart_rig.context, silent_from=200))
+    t0 = time.monotonic()
+    with pytest.raises(RigError, match=r'did not answer sample 200 .*last answered: 198'):
+        flexcart_rig.run(0.2, answer_timeout=0.5)
+    assert time.monotonic() - t0 < 30.0
+
+
+def test_a_callback_that_blocks_longer_than_the_answer_timeout_fails_the_run_naming_the_sample(flexcart_rig):
+    # The watchdog was fed by a timer of the same executor: while the callback slept, nothing
+    # reached it, and a 3 s late answer passed.
+    flexcart_rig.add_node(Misbehaving(flexcart_rig.context, at=10, sleep=1.5))
+    with pytest.raises(RigError, match=r'did not answer sample 10 .*within 0\.5 s'):
+        flexcart_rig.run(0.2, answer_timeout=0.5)
+
+
+def test_encoder_samples_the_plant_drops_on_purpose_are_not_a_lost_run(flexcart_rig):
+    """drop_probability: the plant leaves samples between ticks out (a tick sample is sent with
+    the counts the controller holds). The run failed: 'lost 7 encoder samples on the wire'."""
+    flexcart_rig.add_node(MyPController(flexcart_rig.context, 20.0, 0.01))
+    run = flexcart_rig.run(0.2, drop_probability=0.1, rng_seed=1)
+    clean = flexcart_rig.run(0.2)
+    missing = ~run.encoder_received
+    assert 0 < missing.sum() < 60 and not missing[run.tick_samples].any()
+    k = np.flatnonzero(missing)
+    assert np.array_equal(run.counts[k], run.counts[k - 1])        # held, as the controller holds them
+    assert clean.encoder_received.all() and run.commands.size == clean.commands.size == 100
+
+
+@pytest.mark.parametrize('params, match', [({'use_sim_time': True}, 'use_sim_time'),
+                                           ({'n_carts': 2.5}, 'n_carts'), ({'encoder_bits': 24.7}, 'encoder_bits')])
+def test_plant_parameters_the_rig_cannot_honour_are_refused_in_one_line(flexcart_rig, params, match):
+    # use_sim_time failed after 5 s with "the plant did not start"; n_carts 2.5 ran 2 carts.
+    flexcart_rig.add_node(MyPController(flexcart_rig.context, 20.0, 0.01))
+    with pytest.raises(RigError, match=match):
+        flexcart_rig.run(0.1, **params)
+
+
+def test_a_run_after_a_failed_run_runs(flexcart_rig):
+    # It failed with "2 publishers of encoder before the run": the failed run's plant was not
+    # counted among the earlier runs' plants.
+    node = Misbehaving(flexcart_rig.context, silent_from=10)
+    flexcart_rig.add_node(node)
+    with pytest.raises(RigError, match='did not answer sample 10'):
+        flexcart_rig.run(0.2, answer_timeout=0.3)
+    node.silent_from = None
+    run = flexcart_rig.run(0.2)
+    assert run.commands.size == 100
+
+
+def test_commanded_is_the_command_applied_over_the_step_into_each_sample_as_voltage_is(flexcart_rig):
+    # The docstring said "in force from sample k on" (SimResult.command's meaning); the arrays
+    # are, like voltage, of the step that led to sample k (0 at k = 0).
+    flexcart_rig.add_node(MyPController(flexcart_rig.context, 20.0, 0.01))
+    run = flexcart_rig.run(0.1)
+    assert run.commanded[0] == 0.0
+    assert np.array_equal(run.commanded[1:], np.repeat(run.commands, 2))
+    from flexcart_tools.graph.rig_run import RigRun
+    assert 'in force from sample k on' not in RigRun.__doc__

@@ -100,13 +100,20 @@ def _ros_value(name, value):
         value = value.item()
     if isinstance(value, (list, tuple)):
         if name in INT_PARAMS:
-            return [int(v) for v in value]
+            return [_integer(name, v) for v in value]
         return [float(v) for v in value]
     if isinstance(value, bool) or isinstance(value, str):
         return value
     if isinstance(value, (int, float)):
-        return int(value) if name in INT_PARAMS else float(value)
+        return _integer(name, value) if name in INT_PARAMS else float(value)
     raise RigError(f'plant parameter {name}: unsupported value {value!r}')
+
+
+def _integer(name, value) -> int:
+    # int(2.5) is 2: a plant of 2 carts for n_carts=2.5, without a word
+    if isinstance(value, float) and not value.is_integer():
+        raise RigError(f'plant: parameter {name}: expected an integer, got {value!r}')
+    return int(value)
 
 
 def _init_context(domain_id: int):
@@ -164,6 +171,7 @@ class _Recorder(Node):
                                                          TAP_QOS, raw=True)
         self._sample_offset = {}       # EncoderCounts size -> offset of its sample (CDR, bags.encoder_layout)
         self._command_offsets = {}     # MotorCommand size -> offsets of (sample, voltage) (bags.command_layout)
+        self.last_take = time.monotonic()
         self.create_timer(TAKE_PERIOD, self.take)
 
     def reset(self):
@@ -179,7 +187,7 @@ class _Recorder(Node):
 
     def take(self) -> None:
         """Everything the tap's queues hold; each new encoder sample and answer to the watch."""
-        now = time.monotonic()
+        now = self.last_take = time.monotonic()
         seen = len(self.encoder_raws)
         sub = self._encoder_raw
         with sub.handle:
@@ -293,6 +301,9 @@ class FlexcartRig:
             if name in RIG_OWNED:
                 raise RigError(f'plant parameter {name} is set by the rig (lockstep, duration = the run '
                                'length, the readers it waits for); leave it out')
+            if name == 'use_sim_time':   # its start-up watchdog would wait for a /clock it publishes itself
+                raise RigError('plant parameter use_sim_time: the lockstep plant owns the time (it publishes '
+                               '/clock); leave it out')
         overrides = [Parameter(k, value=_ros_value(k, v)) for k, v in plant_params.items()]
         overrides += [Parameter('mode', value='lockstep'), Parameter('duration', value=float(seconds)),
                       Parameter('wait_subscribers', value=RIG_OWNED['wait_subscribers']),
@@ -352,6 +363,10 @@ class FlexcartRig:
         rate = float(plant.get_parameter('rate').value)
         D = int(round(rate / float(plant.get_parameter('controller_rate').value)))
         n_steps = int(round(seconds * rate))
+        if n_steps < 1:        # 0 samples is "no end" to the plant: the run never ended
+            plant.destroy_node()
+            self.plant = None
+            raise RigError(f'run length {seconds:g} s is shorter than one plant period ({1 / rate:g} s)')
         watch = Watch(D, n_steps)
         self._watch_box[0] = watch
         self._stop.clear()
@@ -374,8 +389,11 @@ class FlexcartRig:
         error = error or self._run_failure(failure, drained)
         wall = (wall_last or time.monotonic()) - (wall_first if wall_first is not None else t0)
         resolution = float(plant.get_parameter('encoder_resolution').value)
+        pubs = self.recorder.get_publishers_info_by_topic('encoder')
         if error is None:   # the check found one encoder publisher besides old plants': this plant
-            self._old_plant_gids |= {bytes(i.endpoint_gid) for i in self.recorder.get_publishers_info_by_topic('encoder')}
+            self._old_plant_gids |= {bytes(i.endpoint_gid) for i in pubs}
+        else:               # a failed run's plant may still be listed at the next run
+            self._old_plant_gids |= {bytes(i.endpoint_gid) for i in pubs if i.node_name == plant.get_name()}
         if not self._broken:
             plant.destroy_node()
         self.plant = None
@@ -387,7 +405,7 @@ class FlexcartRig:
         return assemble_run(states=self.recorder.states(), encoders=self.recorder.encoders(),
                             commands=self.recorder.commands, n_steps=n_steps, decimation=D, rate=rate,
                             encoder_resolution=resolution, wall_time=wall,
-                            settings=settings)
+                            settings=settings, dropped=plant.dropped)
 
     def _checked_run_args(self, seconds, answer_timeout) -> tuple[float, float]:
         """(run length, answer timeout) of run(), checked; and the rig able to run."""
@@ -438,24 +456,34 @@ class FlexcartRig:
         """The watchdog, in the caller's thread, while the executor thread runs: (RigError or
         None, wall time of the first answered sample, wall time the plant finished)."""
         wall_first = wall_last = None
+        refused_before = plant.implausible + plant.foreign
         while thread.is_alive():
             thread.join(POLL)
             now = time.monotonic()
             if wall_last is None and plant.finished.done():
                 wall_last = now
-            if wall_first is None:
-                if watch.first_seen is None:
-                    if now - t0 > self.start_timeout:
-                        return self._start_failure(), wall_first, wall_last
-                    continue
+            if wall_first is None and watch.first_seen is not None:
                 wall_first = watch.first_seen
-            k = watch.stalled(now, timeout)
+            if wall_first is None and plant.pending is None:    # the plant has not started
+                if now - t0 > self.start_timeout:
+                    return self._start_failure(), wall_first, wall_last
+                continue
+            if plant.implausible + plant.foreign > refused_before:
+                kind, detail = plant.refusals.latest
+                return RigError(f'the plant refused the answer to sample {plant.pending}: {kind} '
+                                f'({detail})'), wall_first, wall_last
+            k, last = watch.stalled(now, timeout), watch.last_answered
+            blocked = now - self.recorder.last_take
+            if blocked > timeout and plant.pending is not None:
+                # A callback holds the executor: nothing reaches the watch, whose view is stale.
+                k, last = plant.pending, (plant.command_sample if plant.command_sample >= 0 else None)
             if k is not None:
-                last = watch.last_answered
                 return RigError(
                     f'the controller did not answer sample {k} (t = {k / rate:.4f} s) within '
                     f'{timeout:g} s wall: a MotorCommand with sample = {k} is what the plant waits for '
-                    f'(last answered: {"none" if last is None else last})'), wall_first, wall_last
+                    f'(last answered: {"none" if last is None else last})'
+                    + (f'; a callback has held the executor for {blocked:.1f} s' if blocked > timeout else ''),
+                    ), wall_first, wall_last
         return None, wall_first, wall_last
 
     def _run_failure(self, failure: list, drained) -> RigError | None:
@@ -493,9 +521,11 @@ class FlexcartRig:
         need_ticks = set(range(0, n_steps, D))
         end = time.monotonic() + DRAIN_TIMEOUT
 
+        unsent = self.plant.dropped if self.plant is not None else 0   # drop_probability
+
         def complete():
             rec.take()
-            if len(rec.truth) < n_steps + 1 or len(rec.encoder_raws) < n_steps + 1:
+            if len(rec.truth) < n_steps + 1 or len(rec.encoder_raws) < n_steps + 1 - unsent:
                 return False
             return rec.commands and max(s for s, _ in rec.commands) >= max(need_ticks, default=0)
 

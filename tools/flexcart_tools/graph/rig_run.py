@@ -38,7 +38,9 @@ class RigRun:
     t (T,) s; positions, velocities (T, N) m, m/s ground truth (PlantState); counts (T, N)
     encoder counts (EncoderCounts, int64); voltage (T,) V at the motor after D/A and amplifier
     (the plant step that led to sample k, 0 at k = 0); current (T,) A; commanded (T,) V the
-    command in force from sample k on as the plant took it; commands (M,) V the MotorCommand
+    command applied over that step as the plant took it (0 at k = 0); encoder_received (T,) False
+    for a sample the plant dropped on purpose (drop_probability: counts holds the previous
+    sample's counts, as the controller does); commands (M,) V the MotorCommand
     answering each controller tick, in tick order; tick_samples (M,) the plant sample each
     answers (0, D, 2D, ... up to the last sample that drove a step).
     """
@@ -55,6 +57,7 @@ class RigRun:
     rate: float
     controller_rate: float
     timed_out: np.ndarray | None = None
+    encoder_received: np.ndarray | None = None   # (T,) False where the plant dropped the sample
     wall_time: float = math.nan          # s from the plant's first sample to its last
     settings: dict = field(default_factory=dict)
 
@@ -135,21 +138,30 @@ def first_by_sample(rows):
 
 
 def assemble_run(*, states, encoders, commands, n_steps: int, decimation: int, rate: float,
-                 encoder_resolution: float, wall_time: float = math.nan, settings=None) -> RigRun:
+                 encoder_resolution: float, wall_time: float = math.nan, settings=None,
+                 dropped: int = 0) -> RigRun:
     """A RigRun from the recorded rows.
 
     states: (sample, position tuple, velocity tuple, voltage, current, commanded, timed_out);
     encoders: (sample, counts tuple); commands: (sample, voltage). Duplicates (a re-published
-    sample and its second answer) keep the first. Raises RigError naming what is missing."""
+    sample and its second answer) keep the first. dropped: encoder samples the plant left out on
+    purpose (drop_probability; never a tick's, which it sends with the counts the controller
+    holds): up to that many missing samples between ticks are held counts, not a lost run.
+    Raises RigError naming what is missing."""
     st = first_by_sample(states)
     enc = first_by_sample(encoders)
     cmd = first_by_sample(commands)
     samples = range(n_steps + 1)
-    for got, say in ((st, 'the plant gave no ground truth for {n} sample(s)'),
-                     (enc, 'the run lost {n} encoder sample(s) on the wire')):
-        missing = [k for k in samples if k not in got]
-        if missing:
-            raise RigError(say.format(n=len(missing)) + f', first {missing[0]} (of 0..{n_steps})')
+    missing = [k for k in samples if k not in st]
+    if missing:
+        raise RigError(f'the plant gave no ground truth for {len(missing)} sample(s), first {missing[0]} '
+                       f'(of 0..{n_steps})')
+    unsent = [k for k in samples if k not in enc]
+    if unsent and (len(unsent) > dropped or any(k % decimation == 0 for k in unsent)):
+        raise RigError(f'the run lost {len(unsent)} encoder sample(s) on the wire, first {unsent[0]} '
+                       f'(of 0..{n_steps})')
+    for k in unsent:                   # sample 0 is a tick's: k - 1 exists
+        enc[k] = (k, enc[k - 1][1])
     ticks = tick_samples(n_steps, decimation)
     missing = [int(k) for k in ticks if int(k) not in cmd]
     if missing:
@@ -166,6 +178,7 @@ def assemble_run(*, states, encoders, commands, n_steps: int, decimation: int, r
         current=np.array([r[4] for r in rows], dtype=float),
         commanded=np.array([r[5] for r in rows], dtype=float),
         timed_out=np.array([r[6] for r in rows], dtype=bool),
+        encoder_received=np.isin(np.arange(n_steps + 1), unsent, invert=True),
         commands=np.array([cmd[int(k)][1] for k in ticks], dtype=float),
         tick_samples=ticks, encoder_resolution=float(encoder_resolution), rate=float(rate),
         controller_rate=float(rate) / decimation, wall_time=float(wall_time), settings=dict(settings or {}))
@@ -189,8 +202,8 @@ class Watch:
     def seen_encoder(self, sample: int, now: float) -> None:
         if self.first_seen is None:
             self.first_seen = now
-        if sample % self.decimation or sample >= self.n_steps:
-            return
+        if sample % self.decimation or sample > self.n_steps:
+            return                     # (a last sample on a tick is answered too: the plant waits for it)
         if self.last_answered is not None and sample <= self.last_answered:
             return                     # a re-published sample already answered
         if self.waiting != sample:

@@ -31,12 +31,14 @@ class RateLimitedLog:
         self._last: dict[str, float] = {}       # kind -> time of its last line
         self._pending: dict[str, int] = {}      # kind -> refused since its last line
         self.lines = 0                          # lines written (tests, diagnostics)
+        self.latest = None                      # (kind, detail) of the latest refusal
 
     def refuse(self, kind: str, detail: str) -> int:
         """Count one refusal of `kind` (e.g. 'MotorCommand beyond the D/A range'); log if due.
         Returns the count of that kind so far."""
         n = self.counts.get(kind, 0) + 1
         self.counts[kind] = n
+        self.latest = (kind, detail)
         now = self._clock()
         last = self._last.get(kind)
         if last is None:
