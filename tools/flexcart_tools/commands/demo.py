@@ -51,8 +51,8 @@ def _check(args, params):
             raise FlexcartError(f'--{name} must be non-zero and within the half travel {params.travel / 2} m, got {v}')
     if not 1.0 <= args.duration <= 600.0:
         raise FlexcartError(f'--duration must be within 1..600 s, got {args.duration}')
-    if args.samples < 1:
-        raise FlexcartError(f'--samples must be >= 1, got {args.samples}')
+    if not 1 <= args.samples <= 1_000_000:     # as design's
+        raise FlexcartError(f'--samples must be between 1 and 1000000, got {args.samples}')
 
 
 def _gains(args, params, out, summary) -> tuple[float, float]:
@@ -186,13 +186,33 @@ def _write_report(args, params, kp, kd, tau, out) -> str:
     return str(path)
 
 
+# Written first into the output folder: a folder holding it (or an earlier demo's demo.json) is a
+# demo's, and the next demo may replace it; any other folder with files in it is refused.
+MARKER = '.flexcart-demo'
+
+
+def fresh_output_dir(out: Path) -> Path:
+    """`out`, emptied when an earlier demo wrote it, with bags/ and the marker; FlexcartError for a
+    file or a folder holding files no demo wrote (they are never removed)."""
+    if out.is_file() or (out.exists() and not out.is_dir()):
+        raise FlexcartError(f'--out {out} is a file: give a folder')
+    if out.is_dir() and any(out.iterdir()):
+        if not ((out / MARKER).exists() or (out / 'demo.json').is_file()):
+            first = sorted(p.name for p in out.iterdir())[0]
+            raise FlexcartError(f'--out {out} holds files no demo wrote (e.g. {first}): give a new or empty folder')
+        shutil.rmtree(out)
+    try:
+        (out / 'bags').mkdir(parents=True, exist_ok=True)
+        (out / MARKER).write_text('written by flexcart demo; the next demo replaces this folder\n')
+    except OSError as exc:
+        raise FlexcartError(f'cannot write --out {out}: {exc.strerror}') from None
+    return out
+
+
 def run(args) -> int:
     params = common.params_from_args(args)
     _check(args, params)
-    out = Path(args.out).resolve()
-    if out.exists():
-        shutil.rmtree(out)
-    (out / 'bags').mkdir(parents=True)
+    out = fresh_output_dir(Path(args.out).resolve())
     t_start = time.monotonic()
     summary = {'params_file': str(args.params or 'rig.yaml (shipped)')}
     kp, kd = _gains(args, params, out, summary)
