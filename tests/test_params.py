@@ -1,6 +1,7 @@
 """The parameters file: the shipped values load, bad values are refused with one line naming the
 key, and chains are extended the documented way."""
 import math
+import os
 
 import pytest
 import yaml
@@ -169,7 +170,7 @@ def test_a_file_that_is_not_text_or_has_no_end_is_refused_in_one_line(tmp_path):
     with pytest.raises(ParamsError, match='not UTF-8 text') as info:
         load_params(binary)
     assert '\n' not in str(info.value)
-    with pytest.raises(ParamsError, match='larger than 1 MiB'):
+    with pytest.raises(ParamsError, match='not a regular file'):
         load_params('/dev/zero')
     big = tmp_path / 'big.yaml'
     big.write_text('# ' + 'x' * (1 << 20) + '\n')
@@ -215,3 +216,31 @@ def test_numbers_in_exponent_notation_are_numbers(tmp_path, shipped):
     path.write_text(text.replace('travel: 0.814', "travel: '8.14e-1'"))
     with pytest.raises(ParamsError, match='travel: expected a number, got str'):
         load_params(path)                      # a quoted string is still text
+
+
+def test_hostile_yaml_is_refused_in_one_line_without_hanging(tmp_path):
+    """A 2 KB file of nested aliases (9^9 list elements) hung every command: the error message
+    printed the whole value. A FIFO without a writer hung at open; mixed key types and a
+    400-digit integer were 'internal errors'; a key given twice silently took the last value."""
+    rig = ROOT_RIG.read_text()
+    value = '&a0 [' + ', '.join(['1.0'] * 9) + ']'
+    for i in range(1, 9):
+        value = f'&a{i} [{value}, ' + ', '.join([f'*a{i - 1}'] * 8) + ']'
+    path = tmp_path / 'bomb.yaml'
+    path.write_text(rig.replace('masses: [0.96, 0.47]', f'masses: [{value}, 0.47]'))
+    assert len(path.read_text()) < 4000
+    with pytest.raises(ParamsError) as info:
+        load_params(path)
+    assert len(str(info.value)) - len(str(path)) < 200 and '\n' not in str(info.value)
+    fifo = tmp_path / 'fifo'
+    os.mkfifo(fifo)
+    with pytest.raises(ParamsError, match='not a regular file'):
+        load_params(fifo)
+    for extra, words in (('1: 2\nzzz: 3\n', 'unknown parameter'), ('~: 1\n', 'unknown parameter'),
+                         ('masses: [9.0, 0.47]\n', 'masses: given twice')):
+        path.write_text(rig + extra)
+        with pytest.raises(ParamsError, match=words):
+            load_params(path)
+    path.write_text(rig.replace('masses: [0.96, 0.47]', 'masses: [' + '9' * 400 + ', 0.47]'))
+    with pytest.raises(ParamsError, match=r'masses\[0\]: must be finite'):
+        load_params(path)

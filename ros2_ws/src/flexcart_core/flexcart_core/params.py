@@ -10,6 +10,8 @@ import dataclasses
 import math
 import os
 import re
+import reprlib
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +67,23 @@ class _Loader(getattr(yaml, 'CSafeLoader', yaml.SafeLoader)):
     text)."""
 
 
+def _mapping_without_repeats(loader, node):
+    # A key given twice was silently the last one: a file that says masses twice is refused.
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            repeated = key in seen
+            seen.add(key)
+        except TypeError:                 # a list or a mapping as a key: refused as unknown later
+            continue
+        if repeated:
+            name = key if isinstance(key, str) else _SHOWN.repr(key)
+            raise ParamsError(f'parameter {name[:60]}: given twice (line {key_node.start_mark.line + 1})')
+    return loader.construct_mapping(node, deep=True)
+
+
+_Loader.add_constructor('tag:yaml.org,2002:map', _mapping_without_repeats)
 _Loader.add_implicit_resolver(
     'tag:yaml.org,2002:float',
     re.compile(r'^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$'),
@@ -109,16 +128,24 @@ class RigParams:
                 for k, v in dataclasses.asdict(self).items()}
 
 
+# A value in a message: its start only (a file of nested aliases has a 9^9-element value).
+_SHOWN = reprlib.Repr()
+_SHOWN.maxlevel, _SHOWN.maxlist, _SHOWN.maxstring, _SHOWN.maxother = 1, 6, 60, 60
+
+
 def _check_number(key: str, value, kind: str, constraint: str, where: str = ''):
     label = f'{key}{where}'
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ParamsError(f'parameter {label!s}: expected a number, got {type(value).__name__} {value!r}')
+        raise ParamsError(f'parameter {label!s}: expected a number, got {type(value).__name__} {_SHOWN.repr(value)}')
     if kind == 'int':
         if isinstance(value, float) and not value.is_integer():
             raise ParamsError(f'parameter {label}: expected an integer, got {value!r}')
         value = int(value)
     else:
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:             # an integer of hundreds of digits
+            value = math.inf
         if not math.isfinite(value):
             raise ParamsError(f'parameter {label}: must be finite, got {value!r}')
     if constraint == 'pos' and not value > 0:
@@ -132,9 +159,9 @@ def params_from_dict(data: dict) -> RigParams:
     """Validate a mapping of parameter name -> value into a RigParams."""
     if not isinstance(data, dict):
         raise ParamsError(f'parameters must be a mapping of name: value, got {type(data).__name__}')
-    unknown = sorted(set(data) - set(_SPEC))
+    unknown = sorted(map(str, set(data) - set(_SPEC)))     # keys may be numbers, null, ...
     if unknown:
-        raise ParamsError(f'unknown parameter {unknown[0]!s} (known: {", ".join(_SPEC)})')
+        raise ParamsError(f'unknown parameter {_SHOWN.repr(unknown[0])[1:-1]} (known: {", ".join(_SPEC)})')
     missing = [k for k in _SPEC if k not in data]
     if missing:
         raise ParamsError(f'missing parameter {missing[0]}')
@@ -143,7 +170,7 @@ def params_from_dict(data: dict) -> RigParams:
         raw = data[key]
         if kind == 'list':
             if not isinstance(raw, (list, tuple)) or len(raw) == 0 and key == 'masses':
-                raise ParamsError(f'parameter {key}: expected a non-empty list of numbers, got {raw!r}')
+                raise ParamsError(f'parameter {key}: expected a non-empty list of numbers, got {_SHOWN.repr(raw)}')
             values[key] = tuple(_check_number(key, v, 'float', constraint, f'[{i}]')
                                 for i, v in enumerate(raw))
         else:
@@ -180,6 +207,9 @@ def load_params(path: str | os.PathLike | None = None, n_carts: int | None = Non
     """
     path = Path(path) if path is not None else default_params_path()
     try:
+        # A FIFO without a writer blocks at open, /dev/zero never ends: only a file is read.
+        if not stat.S_ISREG(path.stat().st_mode):
+            raise ParamsError(f'parameters file {path} is not a regular file')
         with open(path, 'rb') as f:
             raw = f.read(MAX_FILE_BYTES + 1)
     except FileNotFoundError:
