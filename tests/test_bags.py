@@ -24,7 +24,7 @@ def _header(ts, t_ns, frame_id):
     return Header(stamp=Time(sec=t_ns // 10**9, nanosec=t_ns % 10**9), frame_id=frame_id)
 
 
-def write_bag(path, n=50, n_carts=3, frame_id='rig7', topics=(ENC, CMD, ST), custom=None):
+def write_bag(path, n=50, n_carts=3, frame_id='rig7', topics=(ENC, CMD, ST), custom=None, t0_ns=5 * 10**9):
     """A bag with known values: counts[k, i] = 10 k - i, position[k, i] = k / 1000 + i, etc."""
     ts = typestore()
     E, C, S = (ts.types[t] for t in (ENC, CMD, ST))
@@ -34,7 +34,7 @@ def write_bag(path, n=50, n_carts=3, frame_id='rig7', topics=(ENC, CMD, ST), cus
         conns = {t: w.add_connection('/' + {ENC: 'encoder', CMD: 'motor_command', ST: 'plant_state'}[t], t,
                                      typestore=ts) for t in topics}
         for k in range(n):
-            t_ns = 5 * 10**9 + k * 10**6
+            t_ns = t0_ns + k * 10**6
             h = _header(ts, t_ns, frame_id)
             if ENC in conns:
                 m = E(header=h, sample=k, counts=np.array([10 * k - i for i in range(n_carts)], dtype=np.int32))
@@ -511,3 +511,17 @@ def test_commands_the_plant_never_applied_are_not_the_run_s_commands(tmp_path, m
     assert rows['source_applied'].sum() == 50
     assert set(rows['voltage_V'][rows['source_applied'] == 1]) == {2.0 + k / 100 for k in range(0, 100, 2)}
     assert csv
+
+
+def test_csv_export_writes_nanosecond_stamps_exactly(tmp_path):
+    # A realtime bag's stamps (~1.8e18 ns) went through float64 on the way to the file: 2,996 of
+    # 3,001 encoder rows were off by up to 128 ns.
+    from flexcart_tools.bagfiles import export
+    t0 = 1_798_178_043_369_354_961
+    bag = write_bag(tmp_path / 'b', t0_ns=t0)
+    export(bag, 'csv', tmp_path / 'x')
+    for topic, step in (('encoder', 1), ('plant_state', 1), ('motor_command', 2)):
+        lines = (tmp_path / 'x' / f'{topic}.csv').read_text().splitlines()
+        col = lines[0].split(',').index('stamp_ns')
+        stamps = [int(ln.split(',')[col]) for ln in lines[1:]]
+        assert stamps == [t0 + k * 10**6 for k in range(0, 50, step)], topic

@@ -164,9 +164,11 @@ def export(bag, fmt: str, out=None) -> list[Path]:
                 fh.write(','.join(names) + '\n')
                 fmts = ['%.9f' if n == 't_s' else ('%d' if a.dtype.kind in 'iub' else '%.17g')
                         for n, a in zip(names, arrs)]
-                table = np.column_stack([a.astype(np.float64) if a.dtype.kind == 'f' else a.astype(np.int64)
-                                         for a in arrs]) if arrs else np.zeros((0, 0))
-                if table.size:
+                # One record per row, each column its own type: a 2-D array would be float64
+                # throughout, and a stamp of 1.8e18 ns is not a float64 (rounded by up to 128 ns).
+                table = np.rec.fromarrays([a.astype(np.float64) if a.dtype.kind == 'f' else a.astype(np.int64)
+                                           for a in arrs]) if arrs else None
+                if table is not None and table.size:
                     np.savetxt(fh, table, delimiter=',', fmt=fmts)
             written.append(f)
     elif fmt == 'mat':
