@@ -6,6 +6,7 @@ with the plant's truth: the encoder counts are floor(displacement / resolution +
 PlantState positions of the same sample (rig.position_to_counts, no noise by default).
 """
 import errno
+import json
 import os
 import shutil
 import signal
@@ -601,3 +602,45 @@ def test_a_corrupt_mcap_file_is_refused_naming_what_is_corrupt_never_analysed(mc
             assert out.returncode == 2 and out.stderr.count('\n') == 1, (name, verb, out.stderr, out.stdout[-300:])
             assert out.stderr.startswith('flexcart: error: ') and 'is corrupt' in out.stderr, (name, verb, out.stderr)
             assert reason in out.stderr, (name, verb, out.stderr)
+
+
+@pytest.mark.parametrize('compression', ['ZSTD', 'LZ4'])
+def test_a_compressed_mcap_file_keeps_its_log_times_in_bag_info_and_bag_recover(mcap_run, tmp_path, compression):
+    """Other tools write compressed chunks. The reader rebuilt their message records with log
+    time, publish time and sequence 0: `bag info` said Duration 0 s, and `bag recover` of a cut
+    file wrote every message at time 0, for good."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+    from flexcart_tools.mcapio import scan
+    bag = tmp_path / 'z'
+    bag.mkdir()
+    shutil.copy(mcap_run / 'metadata.yaml', bag / 'metadata.yaml')
+    expected = {}
+    with open(mcap_run / 'run_0.mcap', 'rb') as f, open(bag / 'run_0.mcap', 'wb') as g:
+        reader = make_reader(f)
+        w = Writer(g, compression=getattr(CompressionType, compression), chunk_size=200_000)
+        w.start(profile='ros2', library='another tool')
+        summary = reader.get_summary()
+        sids = {i: w.register_schema(s.name, s.encoding, s.data) for i, s in summary.schemas.items()}
+        cids = {i: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id], dict(c.metadata))
+                for i, c in summary.channels.items()}
+        for _, ch, m in reader.iter_messages(log_time_order=False):
+            w.add_message(cids[ch.id], log_time=m.log_time, data=m.data, publish_time=m.publish_time, sequence=m.sequence)
+            expected.setdefault(ch.topic, []).append(m.log_time)
+        w.finish()
+    s = scan(bag / 'run_0.mcap')
+    for cid, ch in s.channels.items():
+        assert s.log_times(cid).tolist() == expected[ch.topic], ch.topic
+    flexcart = str(ROOT / 'tools' / 'flexcart')
+    info = subprocess.run([flexcart, 'bag', 'info', str(bag), '--json'], capture_output=True, text=True, timeout=60)
+    first = min(t[0] for t in expected.values())
+    last = max(t[-1] for t in expected.values())
+    got = json.loads(info.stdout)
+    assert (got['start_ns'], got['end_ns']) == (first, last), info.stdout
+    size = (bag / 'run_0.mcap').stat().st_size
+    with open(bag / 'run_0.mcap', 'r+b') as f:             # cut: no summary, no footer
+        f.truncate(size * 3 // 4)
+    subprocess.run([flexcart, 'bag', 'recover', str(bag)], capture_output=True, text=True, timeout=60, check=True)
+    with open(bag / 'run_0.mcap', 'rb') as f:
+        times = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert times and min(times) >= first and max(times) <= last

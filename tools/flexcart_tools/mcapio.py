@@ -280,7 +280,7 @@ def _read_compressed(s: McapScan) -> None:
     from mcap.exceptions import McapError
     from mcap.records import Channel as RChannel, Message, Schema as RSchema
     from mcap.stream_reader import StreamReader
-    datas: dict[int, list[bytes]] = {}
+    datas: dict[int, list] = {}          # channel -> its Message records
     with open(s.path, 'rb') as f:
         try:
             for rec in StreamReader(f, skip_magic=False).records:
@@ -290,15 +290,17 @@ def _read_compressed(s: McapScan) -> None:
                     s.channels[rec.id] = Channel(rec.id, rec.topic, rec.schema_id, rec.message_encoding,
                                                  dict(rec.metadata))
                 elif isinstance(rec, Message):
-                    datas.setdefault(rec.channel_id, []).append(rec.data)
+                    datas.setdefault(rec.channel_id, []).append(rec)
         except (McapError, EOFError, struct.error, ValueError):
             pass
     # Rebuild a buffer of plain message records so that matrix() works the same way.
     parts, offsets, pos = [], {}, 0
     for cid, msgs in datas.items():
         offs = []
-        for d in msgs:
-            rec = bytes([OP_MESSAGE]) + struct.pack('<QHIQQ', MESSAGE_HEADER + len(d), cid, 0, 0, 0) + d
+        for m in msgs:           # the record as it was: sequence, log and publish time with the data
+            d = m.data
+            rec = (bytes([OP_MESSAGE]) + struct.pack('<QHIQQ', MESSAGE_HEADER + len(d), cid, m.sequence,
+                                                     m.log_time, m.publish_time) + d)
             offs.append(pos)
             parts.append(rec)
             pos += len(rec)
