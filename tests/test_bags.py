@@ -525,3 +525,28 @@ def test_csv_export_writes_nanosecond_stamps_exactly(tmp_path):
         col = lines[0].split(',').index('stamp_ns')
         stamps = [int(ln.split(',')[col]) for ln in lines[1:]]
         assert stamps == [t0 + k * 10**6 for k in range(0, 50, step)], topic
+
+
+def test_bag_info_reads_a_sqlite3_bag_whose_path_has_a_hash_without_writing_beside_it(tmp_path):
+    # The URI file:<path>?mode=ro was not escaped: after '#' the rest was a fragment, the database
+    # 'rec' was opened read-write (and created, empty, beside the bag), and the bag called corrupt.
+    import json
+    bag = write_bag(tmp_path / 'rec', custom={'recording': 'complete', 'setpoint': '0.01'}, n_carts=2)
+    bag = bag.rename(tmp_path / 'rec#2')       # rosbags' Writer has the same flaw: it wrote 'rec'
+    before = sorted(p.name for p in tmp_path.iterdir())
+    flexcart = str(ROOT / 'tools' / 'flexcart')
+    proc = subprocess.run([flexcart, 'bag', 'info', str(bag), '--json'], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert sum(t['count'] for t in json.loads(proc.stdout)['topics']) == 125
+    proc = subprocess.run([flexcart, 'analyze', str(bag)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "cannot open a path with '#'" in proc.stderr, proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_analyze_refuses_a_params_file_that_does_not_exist(tmp_path):
+    # It used the shipped rig.yaml instead, exit 0 (a bag's own params_file from another machine
+    # may be missing; one given on the command line must be there).
+    bag = write_bag(tmp_path / 'b', n_carts=2, custom={'setpoint': '0.01', 'recording': 'complete'})
+    proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'analyze', str(bag), '--params', str(tmp_path / 'no.yaml')],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and 'does not exist' in proc.stderr, proc.stderr

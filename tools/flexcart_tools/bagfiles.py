@@ -81,7 +81,7 @@ def bag_info(bag) -> dict:
         start = end = None
         for f in dbs:
             try:
-                con = sqlite3.connect(f'file:{f}?mode=ro', uri=True)
+                con = sqlite3.connect(Path(f).resolve().as_uri() + '?mode=ro', uri=True)   # '#', '?' escaped
                 cols = [r[1] for r in con.execute('PRAGMA table_info(topics)')]
                 qcol = 'offered_qos_profiles' if 'offered_qos_profiles' in cols else "''"
                 hcol = 'type_description_hash' if 'type_description_hash' in cols else "''"

@@ -350,6 +350,10 @@ def _read_rosbags(path: Path):
     """sqlite3 bags (this recorder's and those of earlier versions): opened and checked by rosbags."""
     from rosbags.rosbag2 import Reader
     from rosbags.rosbag2.errors import ReaderError
+    if set('#?%') & set(str(path.resolve())):
+        # rosbags opens file:<path> unescaped: it would read another file, or create one.
+        raise BagError(f"bag {path}: rosbags, which reads sqlite3 bags, cannot open a path with '#', '?' or "
+                       "'%' in it; rename or move the bag")
     raws, samples = {}, {}
     try:
         with Reader(path) as reader:
@@ -405,7 +409,7 @@ def _sqlite_blobs(db: Path, topic: str) -> list[bytes]:
     rosbags has opened and checked the bag; this only skips its per-message generator, which
     costs ~2.5 us a message (seconds for a 10-minute bag).
     """
-    con = sqlite3.connect(f'file:{db}?mode=ro', uri=True)
+    con = sqlite3.connect(Path(db).resolve().as_uri() + '?mode=ro', uri=True)   # '#', '?' escaped
     try:
         rows = con.execute('SELECT m.data FROM messages m JOIN topics t ON m.topic_id = t.id '
                            'WHERE t.name = ? ORDER BY m.id', (topic,)).fetchall()
