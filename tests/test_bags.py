@@ -24,7 +24,8 @@ def _header(ts, t_ns, frame_id):
     return Header(stamp=Time(sec=t_ns // 10**9, nanosec=t_ns % 10**9), frame_id=frame_id)
 
 
-def write_bag(path, n=50, n_carts=3, frame_id='rig7', topics=(ENC, CMD, ST), custom=None, t0_ns=5 * 10**9):
+def write_bag(path, n=50, n_carts=3, frame_id='rig7', topics=(ENC, CMD, ST), custom=None, t0_ns=5 * 10**9,
+              drop_command=None):
     """A bag with known values: counts[k, i] = 10 k - i, position[k, i] = k / 1000 + i, etc."""
     ts = typestore()
     E, C, S = (ts.types[t] for t in (ENC, CMD, ST))
@@ -48,7 +49,7 @@ def write_bag(path, n=50, n_carts=3, frame_id='rig7', topics=(ENC, CMD, ST), cus
                           foreign_commands=k // 7, implausible_commands=k // 11, command_sample=k - 1,
                           command_age=k * 1e-4)
                 w.write(conns[ST], t_ns, ts.serialize_cdr(m, ST))
-            if CMD in conns and k % 2 == 0:
+            if CMD in conns and k % 2 == 0 and k != drop_command:
                 m = C(header=h, voltage=k / 11.0, sample=k)
                 w.write(conns[CMD], t_ns, ts.serialize_cdr(m, CMD))
     return path
@@ -550,3 +551,14 @@ def test_analyze_refuses_a_params_file_that_does_not_exist(tmp_path):
     proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'analyze', str(bag), '--params', str(tmp_path / 'no.yaml')],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and 'does not exist' in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize('n, drop, message', [(51, 20, '1 of 26 controller ticks missing'),
+                                             (50, 20, '1 of 25 controller ticks missing'), (51, None, None)])
+def test_a_missing_controller_tick_is_reported_also_when_the_last_sample_is_a_tick(tmp_path, n, drop, message):
+    # Samples 0..50 at D = 2 have 26 ticks (the plant waits for the answer to a last sample on a
+    # tick, and the bag holds it); 25 were expected, so one tick missing went unsaid.
+    meta = {'mode': 'lockstep', 'plant_rate': '1000', 'controller_rate': '500', 'recording': 'complete'}
+    d = load_run(write_bag(tmp_path / 'b', n=n, n_carts=2, custom=meta, drop_command=drop))
+    ticks = [p for p in d.problems if 'controller ticks' in p]
+    assert ticks == ([f'motor_command: {message}'] if message else []), d.problems

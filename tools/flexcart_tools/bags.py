@@ -487,7 +487,7 @@ def _find_problems(data: RunData) -> None:
     if c is not None and data.meta.get('mode') == 'lockstep' and data.encoder is not None and c['sample'].size:
         d = int(round(rate / data.meta_float('controller_rate', 500.0)))
         last = int(data.encoder['sample'][-1])
-        expected = last // d + 1 if last % d else last // d
+        expected = last // d + 1     # 0, d, ... <= last: a last sample on a tick is answered too
         ticks = np.unique(c['sample'][c['applied']])
         if ticks.size < expected:
             p.append(f'motor_command: {expected - ticks.size} of {expected} controller ticks missing')
