@@ -644,3 +644,32 @@ def test_a_compressed_mcap_file_keeps_its_log_times_in_bag_info_and_bag_recover(
     with open(bag / 'run_0.mcap', 'rb') as f:
         times = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
     assert times and min(times) >= first and max(times) <= last
+
+
+def test_bag_recover_keeps_the_whole_messages_of_a_cut_off_chunk_and_the_file_as_it_was(mcap_run, tmp_path):
+    """A file cut inside a chunk: that chunk's records before the cut are whole messages, but the
+    reader dropped the chunk (a file cut in its first chunk was 'empty'), and recover then
+    replaced the file, so they were gone for good."""
+    from mcap.reader import make_reader
+    with open(mcap_run / 'run_0.mcap', 'rb') as f:
+        reader = make_reader(f)
+        chunks = sorted(reader.get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+        whole = [(ch.topic, m.log_time, bytes(m.data)) for _, ch, m in reader.iter_messages(log_time_order=False)]
+    cut_chunk = max(chunks, key=lambda c: c.chunk_length)      # a 2 s run has one large chunk
+    before = sum(1 for _, t, _ in whole if t < cut_chunk.message_start_time)
+    upto = sum(1 for _, t, _ in whole if t <= cut_chunk.message_end_time)
+    bag = tmp_path / 'cut'
+    bag.mkdir()
+    shutil.copy(mcap_run / 'metadata.yaml', bag / 'metadata.yaml')
+    data = (mcap_run / 'run_0.mcap').read_bytes()[:cut_chunk.chunk_start_offset + cut_chunk.chunk_length // 2]
+    (bag / 'run_0.mcap').write_bytes(data)
+    d = load_run(bag, need=())
+    assert before < sum(d.samples.values()) < upto, (before, d.samples, upto)
+    flexcart = str(ROOT / 'tools' / 'flexcart')
+    out = subprocess.run([flexcart, 'bag', 'recover', str(bag)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and 'run_0.mcap.cut' in out.stdout, out.stdout + out.stderr
+    assert (bag / 'run_0.mcap.cut').read_bytes() == data
+    with open(bag / 'run_0.mcap', 'rb') as f:
+        got = [(ch.topic, m.log_time, bytes(m.data)) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert len(got) == sum(d.samples.values()) and set(got) <= set(whole)
+    assert load_run(bag, need=()).samples == d.samples

@@ -251,11 +251,15 @@ def recover(bag) -> dict:
             cd['recovered'] = 'index rewritten by flexcart bag recover'
             w.add_metadata('rosbag2', {'serialized_metadata': yaml.safe_dump(meta, sort_keys=False)})
         w.finish()
+    # The file as it was stays beside the recovered one (not *.mcap: readers take the recovered).
+    kept = src.with_name(src.name + '.cut')
+    os.replace(src, kept)
     os.replace(tmp, src)
     if meta:
         text = yaml.safe_dump({'rosbag2_bagfile_information': meta}, sort_keys=False, default_flow_style=False)
         mtmp = path / '.metadata.yaml.tmp'
         mtmp.write_text(text)
         mtmp.replace(path / 'metadata.yaml')
-    return {'recovered': True, 'counts': counts, 'messages': len(msgs),
-            'dropped_bytes': int(s.size - s.data_end)}
+    return {'recovered': True, 'counts': counts, 'messages': len(msgs), 'salvaged': s.salvaged,
+            'dropped_bytes': int(s.size - max(s.data_end, s.salvaged_end)), 'kept': kept.name,
+            'metadata': bool(meta)}

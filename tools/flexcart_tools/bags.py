@@ -396,10 +396,12 @@ def _read_mcap(path: Path, files: list[Path]):
         elif msgtype == DIAGNOSTICS and samples[ch.topic]:
             raws[msgtype] = s.messages(cid)
     if not s.complete:
-        lost = s.size - s.data_end
+        lost = s.size - max(s.data_end, s.salvaged_end)
         problems.append(f'the MCAP file {files[0].name} has no index (the recorder was killed or could not '
-                        f'write): read its {s.chunks} complete chunks' + (f', {lost} bytes of a cut-off chunk '
-                        f'ignored' if lost else '') + f'; `flexcart bag recover {path}` writes the index')
+                        f'write): read its {s.chunks} complete chunks'
+                        + (f' and {s.salvaged} messages of a cut-off one' if s.salvaged else '')
+                        + (f', {lost} bytes of a cut-off record ignored' if lost else '')
+                        + f'; `flexcart bag recover {path}` writes the index')
     return raws, samples, problems
 
 

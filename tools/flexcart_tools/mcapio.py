@@ -55,6 +55,8 @@ class McapScan:
     chunks: int = 0
     complete: bool = False        # data end and summary present (closed by its writer)
     data_end: int = 0             # bytes of the file that parse (the rest is a cut-off record)
+    salvaged: int = 0             # messages read from a cut-off chunk (its whole records)
+    salvaged_end: int = 0         # where that chunk's last whole record ends (0: none)
     size: int = 0
     compressed: bool = False
     profile: str = ''
@@ -147,8 +149,10 @@ def scan(path) -> McapScan:
             op = b[pos]
             length = struct.unpack_from('<Q', b, pos + 1)[0]
             body = pos + 9
-            if body + length > size:
-                break                # a record cut off by the end of the file
+            if body + length > size:  # a record cut off by the end of the file
+                if op == OP_CHUNK:
+                    _salvage_chunk(s, b, body)
+                break
             if op == OP_HEADER:
                 s.profile, p = _str(b, body)
                 s.library, _ = _str(b, p)
@@ -200,6 +204,30 @@ def scan(path) -> McapScan:
     if s.compressed:
         _read_compressed(s)
     return s
+
+
+def _salvage_chunk(s: McapScan, b, body: int) -> None:
+    """The whole records of an uncompressed chunk cut off by the end of the file (a recorder
+    killed while writing it): its messages are complete up to the cut, only the CRC and the
+    indexes are missing. A 2 s run is one chunk: without this, such a file read as empty."""
+    p = body + 8 + 8 + 8 + 4
+    if p + 4 > s.size:
+        return
+    comp, p = _str(b, p)
+    if comp or p + 8 > s.size:
+        return
+    start = p + 8
+    raw = memoryview(s.buf)
+    end = start
+    for op, rec_body in _records(raw, start, s.size):
+        end = rec_body + struct.unpack_from('<Q', raw, rec_body - 8)[0]
+        if _definition(s, raw, op, rec_body, replace=False):
+            continue
+        if op == OP_MESSAGE:
+            cid = struct.unpack_from('<H', raw, rec_body)[0]
+            s.offsets.setdefault(cid, []).append(np.array([rec_body - 9], np.int64))
+            s.salvaged += 1
+    s.salvaged_end = end
 
 
 def _check_crc(path: Path, mm, pos: int, start: int, length: int, crc: int) -> None:

@@ -101,6 +101,8 @@ def run_recover(args) -> int:
         print(f'bag {args.bag}: the MCAP file is complete (has its index); nothing to do')
         return 0
     print(f'bag {args.bag}: index written; {r["messages"]} messages kept ('
-          + ', '.join(f'{k} {v}' for k, v in r['counts'].items()) + f'), {r["dropped_bytes"]} bytes of a '
-          f'cut-off chunk dropped; metadata.yaml updated (recording: incomplete)')
+          + ', '.join(f'{k} {v}' for k, v in r['counts'].items()) + ')'
+          + (f', {r["salvaged"]} of them from a cut-off chunk' if r['salvaged'] else '')
+          + f'; {r["dropped_bytes"]} bytes of a cut-off record dropped; the file as it was is kept as {r["kept"]}; '
+          + ('metadata.yaml updated (recording: incomplete)' if r['metadata'] else 'no metadata.yaml to update'))
     return 0
