@@ -7,6 +7,7 @@ traceback).
 from __future__ import annotations
 
 import argparse
+import re
 import importlib
 import signal
 import sys
@@ -62,7 +63,21 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest='command', metavar='COMMAND')
     for name in COMMAND_MODULES:
         importlib.import_module(f'{__package__}.commands.{name}').register(sub)
+    _negative_numbers_are_values(parser)
     return parser
+
+
+# argparse takes -1e-3 or -inf for an option (its pattern knows -1 and -1.5 only): `--kd -1e-3`
+# failed with "expected one argument". No option of ours looks like a number.
+_NEGATIVE_NUMBER = re.compile(r'^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$', re.IGNORECASE)
+
+
+def _negative_numbers_are_values(parser) -> None:
+    parser._negative_number_matcher = _NEGATIVE_NUMBER
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _negative_numbers_are_values(child)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,6 +17,11 @@ from flexcart_core.scan.grid import DEFAULT_KD, DEFAULT_KP, grid
 from flexcart_core import cluster
 from flexcart_core.errors import FlexcartError
 
+MIN_TAU = 1e-5              # s: the PD node's least derivative filter time constant
+MAX_CARTS = 100             # the plant node's most carts
+MAX_TF_CARTS = 12           # carts of a chain whose transfer function keeps its poles (checked up to 12)
+MAX_GRID_POINTS = 20_000_000   # gain pairs of one scan or design grid
+MAX_SEED = 2**32 - 1
 
 
 def check_finite(name: str, value: float) -> float:
@@ -63,6 +68,10 @@ def check_controller_args(args, gains: bool = True, tau_zero: bool = False) -> N
         raise FlexcartError(f'--tau must be >= 0 s, got {args.tau}')
     if not tau_zero and args.tau <= 0:
         raise FlexcartError(f'--tau must be > 0 s, got {args.tau}')
+    if 0 < args.tau < MIN_TAU:
+        # The filter pole -1/tau swamps the loop's: stability is judged to 1e-9 of the largest pole,
+        # and the step grid follows it (1e-10 s gave "stable: no" for a stable loop).
+        raise FlexcartError(f'--tau must be 0 (no filter) or >= {MIN_TAU:g} s (the PD node\'s least), got {args.tau}')
 
 
 def add_reference_args(parser, setpoint_default: float) -> None:
@@ -102,10 +111,12 @@ def add_json_arg(parser) -> None:
     parser.add_argument('--json', action='store_true', help='print one JSON object on stdout')
 
 
-def check_carts(args) -> None:
+def check_carts(args, most: int = MAX_CARTS) -> None:
     carts = getattr(args, 'carts', None)
-    if carts is not None and carts < 1:
-        raise FlexcartError(f'--carts must be >= 1, got {carts}')
+    if carts is not None and not 1 <= carts <= most:
+        raise FlexcartError(f'--carts must be between 1 and {most}, got {carts}'
+                            + (' (a transfer function of a longer chain loses its poles to round-off)'
+                               if most == MAX_TF_CARTS else ''))
 
 
 def params_from_args(args):
@@ -138,6 +149,7 @@ class Plant:
 
 
 def plant_from_args(args) -> Plant:
+    check_carts(args, MAX_TF_CARTS)
     from flexcart_core import model
     params = params_from_args(args)
     if getattr(args, 'plant', 'derived') == 'seed':
@@ -183,15 +195,27 @@ def grid_from_args(value, default, name: str) -> np.ndarray:
             if float(n) != int(float(n)):
                 raise ValueError
             n = int(float(n))
-        except ValueError:
+        except (ValueError, OverflowError):    # OverflowError: N = inf
             raise FlexcartError(f'{name} expects MIN MAX N (numbers, N an integer), got {" ".join(value)}') from None
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise FlexcartError(f'{name}: MIN and MAX must be finite numbers')
     if n < 1:
         raise FlexcartError(f'{name}: N must be >= 1, got {n}')
+    if n > MAX_GRID_POINTS:            # before the grid is built: N = 1e30 is no memory to allocate
+        raise FlexcartError(f'{name}: a grid of {n} points is larger than {MAX_GRID_POINTS}')
     if n > 1 and not hi > lo:
         raise FlexcartError(f'{name}: MAX must be greater than MIN, got {lo:g} {hi:g}')
     return grid((lo, hi, n))
+
+
+def check_grid_size(n_kp: int, n_kd: int) -> None:
+    if n_kp * n_kd > MAX_GRID_POINTS:
+        raise FlexcartError(f'grid of {n_kp * n_kd} points is larger than {MAX_GRID_POINTS}')
+
+
+def check_seed(seed) -> None:
+    if seed is not None and not 0 <= seed <= MAX_SEED:
+        raise FlexcartError(f'--seed must be between 0 and {MAX_SEED}, got {seed}')
 
 
 # ------------------------------------------------------------------------------ the Monte Carlo
@@ -212,6 +236,7 @@ def monte_carlo_setup(args):
                             "parameters, use --plant derived")
     if args.samples < 1 or args.samples > 1_000_000:
         raise FlexcartError(f'--samples must be between 1 and 1000000, got {args.samples}')
+    check_seed(args.seed)
     plant = plant_from_args(args)
     from flexcart_core.robust import parse_uncertainty
     return plant, parse_uncertainty(args.uncertainty, plant.params)
@@ -262,13 +287,19 @@ def write_json(path, obj) -> None:
 
 
 def make_out_dir(path, flag: str = '--out'):
-    """The output folder, created (parents too)."""
+    """The output folder, created (parents too), and able to take a file: checked before the
+    work, not found out at the first write after it (/sys/kernel exists and takes none)."""
+    import os
+    import tempfile
     from pathlib import Path
     out = Path(path)
     try:
         out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=out, prefix='.flexcart-write-check-')
+        os.close(fd)
+        os.unlink(probe)
     except OSError as exc:
-        raise FlexcartError(f'cannot create {flag} {out}: {exc.strerror}') from None
+        raise FlexcartError(f'cannot write to {flag} {out}: {exc.strerror}') from None
     return out
 
 

@@ -24,14 +24,15 @@ def run(args) -> int:
     common.check_controller_args(args, gains=False, tau_zero=True)
     kp = common.grid_from_args(args.kp, DESIGN_KP, '--kp')
     kd = common.grid_from_args(args.kd, DESIGN_KD, '--kd')
+    common.check_grid_size(kp.size, kd.size)
     plant, uncertainty = common.monte_carlo_setup(args)
+    out = common.make_out_dir(args.out)
     from flexcart_core.robust import design_gains
     from ..plots.design import design_figure
     with common.backend_from_args(args) as backend:
         result = design_gains(plant.num, plant.den, plant.params, kp, kd, samples=args.samples, seed=args.seed,
                               uncertainty=uncertainty, tau=args.tau, form=args.pd_form, backend=backend,
                               progress_factory=lambda total, label: common.progress_from_args(args, total, label))
-    out = common.make_out_dir(args.out)
     summary = result.summary()
     summary['tau'] = args.tau
     summary['pd_form'] = args.pd_form
@@ -39,7 +40,7 @@ def run(args) -> int:
     common.write_json(out / 'design.json', summary)
     if args.json:
         common.print_json(summary)
-        return 0
+        return 0 if result.kp is not None else 1     # as the text: nothing chosen is a failure
     if result.kp is None:
         print('no nominal-feasible gain pair on this grid: nothing to choose')
         return 1

@@ -40,6 +40,7 @@ def run(args) -> int:
         raise FlexcartError(f'--step must be non-zero and within the half travel {params.travel / 2} m, got {args.step}')
     if min(args.scan_points) < 2:
         raise FlexcartError(f'--scan-points needs at least 2 points per axis, got {args.scan_points}')
+    common.check_grid_size(*args.scan_points)
     if min(args.chain_points) < 2:
         raise FlexcartError(f'--chain-points needs at least 2 points per axis, got {list(args.chain_points)}')
     common.check_seed_plant(args.plant, params)

@@ -8,9 +8,6 @@ from . import common
 from flexcart_core.errors import FlexcartError
 from flexcart_core.scan.grid import DEFAULT_KD, DEFAULT_KP
 
-MAX_POINTS = 20_000_000
-
-
 def register(sub) -> None:
     p = sub.add_parser('scan', help='batched scan of the (Kp, Kd) plane: stability, settling time, overshoot, feasible region',
                        description='Scan the gain plane for the PD loop: stability, exact 2 %% settling time, overshoot, '
@@ -29,8 +26,7 @@ def run(args) -> int:
     common.check_controller_args(args, gains=False, tau_zero=True)
     kp = common.grid_from_args(args.kp, DEFAULT_KP, '--kp')
     kd = common.grid_from_args(args.kd, DEFAULT_KD, '--kd')
-    if kp.size * kd.size > MAX_POINTS:
-        raise FlexcartError(f'grid of {kp.size * kd.size} points is larger than {MAX_POINTS}')
+    common.check_grid_size(kp.size, kd.size)
     plant = common.plant_from_args(args)
     from flexcart_core.cluster import TASK_ROWS, scan_tasks
     from flexcart_core.scan import scan_gain_plane

@@ -96,13 +96,14 @@ class SimResult:
 
         For recorded graph runs only the clamped command is known: at the limit counts."""
         if self.unsaturated_command is None and self.fidelity == 'graph':
-            return self.peak_command >= self.voltage_limit
-        return self.peak_command > self.voltage_limit
+            return not self.peak_command < self.voltage_limit
+        return not self.peak_command <= self.voltage_limit     # NaN (a run that diverged): not within
 
     @property
     def over_current(self) -> bool:
-        """True if |current| exceeded the recommended maximum (1 A on the rig)."""
-        return self.peak_current > self.max_current
+        """True if |current| exceeded the recommended maximum (1 A on the rig), or is NaN (the
+        run diverged: an unstable loop's state overflowed)."""
+        return not self.peak_current <= self.max_current
 
     @property
     def reached_end_stop(self) -> bool:

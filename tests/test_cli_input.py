@@ -1,0 +1,58 @@
+"""Bad input to the analysis commands: one line `flexcart: error: ...`, exit 2, never a traceback,
+an 'internal error', a hang or a figure that is not true. Each case here once did one of those."""
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def flexcart(*args, timeout=120):
+    env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+    env['MPLBACKEND'] = 'Agg'
+    return subprocess.run([str(ROOT / 'tools' / 'flexcart'), *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+@pytest.mark.parametrize('args, words', [
+    (['closed-loop', '--kp', '40', '--kd', '1.8', '--tau', '1e-10'], '--tau'),        # said "stable: no"
+    (['robust', '--kp', '40', '--kd', '1.8', '--tau', '1e-9', '--samples', '5'], '--tau'),   # All-NaN slice
+    (['model', '--carts', '18'], '--carts'),                                         # brentq ValueError
+    (['closed-loop', '--kp', '40', '--kd', '1.8', '--carts', '1000000'], '--carts'),   # ran on, minutes
+    (['scan', '--kp', '1', '100', 'inf', '--kd', '0', '5', '5', '--no-figures'], '--kp'),   # OverflowError
+    (['scan', '--kp', '1', '100', '1e30', '--kd', '0', '5', '5', '--no-figures'], 'larger than'),
+    (['design', '--kp', '0', '200', '100000', '--kd', '-10', '10', '100000', '--samples', '2'], 'larger than'),
+    (['report', '--ladder-graph', 'none', '--scan-points', '100000', '100000'], 'larger than'),   # 74.5 GiB
+    (['simulate', '--kp', '40', '--kd', '1.8', '--duration', '0.0005'], '--duration'),  # t and y same length
+    (['ladder', '--kp', '40', '--kd', '1.8', '--graph', 'none', '--duration', '0.0005'], '--duration'),
+    (['simulate', '--kp', '40', '--kd', '1.8', '--fidelity', 'rig', '--seed', '-1'], '--seed'),
+    (['robust', '--kp', '40', '--kd', '1.8', '--samples', '5', '--seed', '-1'], '--seed'),
+    (['simulate', '--kp', '40', '--kd', '1.8', '--out', '/sys/kernel'], '--out'),      # PermissionError
+    (['design', '--kp', '30', '50', '3', '--kd', '1', '2', '3', '--samples', '2', '--out', '/sys/kernel'], '--out'),
+])
+def test_bad_input_is_one_line_and_exit_2(args, words):
+    proc = flexcart(*args)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert len(lines) == 1 and lines[0].startswith('flexcart: error: ') and words in lines[0], proc.stderr[-2000:]
+
+
+def test_negative_numbers_in_exponent_notation_are_values_not_options():
+    # argparse took `--kd -1e-3` for an option ("expected one argument"); `--kd=-1e-3` worked.
+    a = flexcart('closed-loop', '--kp', '40', '--kd', '-1e-3', '--json')
+    b = flexcart('closed-loop', '--kp', '40', '--kd=-0.001', '--json')
+    assert a.returncode == b.returncode == 0, a.stderr
+    assert json.loads(a.stdout) == json.loads(b.stdout)
+
+
+def test_an_unstable_simulation_is_not_within_the_supply_or_the_current_limit():
+    # The state overflowed to inf/NaN; NaN > 5 V is False, so it printed "within the supply".
+    proc = flexcart('simulate', '--kp', '1e6', '--kd', '1.8', '--json')
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out['saturated'] is not False and out['over_current'] is not False, out
+    text = flexcart('simulate', '--kp', '1e6', '--kd', '1.8').stdout
+    assert 'within the supply' not in text and 'within the 1 A' not in text, text
