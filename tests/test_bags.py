@@ -558,7 +558,16 @@ def test_analyze_refuses_a_params_file_that_does_not_exist(tmp_path):
 def test_a_missing_controller_tick_is_reported_also_when_the_last_sample_is_a_tick(tmp_path, n, drop, message):
     # Samples 0..50 at D = 2 have 26 ticks (the plant waits for the answer to a last sample on a
     # tick, and the bag holds it); 25 were expected, so one tick missing went unsaid.
-    meta = {'mode': 'lockstep', 'plant_rate': '1000', 'controller_rate': '500', 'recording': 'complete'}
+    meta = {'mode': 'lockstep', 'plant_rate': '1000', 'controller_rate': '500', 'recording': 'complete',
+            'duration': str((n - 1) / 1000)}
     d = load_run(write_bag(tmp_path / 'b', n=n, n_carts=2, custom=meta, drop_command=drop))
     ticks = [p for p in d.problems if 'controller ticks' in p]
     assert ticks == ([f'motor_command: {message}'] if message else []), d.problems
+
+
+def test_a_run_cut_short_on_a_tick_may_lack_that_tick_s_answer(tmp_path):
+    # Ctrl-C: the plant published sample 50 (a tick) and stopped before its answer came.
+    meta = {'mode': 'lockstep', 'plant_rate': '1000', 'controller_rate': '500', 'recording': 'complete',
+            'duration': '300'}
+    d = load_run(write_bag(tmp_path / 'b', n=51, n_carts=2, custom=meta, drop_command=50))
+    assert not [p for p in d.problems if 'controller ticks' in p], d.problems

@@ -490,6 +490,8 @@ def _find_problems(data: RunData) -> None:
         d = int(round(rate / data.meta_float('controller_rate', 500.0)))
         last = int(data.encoder['sample'][-1])
         expected = last // d + 1     # 0, d, ... <= last: a last sample on a tick is answered too
+        if last % d == 0 and not (duration and last >= round(duration * rate)):
+            expected -= 1            # ... at the run's end; a run cut short may stop before the answer
         ticks = np.unique(c['sample'][c['applied']])
         if ticks.size < expected:
             p.append(f'motor_command: {expected - ticks.size} of {expected} controller ticks missing')
