@@ -673,3 +673,47 @@ def test_bag_recover_keeps_the_whole_messages_of_a_cut_off_chunk_and_the_file_as
         got = [(ch.topic, m.log_time, bytes(m.data)) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
     assert len(got) == sum(d.samples.values()) and set(got) <= set(whole)
     assert load_run(bag, need=()).samples == d.samples
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_a_publisher_that_appears_mid_run_leaves_the_bag_readable_by_rosbags(tmp_path, storage):
+    """rosbags reads a topic's messages only when metadata.yaml's offered QoS equal the storage's
+    (the MCAP channel, the db3 topics row). A second publisher seen after the first message went
+    into metadata.yaml alone: rosbags then read no /motor_command at all."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosbags.rosbag2 import Reader
+    bag = tmp_path / 'rec'
+    proc = _recorder(bag, '--storage', storage, topics=('motor_command',))
+    first = _Publisher([('motor_command', QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))])
+    second = None
+    try:
+        first.wait_matched()
+        for k in range(50):
+            first.pubs[0][1].publish(first.message('motor_command', k, 10**9 + k * 10**6))
+            time.sleep(0.002)
+        time.sleep(1.5)                       # flushed, and the QoS looked up again
+        second = _Publisher([('motor_command', QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))])
+        second.wait_matched()
+        time.sleep(1.5)
+        for k in range(50, 100):
+            second.pubs[0][1].publish(second.message('motor_command', k, 10**9 + k * 10**6))
+            time.sleep(0.002)
+        time.sleep(1.0)
+    finally:
+        first.close()
+        if second is not None:
+            second.close()
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=20) == 0
+    from flexcart_recorder.msgdefs import typestore
+    ts = typestore()
+    with Reader(bag) as reader:
+        samples = sorted(ts.deserialize_cdr(raw, c.msgtype).sample for c, _, raw in reader.messages())
+    assert samples == list(range(100))
+    meta = _meta(bag)
+    (topic,) = meta['topics_with_message_count']
+    listed = sorted(q['reliability'] for q in topic['topic_metadata']['offered_qos_profiles'])
+    if storage == 'sqlite3':                  # a db3 row can be rewritten: every publisher
+        assert listed == ['best_effort', 'reliable']
+    else:                                     # an MCAP channel is written once: the later one is noted
+        assert listed == ['reliable'] and 'best_effort' in meta['custom_data']['qos_of_later_publishers']

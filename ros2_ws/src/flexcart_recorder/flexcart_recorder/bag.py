@@ -44,6 +44,7 @@ class Topic:
     def __init__(self, tid: int, name: str, msgtype: str, definition: str, digest: str, qos: dict):
         self.id, self.name, self.msgtype, self.definition, self.digest = tid, name, msgtype, definition, digest
         self.qos = dict(qos)        # publisher gid -> offered profile (rosbag2 format)
+        self.stored = list(self.qos.values())   # the profiles the storage holds (channel, topics row)
         self.count = 0              # messages written
         self.flushed = 0            # messages on disk (as of the last flush)
         self.handle = None          # storage's channel / topic id
@@ -147,14 +148,17 @@ class BagWriter:
         self.closed = True
 
     def update_qos(self, name: str, qos: dict) -> None:
-        """Publishers seen since the topic was created (metadata.yaml lists every one)."""
+        """Publishers seen since the topic was created. metadata.yaml's offered QoS are those the
+        storage holds (readers such as rosbags match a topic's messages by them: a list that
+        differs from the MCAP channel's read as no messages at all); an MCAP channel is written
+        once, so the profiles of its later publishers go into custom_data (qos_of_later_publishers)."""
         t = self.topics.get(name)
         if t is not None:
-            was_empty = not t.qos
+            before = len(t.qos)
             for gid, profile in qos.items():
                 t.qos.setdefault(gid, profile)
-            if was_empty and t.qos:
-                self._store.update_qos(t, qos_yaml(list(t.qos.values())))
+            if len(t.qos) != before and self._store.update_qos(t, qos_yaml(list(t.qos.values()))):
+                t.stored = list(t.qos.values())
 
     # -- metadata
     def metadata(self) -> dict:
@@ -169,14 +173,22 @@ class BagWriter:
             'message_count': count,
             'topics_with_message_count': [
                 {'topic_metadata': {'name': t.name, 'type': t.msgtype, 'serialization_format': 'cdr',
-                                    'offered_qos_profiles': list(t.qos.values()),
+                                    'offered_qos_profiles': t.stored,
                                     'type_description_hash': t.digest},
                  'message_count': t.flushed} for t in self.topics.values()],
             'compression_format': '', 'compression_mode': '',
             'relative_file_paths': [self.fname],
             'files': [{'path': self.fname, 'starting_time': {'nanoseconds_since_epoch': start},
                        'duration': {'nanoseconds': duration}, 'message_count': count}],
-            'custom_data': dict(self.custom), 'ros_distro': ROS_DISTRO}
+            'custom_data': self._custom_data(), 'ros_distro': ROS_DISTRO}
+
+    def _custom_data(self) -> dict:
+        custom = dict(self.custom)
+        later = {t.name: list(t.qos.values())[len(t.stored):] for t in self.topics.values()
+                 if len(t.qos) > len(t.stored)}
+        if later:
+            custom['qos_of_later_publishers'] = yaml_dump(later)
+        return custom
 
     def _write_metadata_yaml(self, in_place_fallback: bool = False) -> None:
         text = yaml_dump({'rosbag2_bagfile_information': self.metadata()})

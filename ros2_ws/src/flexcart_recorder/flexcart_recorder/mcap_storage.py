@@ -89,8 +89,9 @@ class McapStorage:
         return self._mcap.register_channel(topic.name, 'cdr', self._schemas[topic.msgtype], {
             'offered_qos_profiles': qos_text, 'topic_type_hash': topic.digest})
 
-    def update_qos(self, topic, qos_text: str) -> None:
-        """A channel's metadata is written once: publishers seen later go into metadata.yaml only."""
+    def update_qos(self, topic, qos_text: str) -> bool:
+        """A channel's metadata is written once: False, the publishers seen later are not in it."""
+        return False
 
     def write_many(self, items) -> tuple[int, int]:
         """Write [(topic, stamp, raw), ...] in this order, count them per topic; the stamp span.

@@ -54,8 +54,9 @@ class SqliteStorage:
                          (topic.id, topic.name, topic.msgtype, 'cdr', qos_text, topic.digest))
         return topic.id
 
-    def update_qos(self, topic, qos_text: str) -> None:
+    def update_qos(self, topic, qos_text: str) -> bool:
         self._db.execute('UPDATE topics SET offered_qos_profiles = ? WHERE id = ?', (qos_text, topic.id))
+        return True
 
     def write_many(self, items) -> tuple[int, int]:
         """Write [(topic, stamp, raw), ...], count them per topic; the stamp span."""
