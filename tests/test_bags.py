@@ -571,3 +571,59 @@ def test_a_run_cut_short_on_a_tick_may_lack_that_tick_s_answer(tmp_path):
             'duration': '300'}
     d = load_run(write_bag(tmp_path / 'b', n=51, n_carts=2, custom=meta, drop_command=50))
     assert not [p for p in d.problems if 'controller ticks' in p], d.problems
+
+
+BAD_STRUCTURE = [
+    (b'\xff\xfe not text', 'metadata.yaml unreadable'),
+    (b'rosbag2_bagfile_information: hello\n', 'no rosbag2_bagfile_information mapping'),
+    (b'rosbag2_bagfile_information:\n  custom_data: [1, 2, 3]\n', 'custom_data is not a mapping'),
+    (b'rosbag2_bagfile_information:\n  topics_with_message_count: [1]\n', 'topics_with_message_count')]
+BAD_VALUES = [   # what the figures are computed from (bag info shows custom_data as text)
+    (b'rosbag2_bagfile_information:\n  custom_data: {plant_rate: "0", setpoint: "0.01"}\n', 'plant_rate'),
+    (b'rosbag2_bagfile_information:\n  custom_data: {duration: "1e308", setpoint: "0.01"}\n', 'duration'),
+    (b'rosbag2_bagfile_information:\n  custom_data: {kp: [1, 2], setpoint: "0.01"}\n', 'kp'),
+    (b'rosbag2_bagfile_information:\n  custom_data: {encoder_resolution: "-1e-3", setpoint: "0.01"}\n',
+     'encoder_resolution')]
+CASES = ([(c, m, w) for c in (['analyze'], ['bag', 'info'], ['bag', 'export', '--format', 'csv']) for m, w in BAD_STRUCTURE]
+         + [(c, m, w) for c in (['analyze'], ['bag', 'export', '--format', 'csv']) for m, w in BAD_VALUES])
+
+
+@pytest.mark.parametrize('command, metadata, words', CASES)
+def test_a_metadata_file_that_is_no_rosbag2_metadata_is_one_line(tmp_path, command, metadata, words):
+    # Each was a traceback ('internal error'), or, for a negative resolution, "sse 4500.00 %".
+    bag = write_bag(tmp_path / 'b', n_carts=2, custom={'setpoint': '0.01'})
+    (bag / 'metadata.yaml').write_bytes(metadata)
+    extra = ['--out', str(tmp_path / 'x')] if 'export' in command else []
+    proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), *command, str(bag), *extra],
+                          capture_output=True, text=True, timeout=60)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and words in lines[0], proc.stderr
+
+
+def test_a_bag_holding_two_rigs_is_refused_naming_both_topics(tmp_path):
+    # /encoder and /rig2/encoder: the figures were silently /rig2's.
+    ts = typestore()
+    E = ts.types[ENC]
+    path = tmp_path / 'two'
+    with Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        for topic in ('/encoder', '/rig2/encoder'):
+            c = w.add_connection(topic, ENC, typestore=ts)
+            for k in range(3):
+                m = E(header=_header(ts, k * 10**6, ''), sample=k, counts=np.array([k, k], dtype=np.int32))
+                w.write(c, k * 10**6, ts.serialize_cdr(m, ENC))
+    with pytest.raises(BagError, match=r'EncoderCounts on two topics \(/encoder, /rig2/encoder\)'):
+        load_run(path, need=())
+
+
+def test_export_and_analyze_run_inside_the_bag_name_their_files_after_it(tmp_path):
+    # Path('.').name is '': `bag export .` wrote '-export/.mat', `analyze . --out .` '_run.png'.
+    bag = write_bag(tmp_path / 'run7', n_carts=2, custom={'setpoint': '0.01', 'recording': 'complete'})
+    flexcart = str(ROOT / 'tools' / 'flexcart')
+    proc = subprocess.run([flexcart, 'bag', 'export', '.', '--format', 'mat'], cwd=bag, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / 'run7-export' / 'run7.mat').is_file()
+    proc = subprocess.run([flexcart, 'analyze', '.', '--out', str(tmp_path / 'fig')], cwd=bag, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / 'fig' / 'run7_run.png').is_file()

@@ -22,14 +22,8 @@ def _bag_dir(bag) -> Path:
 
 
 def _yaml_meta(path: Path) -> dict:
-    import yaml
-    try:
-        info = yaml.safe_load((path / 'metadata.yaml').read_text()) or {}
-        return dict(info.get('rosbag2_bagfile_information') or {})
-    except FileNotFoundError:
-        return {}
-    except (OSError, yaml.YAMLError, AttributeError) as exc:
-        raise FlexcartError(f'bag {path}: metadata.yaml unreadable ({type(exc).__name__})') from None
+    from .bags import read_metadata
+    return read_metadata(path)
 
 
 def _qos_list(value) -> list:
@@ -151,9 +145,12 @@ def export(bag, fmt: str, out=None) -> list[Path]:
     tables = topic_tables(data, res)
     if not tables:
         raise FlexcartError(f'bag {bag} has no flexcart topics to export')
-    path = Path(bag)
+    path = Path(bag).resolve()          # `bag export .`: the folder's own name, not ''
     out = Path(out) if out else path.parent / f'{path.name}-export'
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:              # a file there, or no permission
+        raise FlexcartError(f'cannot write the export to {out}: {exc.strerror}') from None
     written = []
     if fmt == 'csv':
         for topic, cols in tables.items():

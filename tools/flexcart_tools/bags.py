@@ -13,6 +13,7 @@ loaded as far as it goes and the gaps are listed in RunData.problems.
 """
 from __future__ import annotations
 
+import math
 import sqlite3
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -357,6 +358,10 @@ def _read_rosbags(path: Path):
     raws, samples = {}, {}
     try:
         with Reader(path) as reader:
+            where = {}
+            for c in reader.connections:
+                if c.msgtype in NEEDED and c.msgcount:
+                    _one_topic_per_type(path, where, c.msgtype, c.topic)
             conns = {c.msgtype: c for c in reader.connections}
             dbs = sorted(path.glob('*.db3'))
             for msgtype, conn in conns.items():
@@ -377,6 +382,13 @@ def _read_rosbags(path: Path):
     return raws, samples
 
 
+def _one_topic_per_type(path: Path, where: dict, msgtype: str, topic: str) -> None:
+    # Two rigs in one bag (/encoder and /rig2/encoder): the figures would be of whichever came last.
+    if where.setdefault(msgtype, topic) != topic:
+        raise BagError(f'bag {path} holds {msgtype.rsplit("/", 1)[-1]} on two topics ({where[msgtype]}, {topic}): '
+                       'one rig per bag; record one namespace')
+
+
 def _read_mcap(path: Path, files: list[Path]):
     """MCAP bags, complete or cut short (mcapio reads up to the last complete chunk)."""
     from .mcapio import McapFormatError, scan
@@ -387,13 +399,16 @@ def _read_mcap(path: Path, files: list[Path]):
     except (McapFormatError, OSError, ValueError) as exc:
         raise BagError(f'bag {path} cannot be read: {exc}') from None
     raws, samples, problems = {}, {}, []
+    where = {}
     for cid, ch in sorted(s.channels.items()):
         schema = s.schemas.get(ch.schema_id)
         msgtype = schema.name if schema else ''
-        samples[ch.topic] = s.count(cid)
-        if msgtype in NEEDED and samples[ch.topic]:
+        n = s.count(cid)
+        samples[ch.topic] = samples.get(ch.topic, 0) + n       # a topic may have channels of two types
+        if msgtype in NEEDED and n:
+            _one_topic_per_type(path, where, msgtype, ch.topic)
             raws[msgtype] = s.matrix(cid)
-        elif msgtype == DIAGNOSTICS and samples[ch.topic]:
+        elif msgtype == DIAGNOSTICS and n:
             raws[msgtype] = s.messages(cid)
     if not s.complete:
         lost = s.size - max(s.data_end, s.salvaged_end)
@@ -420,13 +435,56 @@ def _sqlite_blobs(db: Path, topic: str) -> list[bytes]:
     return [r[0] for r in rows]
 
 
-def _custom_data(path: Path) -> dict:
+def read_metadata(path: Path) -> dict:
+    """metadata.yaml's rosbag2_bagfile_information, checked as far as flexcart reads it ({} when
+    there is no file); BagError, one line, for a file that is no such thing. The file is as
+    untrusted as the bag: bytes that are no UTF-8, a mapping that is a string, custom_data that is a
+    list were tracebacks."""
     import yaml
     try:
-        info = yaml.safe_load((path / 'metadata.yaml').read_text()) or {}
-        return dict(info.get('rosbag2_bagfile_information', {}).get('custom_data') or {})
-    except (OSError, yaml.YAMLError, AttributeError) as exc:
+        text = (path / 'metadata.yaml').read_bytes().decode('utf-8')
+    except FileNotFoundError:
+        return {}
+    except (OSError, UnicodeDecodeError) as exc:
         raise BagError(f'bag {path}: metadata.yaml unreadable ({type(exc).__name__})') from None
+    try:
+        doc = yaml.safe_load(text) or {}
+    except yaml.YAMLError:
+        raise BagError(f'bag {path}: metadata.yaml is not valid YAML') from None
+    info = doc.get('rosbag2_bagfile_information') if isinstance(doc, dict) else None
+    if not isinstance(info, dict):
+        raise BagError(f'bag {path}: metadata.yaml has no rosbag2_bagfile_information mapping')
+    if not isinstance(info.get('custom_data') or {}, dict):
+        raise BagError(f'bag {path}: metadata.yaml custom_data is not a mapping')
+    topics = info.get('topics_with_message_count') or []
+    if not (isinstance(topics, list) and all(
+            isinstance(t, dict) and isinstance(t.get('topic_metadata'), dict)
+            and isinstance(t['topic_metadata'].get('name'), str)
+            and isinstance(t.get('message_count', 0), int) for t in topics)):
+        raise BagError(f'bag {path}: metadata.yaml topics_with_message_count is not a list of topics with counts')
+    info['custom_data'] = {str(k): v for k, v in (info.get('custom_data') or {}).items()}
+    return info
+
+
+# The run's description in custom_data that figures are computed from: a plant_rate of 0 divided
+# by zero, a duration of 1e308 overflowed, a kp of [1, 2] was a TypeError.
+POSITIVE_META = ('plant_rate', 'controller_rate', 'encoder_resolution', 'duration', 'tau')
+FINITE_META = ('kp', 'kd', 'setpoint')
+
+
+def _custom_data(path: Path) -> dict:
+    meta = read_metadata(path).get('custom_data', {})
+    for key in POSITIVE_META + FINITE_META:
+        if key not in meta:
+            continue
+        try:
+            v = float(meta[key])
+        except (TypeError, ValueError):
+            v = math.nan
+        if not math.isfinite(v) or (key in POSITIVE_META and not 0 < v <= 1e9):
+            raise BagError(f'bag {path}: its custom_data {key} = {meta[key]!r} is not a'
+                           + (' positive number' if key in POSITIVE_META else ' finite number'))
+    return meta
 
 
 def _relative_times(data: RunData) -> None:
@@ -437,7 +495,7 @@ def _relative_times(data: RunData) -> None:
             break
     if t0 is None:
         stamps = [p['stamp'][0] for p in (data.state, data.encoder, data.command) if p is not None and p['stamp'].size]
-        t0 = int(min(stamps))
+        t0 = int(min(stamps)) if stamps else 0     # a bag of /clock alone has none
     for part in (data.state, data.encoder, data.command):
         if part is not None:
             part['t'] = (part['stamp'] - t0) * 1e-9

@@ -6,6 +6,8 @@ from pathlib import Path
 
 from flexcart_core.errors import FlexcartError
 
+from . import common
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser('analyze', help='stepinfo, spec check and figures of a recorded bag',
@@ -77,8 +79,9 @@ def run(args) -> int:
     summary['deadlines'] = deadline_report(data)
     figures = []
     if args.out:
+        out = common.make_out_dir(args.out)
         prediction = linear_prediction(data, setpoint, params)
-        figures = write_run_figure(data, setpoint, params, prediction, Path(args.out))
+        figures = write_run_figure(data, setpoint, params, prediction, out)
         summary['prediction'] = 'linear' if prediction is not None else None
     summary['figures'] = [str(f) for f in figures]
     if args.json:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -135,8 +136,9 @@ def write_result_figure(result, path, title: str | None = None) -> None:
 def write_run_figure(data, setpoint: float, params, prediction, out_dir) -> list:
     """`flexcart analyze`'s figure of a recorded run: out_dir/<bag>_run.png."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f'{data.path.name}_run.png'
-    write_figure(from_run(data, setpoint, params, prediction), path, f'recorded run {data.path.name}')
+    name = Path(data.path).resolve().name          # `analyze .`: the folder's own name
+    path = out_dir / f'{name}_run.png'
+    write_figure(from_run(data, setpoint, params, prediction), path, f'recorded run {name}')
     return [path]
 
 
