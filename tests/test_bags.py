@@ -627,3 +627,13 @@ def test_export_and_analyze_run_inside_the_bag_name_their_files_after_it(tmp_pat
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / 'fig' / 'run7_run.png').is_file()
+
+
+def test_bag_info_prints_start_end_and_duration_to_the_nanosecond(tmp_path):
+    # Printed through a float: "(1798178043.212434530)" for ...212434336.
+    t0 = 1_798_178_043_212_434_336
+    bag = write_bag(tmp_path / 'b', custom={'recording': 'complete'}, t0_ns=t0)
+    text = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'bag', 'info', str(bag)], capture_output=True,
+                          text=True, timeout=60).stdout
+    assert '(1798178043.212434336)' in text and f'({(t0 + 49 * 10**6) // 10**9}.261434336)' in text, text
+    assert 'Duration:          0.049000000s' in text, text

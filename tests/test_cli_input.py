@@ -31,6 +31,7 @@ def flexcart(*args, timeout=120):
     (['simulate', '--kp', '40', '--kd', '1.8', '--fidelity', 'rig', '--seed', '-1'], '--seed'),
     (['robust', '--kp', '40', '--kd', '1.8', '--samples', '5', '--seed', '-1'], '--seed'),
     (['simulate', '--kp', '40', '--kd', '1.8', '--out', '/sys/kernel'], '--out'),      # PermissionError
+    (['closed-loop', '--kp', '1e300', '--kd', '1.8'], 'closed loop'),   # numpy's RuntimeWarning lines first
     (['design', '--kp', '30', '50', '3', '--kd', '1', '2', '3', '--samples', '2', '--out', '/sys/kernel'], '--out'),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, words):

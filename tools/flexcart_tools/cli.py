@@ -11,6 +11,7 @@ import re
 import importlib
 import signal
 import sys
+import warnings
 
 from .graph import rosenv
 from .graph.processes import hold_stop
@@ -94,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
                            (signal.SIGINT, _interrupt)):
             if signal.getsignal(s) is not signal.SIG_IGN:    # ignored by whoever started us: kept so
                 signal.signal(s, handler)
+    # numpy's floating-point warnings ("overflow encountered in divide") are not for a user: a
+    # figure that overflowed is reported as n/a or refused in one line.
+    warnings.filterwarnings('ignore', category=RuntimeWarning, module='numpy')
     # Only now is the workspace (flexcart_core among it) on the path.
     from flexcart_core.errors import FlexcartError
     from flexcart_core.params import ParamsError

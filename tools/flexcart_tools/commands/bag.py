@@ -41,7 +41,14 @@ def _fmt_time(ns) -> str:
     if ns is None:
         return '-'
     dt = datetime.datetime.fromtimestamp(ns // 10**9, tz=datetime.timezone.utc)
-    return f'{dt:%b %d %Y %H:%M:%S}.{ns % 10**9:09d} UTC ({ns * 1e-9:.9f})'
+    return f'{dt:%b %d %Y %H:%M:%S}.{ns % 10**9:09d} UTC ({ns // 10**9}.{ns % 10**9:09d})'   # exact, not a float
+
+
+def _fmt_duration(info) -> str:
+    if info['start_ns'] is None:
+        return '0.000000000s'
+    ns = info['end_ns'] - info['start_ns']
+    return f'{ns // 10**9}.{ns % 10**9:09d}s'
 
 
 def _fmt_size(n: int) -> str:
@@ -65,7 +72,7 @@ def run_info(args) -> int:
         return 0
     lines = [('Files', ', '.join(info['files'])), ('Bag size', _fmt_size(info['size_bytes'])),
              ('Storage id', info['storage']), ('ROS Distro', info['ros_distro'] or '(not recorded)'),
-             ('Duration', f'{info["duration_s"]:.9f}s'), ('Start', _fmt_time(info['start_ns'])),
+             ('Duration', _fmt_duration(info)), ('Start', _fmt_time(info['start_ns'])),
              ('End', _fmt_time(info['end_ns'])), ('Messages', str(info['message_count']))]
     for k, v in lines:
         print(f'{k + ":":19s}{v}')

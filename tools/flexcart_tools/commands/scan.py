@@ -62,7 +62,7 @@ def run(args) -> int:
               f'Ts = {best["settling_time"]:.4f} s, OS = {best["overshoot"]:.3f} %')
     else:
         print('no feasible point on this grid')
-    print(f'wrote {out}/scan.json, scan.npz' + ('' if args.no_figures else ' and figures'))
+    print(f'wrote {Path(out) / "scan.json"}, scan.npz' + ('' if args.no_figures else ' and figures'))   # --out '': ./
     return 0
 
 
