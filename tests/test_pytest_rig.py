@@ -317,3 +317,22 @@ def test_commanded_is_the_command_applied_over_the_step_into_each_sample_as_volt
     assert np.array_equal(run.commanded[1:], np.repeat(run.commands, 2))
     from flexcart_tools.graph.rig_run import RigRun
     assert 'in force from sample k on' not in RigRun.__doc__
+
+
+@pytest.mark.parametrize('bad', ['abc', [0.01], float('nan'), 0.0])
+def test_stepinfo_refuses_a_setpoint_that_is_no_displacement_as_sse_does(flexcart_rig, bad):
+    # stepinfo('abc') raised Python's own "could not convert string to float"; [0.01] a TypeError.
+    flexcart_rig.add_node(MyPController(flexcart_rig.context, 20.0, 0.01))
+    run = flexcart_rig.run(0.05)
+    for call in (run.stepinfo, run.sse, run.meets_spec):
+        with pytest.raises(ValueError, match='setpoint must be a'):
+            call(bad)
+
+
+def test_a_users_node_that_also_publishes_encoder_is_named(flexcart_rig):
+    # "another graph or plant on ROS domain N?" named nobody.
+    node = MyPController(flexcart_rig.context, 20.0, 0.01)
+    node.create_publisher(EncoderCounts, 'encoder', QOS)
+    flexcart_rig.add_node(node)
+    with pytest.raises(RigError, match=r'publishers of encoder .*also: /my_p_controller\)'):
+        flexcart_rig.run(0.05)

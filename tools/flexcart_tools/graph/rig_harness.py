@@ -344,8 +344,11 @@ class FlexcartRig:
         enc = [i for i in self.recorder.get_publishers_info_by_topic('encoder')
                if bytes(i.endpoint_gid) not in self._old_plant_gids]
         if len(enc) > (1 if self.plant is not None else 0):
+            plant = self.plant.get_name() if self.plant is not None else None
+            others = ', '.join(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in enc if i.node_name != plant)
             raise RigError(f'{len(enc)} publishers of encoder {when} (the rig\'s plant is the only one there '
-                           f'should be): another graph or plant on ROS domain {self.domain_id}?')
+                           f'should be; also: {others}): another graph or plant on ROS domain {self.domain_id}, '
+                           'or a node of yours publishing encoder?')
 
     def _user_names(self):
         return {(n.get_name(), n.get_namespace()) for n in self.nodes}

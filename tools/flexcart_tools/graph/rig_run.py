@@ -90,9 +90,7 @@ class RigRun:
         if not np.all(np.isfinite(y)):
             return nan_stepinfo()
         if setpoint is not None:
-            setpoint = float(setpoint)
-            if not math.isfinite(setpoint) or setpoint == 0.0:
-                raise ValueError(f'setpoint must be a finite, non-zero displacement (m), got {setpoint!r}')
+            setpoint = _check_setpoint(setpoint)     # 'abc' or [0.01]: the same message as sse's
         return sampled_stepinfo(self.t, y, y_final=setpoint, y_initial=0.0, settling_band=settling_band)
 
     def sse(self, setpoint: float, source: str = 'truth') -> float:
