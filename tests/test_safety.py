@@ -682,3 +682,39 @@ def test_controller_follows_one_plant_and_refuses_a_second_ones_samples(h):
     assert [c.sample for c in commands] == [0, 2]
     assert commands[1].voltage == pytest.approx(20.0 * (0.01 - 100 * RES), rel=1e-12)
     assert node.plant_source == 'plant-a'
+
+
+def test_the_controller_s_refusals_are_in_its_diagnostics_and_analyze_prints_them(h):
+    """The controller counted the samples it refused, and said so in its log only: no trace in a
+    bag. Its diagnostics now carry the counts (not as deadline misses), and analyze prints them."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    node, commands, pub = _p_controller_after_sample_0(h)
+    reports = h.listen(DiagnosticArray, 'diagnostics')
+    pub.publish(encoder_msg(2, [0, 0, 0]))                        # 3 carts: refused
+    pub.publish(encoder_msg(2, [2**31 - 1, 0]))                    # beyond the travel: implausible
+    assert h.wait_for(lambda: node.rejected == 2)
+
+    def values():
+        for r in reversed(reports):
+            for st in r.status:
+                v = {kv.key: kv.value for kv in st.values}
+                if 'refused_samples' in v:
+                    return v, st
+        return None, None
+    assert h.wait_for(lambda: values()[0] is not None and values()[0]['refused_samples'] == '2', timeout=10)
+    v, st = values()
+    assert v['implausible_samples'] == '1' and v['samples_from_another_plant'] == '0'
+    assert 'refused' not in st.message                           # no deadline was missed
+    from flexcart_tools.commands.analyze import print_deadlines, print_refused_samples
+    report = {'flexcart_pd_controller': {'reports': 3, 'warnings': 0, 't': 1.0, 'skipped_ticks': 0,
+                                         'refused_samples': 2, 'implausible_samples': 1,
+                                         'samples_from_another_plant': 0}}
+    import contextlib
+    import io
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        print_refused_samples(report)
+        print_deadlines(report)
+    text = out.getvalue()
+    assert 'refused encoder samples: 2 by flexcart_pd_controller (1 implausible, 0 from another plant)' in text
+    assert 'deadlines flexcart_pd_controller: 0 skipped ticks\n' in text

@@ -45,11 +45,22 @@ def print_safety(report: dict) -> None:
               + f'; carts at rest (< {1e3 * REST_SPEED:g} mm/s) at {at(f["at_rest_at"])}')
 
 
+REFUSAL_KEYS = ('refused_samples', 'implausible_samples', 'samples_from_another_plant')
+
+
+def print_refused_samples(report: dict) -> None:
+    """The encoder samples a controller refused (its diagnostics' last counts), when any."""
+    for node, entry in sorted(report.items()):
+        if entry.get('refused_samples'):
+            print(f'refused encoder samples: {entry["refused_samples"]} by {node} ({entry.get("implausible_samples", 0)} '
+                  f'implausible, {entry.get("samples_from_another_plant", 0)} from another plant)')
+
+
 def print_deadlines(report: dict) -> None:
     """One line per node: its deadline-miss counters (totals of the run) and its scheduling."""
     for node, entry in sorted(report.items()):
         counts = [f'{v} {k.replace("_", " ")}' for k, v in entry.items()
-                  if k not in ('reports', 'warnings', 'scheduling', 't') and isinstance(v, int)]
+                  if k not in ('reports', 'warnings', 'scheduling', 't') + REFUSAL_KEYS and isinstance(v, int)]
         print(f'deadlines {node}: ' + (', '.join(counts) or 'none counted')
               + (f'  [{entry["scheduling"]}]' if 'scheduling' in entry else ''))
 
@@ -102,6 +113,7 @@ def run(args) -> int:
     print(f'peaks: |V| {pk["voltage"]:.3f} V  |I| {pk["current"]:.3f} A  |P| {pk["power"]:.3f} W'
           + (f'  |command| {pk["command"]:.3f} V' if 'command' in pk else ''))
     print_safety(summary['safety'])
+    print_refused_samples(summary['deadlines'])
     print_deadlines(summary['deadlines'])
     for f in figures:
         print(f'figure: {f}')

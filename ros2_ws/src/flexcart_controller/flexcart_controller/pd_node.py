@@ -139,7 +139,10 @@ class PDControllerNode(Node):
         elif not self.readers_matched:    # lockstep: until motor_command has its readers
             self.timer = self.create_timer(0.005, self._flush_deferred, clock=self.wall)
         # Deadline misses on `diagnostics` every second (and the totals at the end): a bag shows them.
-        self.diagnostics = DeadlineDiagnostics(self, self.deadline_misses, self._diagnostics_stamp_ns)
+        self.diagnostics = DeadlineDiagnostics(self, self.deadline_misses, self._diagnostics_stamp_ns,
+                                               refusals=lambda: {'refused_samples': self.rejected,
+                                                                 'implausible_samples': self.implausible,
+                                                                 'samples_from_another_plant': self.foreign})
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(
             f'PD up: kp {self.kp:g} V/m, kd {self.kd:g} V*s/m, tau {self.tau:g} s, {self.pd_form}, '

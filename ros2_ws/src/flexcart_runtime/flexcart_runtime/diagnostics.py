@@ -31,9 +31,10 @@ class DeadlineDiagnostics:
     matched: the first report a reader gets then counts every miss since the node started."""
 
     def __init__(self, node, counters: Callable[[], dict], stamp_ns: Callable[[], int],
-                 info: dict | None = None, period: float = PERIOD):
+                 info: dict | None = None, period: float = PERIOD, refusals: Callable[[], dict] | None = None):
         self.node = node
         self.counters = counters
+        self.refusals = refusals     # {name: count} of input refused so far: reported, not a deadline miss
         self.stamp_ns = stamp_ns
         self.info = dict(info or {})
         self.previous: dict = {}
@@ -53,7 +54,9 @@ class DeadlineDiagnostics:
         else:
             st.level = DiagnosticStatus.OK
             st.message = 'no deadline missed since the last report'
+        refused = self.refusals() if self.refusals is not None else {}
         st.values = ([KeyValue(key=k, value=str(v)) for k, v in counts.items()]
+                     + [KeyValue(key=k, value=str(int(v))) for k, v in refused.items()]
                      + [KeyValue(key=k, value=str(v)) for k, v in self.info.items()])
         return st
 
