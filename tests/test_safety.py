@@ -196,14 +196,21 @@ def test_row8_stamp_sec_minus_2_31_is_refused_and_the_bag_stays_sane(h, tmp_path
     time.sleep(0.05)
     assert all(s.commanded_voltage == 1.0 for s in states if not s.command_timed_out)
     # The recorder writes such a message with the last sane bag time: start/end stay the run's.
+    assert_recorded_within_the_run(tmp_path, bad, future)
+
+
+def assert_recorded_within_the_run(tmp_path, *odd):
+    """Good commands stamped t0, t0 + 1 ms, t0 + 2 ms with `odd` ones between them, through the
+    recorder's path (ordering, then the writer): every message in the bag, which starts at t0
+    and lasts 2 ms."""
     from rclpy.serialization import serialize_message
     from flexcart_recorder.bag import BagWriter
     from flexcart_recorder.ordering import Orderer
     writer = BagWriter(tmp_path / 'bag')
-    rec = Orderer(writer, lambda topic, timeout: {})      # the recorder's path: ordering, then the writer
+    rec = Orderer(writer, lambda topic, timeout: {})
     rec.msgtypes['/motor_command'] = 'flexcart_msgs/msg/MotorCommand'
     t0 = time.time_ns()
-    for m in (cmd(0.5, t_ns=t0), bad, cmd(0.5, t_ns=t0 + 10**6), future, cmd(0.5, t_ns=t0 + 2 * 10**6)):
+    for m in (cmd(0.5, t_ns=t0), odd[0], cmd(0.5, t_ns=t0 + 10**6), odd[1], cmd(0.5, t_ns=t0 + 2 * 10**6)):
         rec.add(0, '/motor_command', serialize_message(m), {}, time.monotonic())
     rec.release(time.monotonic(), final=True)
     writer.close()
@@ -218,25 +225,10 @@ def test_a_stamp_far_behind_the_run_leaves_the_bag_s_start_and_end_the_run_s(tmp
     """`ros2 topic pub` stamps 0; sec -1 with nanosec 2^32-1 reads as +3.29 s. Either, once in a
     realtime run, made the bag start in 1970 (duration 1.8e9 s): only negative stamps and those
     a minute ahead were judged."""
-    from rclpy.serialization import serialize_message
-    from flexcart_recorder.bag import BagWriter
-    from flexcart_recorder.ordering import Orderer
-    writer = BagWriter(tmp_path / 'bag')
-    rec = Orderer(writer, lambda topic, timeout: {})
-    rec.msgtypes['/motor_command'] = 'flexcart_msgs/msg/MotorCommand'
-    t0 = time.time_ns()
     zero = cmd(0.5, t_ns=0)
     wrapped = cmd(0.5)
     wrapped.header.stamp.sec, wrapped.header.stamp.nanosec = -1, 2**32 - 1
-    for m in (cmd(0.5, t_ns=t0), zero, cmd(0.5, t_ns=t0 + 10**6), wrapped, cmd(0.5, t_ns=t0 + 2 * 10**6)):
-        rec.add(0, '/motor_command', serialize_message(m), {}, time.monotonic())
-    rec.release(time.monotonic(), final=True)
-    writer.close()
-    import yaml
-    info = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
-    assert info['starting_time']['nanoseconds_since_epoch'] == t0
-    assert info['duration']['nanoseconds'] == 2 * 10**6
-    assert info['message_count'] == 5
+    assert_recorded_within_the_run(tmp_path, zero, wrapped)
 
 
 def test_row6_interleaved_invalid_messages_are_logged_rate_limited(h, capfd):
