@@ -9,6 +9,8 @@ import numpy as np
 
 from flexcart_core.errors import FlexcartError
 
+from .bags import load_run, read_metadata, read_only_sqlite
+
 FORMATS = ('csv', 'mat', 'parquet')
 
 
@@ -19,11 +21,6 @@ def _bag_dir(bag) -> Path:
     if not path.is_dir():
         raise FlexcartError(f'{path} is not a rosbag2 bag directory')
     return path
-
-
-def _yaml_meta(path: Path) -> dict:
-    from .bags import read_metadata
-    return read_metadata(path)
 
 
 def _qos_list(value) -> list:
@@ -40,7 +37,7 @@ def _qos_list(value) -> list:
 def bag_info(bag) -> dict:
     """A dict of what the bag holds, counted from its file (not only from metadata.yaml)."""
     path = _bag_dir(bag)
-    meta = _yaml_meta(path)
+    meta = read_metadata(path)
     qos_meta = {t['topic_metadata']['name']: _qos_list(t['topic_metadata'].get('offered_qos_profiles'))
                 for t in meta.get('topics_with_message_count') or [] if 'topic_metadata' in t}
     mcaps, dbs = sorted(path.glob('*.mcap')), sorted(path.glob('*.db3'))
@@ -75,7 +72,7 @@ def bag_info(bag) -> dict:
         start = end = None
         for f in dbs:
             try:
-                con = sqlite3.connect(Path(f).resolve().as_uri() + '?mode=ro', uri=True)   # '#', '?' escaped
+                con = read_only_sqlite(f)
                 cols = [r[1] for r in con.execute('PRAGMA table_info(topics)')]
                 qcol = 'offered_qos_profiles' if 'offered_qos_profiles' in cols else "''"
                 hcol = 'type_description_hash' if 'type_description_hash' in cols else "''"
@@ -137,7 +134,6 @@ def topic_tables(data, resolution: float) -> dict:
 
 
 def export(bag, fmt: str, out=None) -> list[Path]:
-    from .bags import load_run
     if fmt not in FORMATS:
         raise FlexcartError(f'format must be one of {", ".join(FORMATS)}, got {fmt!r}')
     data = load_run(bag, need=())
@@ -214,7 +210,7 @@ def recover(bag) -> dict:
     counts = {ch.topic: s.count(cid) for cid, ch in s.channels.items()}
     if s.complete:
         return {'recovered': False, 'counts': counts}
-    meta = _yaml_meta(path)
+    meta = read_metadata(path)
     msgs = []
     for cid in s.channels:
         times = s.log_times(cid)

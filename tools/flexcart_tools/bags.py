@@ -206,11 +206,12 @@ def decode_command(raws: list[bytes]) -> dict:
     out = {k: v[order] for k, v in out.items()}
     # Sources numbered in the order their first commands are stamped
     seen, first = np.unique(out['source'], return_index=True)
+    in_order = seen[np.argsort(first)]
     renumber = np.empty(len(names), dtype=np.int64)
-    renumber[seen[np.argsort(first)]] = np.arange(seen.size)
+    renumber[in_order] = np.arange(in_order.size)
     out['source'] = renumber[out['source']]
     by_index = list(names)
-    out['sources'] = [by_index[i] for i in seen[np.argsort(first)]]
+    out['sources'] = [by_index[i] for i in in_order]
     out['odd'] = odd
     return out
 
@@ -420,13 +421,19 @@ def _read_mcap(path: Path, files: list[Path]):
     return raws, samples, problems
 
 
+def read_only_sqlite(db) -> sqlite3.Connection:
+    """A rosbag2 .db3 opened read-only, its path escaped in the URI: file:<path>?mode=ro with a
+    '#' in the path opened the part before it read-write (and created it)."""
+    return sqlite3.connect(Path(db).resolve().as_uri() + '?mode=ro', uri=True)
+
+
 def _sqlite_blobs(db: Path, topic: str) -> list[bytes]:
     """Every message of a topic straight from a rosbag2 sqlite3 file, in recording order.
 
     rosbags has opened and checked the bag; this only skips its per-message generator, which
     costs ~2.5 us a message (seconds for a 10-minute bag).
     """
-    con = sqlite3.connect(Path(db).resolve().as_uri() + '?mode=ro', uri=True)   # '#', '?' escaped
+    con = read_only_sqlite(db)
     try:
         rows = con.execute('SELECT m.data FROM messages m JOIN topics t ON m.topic_id = t.id '
                            'WHERE t.name = ? ORDER BY m.id', (topic,)).fetchall()

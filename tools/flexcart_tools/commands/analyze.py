@@ -75,11 +75,10 @@ def run(args) -> int:
     setpoint = args.setpoint if args.setpoint is not None else data.meta_float('setpoint')
     if setpoint is None or not math.isfinite(setpoint) or setpoint == 0:
         raise FlexcartError(f'bag {args.bag} does not record a non-zero setpoint; pass --setpoint')
-    # The bag's own params_file may be another machine's (then the shipped rig); --params must exist.
-    params_file = data.meta.get('params_file') or None
-    if params_file and not Path(params_file).is_file():
-        params_file = None
-    params_file = args.params or params_file
+    params_file = args.params          # must exist (load_params says so)
+    if params_file is None:            # the bag's own may be another machine's: then the shipped rig
+        recorded = data.meta.get('params_file')
+        params_file = recorded if recorded and Path(recorded).is_file() else None
     n_carts = data.state['position'].shape[1]
     params = load_params(params_file, n_carts=n_carts)
     reasons = implausible_reasons(data, params.travel)

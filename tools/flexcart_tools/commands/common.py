@@ -177,6 +177,14 @@ def check_rates(args) -> None:
                             f'{args.plant_rate:g} and {args.controller_rate:g} Hz')
 
 
+def check_run_length(args) -> None:
+    """--duration of at least one controller period (checked rates first): a shorter run has no
+    tick, and its step response no two samples."""
+    if args.duration * args.controller_rate < 1:
+        raise FlexcartError(f'--duration must be at least one controller period ({1 / args.controller_rate:g} s), '
+                            f'got {args.duration}')
+
+
 # ------------------------------------------------------------------------------ the gain grid
 
 def add_grid_args(parser, kp=DEFAULT_KP, kd=DEFAULT_KD) -> None:

@@ -49,9 +49,7 @@ def _check(args) -> None:
         if not (math.isfinite(v) and v >= 0):
             raise FlexcartError(f'--{name.replace("_", "-")} must be >= 0 (0 = none), got {v}')
     common.check_rates(args)
-    if args.duration * args.controller_rate < 1:
-        raise FlexcartError(f'--duration must be at least one controller period ({1 / args.controller_rate:g} s), '
-                            f'got {args.duration}')
+    common.check_run_length(args)
 
 
 def run(args) -> int:

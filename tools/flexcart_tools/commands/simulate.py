@@ -50,9 +50,7 @@ def run(args) -> int:
         raise FlexcartError('--duration x --plant-rate is over 5e7 samples; shorten the run')
     if not (math.isfinite(args.encoder_noise) and args.encoder_noise >= 0):
         raise FlexcartError(f'--encoder-noise must be >= 0 counts, got {args.encoder_noise}')
-    if args.duration * min(args.plant_rate, args.controller_rate) < 1:
-        raise FlexcartError(f'--duration must be at least one controller period ({1 / args.controller_rate:g} s), '
-                            f'got {args.duration}')
+    common.check_run_length(args)
     common.check_seed(args.seed)
     out = common.make_out_dir(args.out) if args.out else None
     params = common.params_from_args(args)
