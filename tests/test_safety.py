@@ -127,6 +127,18 @@ def test_row2_rogue_publisher_at_1khz_is_refused_and_counted(h):
     assert node.owner == 'controller'
 
 
+def test_another_source_answering_samples_never_published_is_refused_as_foreign(h):
+    """The sample bound is the owner's: a second controller following another plant answers that
+    plant's samples, and is refused as not owning the motor, as before the bound (judged first,
+    it made test_row6's counts depend on which plant that controller happened to follow)."""
+    node, pub, states = realtime_plant(h, command_timeout=0.5)
+    feed(pub, lambda: cmd(2.0), 0.1)
+    for sample in (10**6, 2**63):
+        pub.publish(cmd(-3.0, 'other', sample=sample))
+    assert h.wait_for(lambda: states[-1].foreign_commands == 2)
+    assert states[-1].implausible_commands == 0 and node.owner == 'ctl'
+
+
 def test_a_source_name_of_a_megabyte_is_logged_shortened(h, capfd):
     """frame_id is the sender's to choose: a refusal once copied a 1 MB one into one log line of
     1,000,210 characters (and the owner's into its 'motor owned by' line)."""

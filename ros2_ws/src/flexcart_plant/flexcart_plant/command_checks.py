@@ -6,13 +6,11 @@ import math
 import time
 
 
-def implausible_command(msg, dac_range: float, latest_sample: int, realtime_window=None):
+def implausible_command(msg, dac_range: float, realtime_window=None):
     # msg: a flexcart_runtime.wire.CommandSample (voltage, sample, stamp_ns)
     """(kind, detail) when the MotorCommand cannot be a plausible one, else None.
 
-    Refused: a non-finite voltage, one beyond the D/A range (+-dac_range V: not clipped), an
-    answer to a sample beyond `latest_sample` (no controller can answer a sample the plant has
-    not published; MotorCommand.sample is a uint64, PlantState.command_sample an int64), a
+    Refused: a non-finite voltage, one beyond the D/A range (+-dac_range V: not clipped), a
     negative stamp; in realtime (realtime_window = (plant start, system ns; command_timeout, s))
     also a stamp from before the plant started or from the future, by more than command_timeout."""
     v = msg.voltage
@@ -22,9 +20,6 @@ def implausible_command(msg, dac_range: float, latest_sample: int, realtime_wind
     if abs(v) > dac_range:
         return ('MotorCommand beyond the D/A range',
                 f'{v:g} V is beyond the D/A range +-{dac_range:g} V (sample {msg.sample})')
-    if msg.sample > latest_sample:
-        return ('MotorCommand answering a sample never published',
-                f'sample {msg.sample} is beyond the latest sample {latest_sample}')
     if stamp_ns < 0:
         return 'MotorCommand stamped before the run', f'stamp {stamp_ns * 1e-9:.9g} s is negative'
     if realtime_window is not None:
@@ -37,4 +32,15 @@ def implausible_command(msg, dac_range: float, latest_sample: int, realtime_wind
         if stamp_ns > now_ns + slack:
             return ('MotorCommand stamped in the future',
                     f'stamp {(stamp_ns - now_ns) * 1e-9:.6g} s ahead of the plant clock')
+    return None
+
+
+def answers_no_published_sample(msg, latest_sample: int):
+    """(kind, detail) when the command answers a sample beyond `latest_sample`, else None: no
+    controller can answer a sample the plant has not published (MotorCommand.sample is a uint64,
+    PlantState.command_sample an int64: 2^63 once ended the plant). Judged for the motor's owner
+    only: another source's commands are refused as foreign whatever they answer."""
+    if msg.sample > latest_sample:
+        return ('MotorCommand answering a sample never published',
+                f'sample {msg.sample} is beyond the latest sample {latest_sample}')
     return None

@@ -61,7 +61,7 @@ from flexcart_runtime.direct_wait import DirectWait, alone_in_executor
 from flexcart_runtime.node_main import run_node
 from flexcart_runtime.node_params import NodeConfigError
 from flexcart_runtime import wire
-from .command_checks import implausible_command
+from .command_checks import answers_no_published_sample, implausible_command
 from .parameters import declare_plant_parameters
 from flexcart_core.params import ParamsError
 from flexcart_runtime.ratelog import RateLimitedLog, shown
@@ -253,28 +253,27 @@ class PlantNode(Node):
         nothing for `owner_timeout` s (it died, or stopped), the next source heard owns it; by
         then the amplifier is already at 0 V (command_timeout <= owner_timeout).
         """
-        bad = implausible_command(msg, self.rig_params.dac_range, self.rig.sample,
+        bad = implausible_command(msg, self.rig_params.dac_range,
                                   (self.start_ns, self.command_timeout) if self.mode == 'realtime' else None)
+        source, now = msg.frame_id, time.monotonic()
+        takes_over = source != self.owner and (self.owner is None or now - self.owner_heard > self.owner_timeout)
+        if bad is None and source != self.owner and not takes_over:
+            self.foreign += 1
+            self.refusals.refuse('MotorCommand from a source that does not own the motor',
+                                 f'source {shown(source)}, {msg.voltage:g} V (owner {shown(self.owner)})')
+            return False
+        bad = bad or answers_no_published_sample(msg, self.rig.sample)
         if bad is not None:
             self.implausible += 1
             self.refusals.refuse(*bad)
             return False
-        source = msg.frame_id
-        now = time.monotonic()
-        if source != self.owner:
-            if self.owner is None or now - self.owner_heard > self.owner_timeout:
-                if self.owner is None:
-                    self.get_logger().info(f'motor owned by command source {shown(source)}')
-                else:
-                    self.get_logger().warning(
-                        f'motor handed over from command source {shown(self.owner)} (silent for '
-                        f'{now - self.owner_heard:.3f} s) to {shown(source)}')
-                self.owner = source
+        if takes_over:
+            if self.owner is None:
+                self.get_logger().info(f'motor owned by command source {shown(source)}')
             else:
-                self.foreign += 1
-                self.refusals.refuse('MotorCommand from a source that does not own the motor',
-                                     f'source {shown(source)}, {msg.voltage:g} V (owner {shown(self.owner)})')
-                return False
+                self.get_logger().warning(f'motor handed over from command source {shown(self.owner)} (silent '
+                                          f'for {now - self.owner_heard:.3f} s) to {shown(source)}')
+            self.owner = source
         self.owner_heard = now
         return True
 
