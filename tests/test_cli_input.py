@@ -31,7 +31,9 @@ def flexcart(*args, timeout=120):
     (['simulate', '--kp', '40', '--kd', '1.8', '--fidelity', 'rig', '--seed', '-1'], '--seed'),
     (['robust', '--kp', '40', '--kd', '1.8', '--samples', '5', '--seed', '-1'], '--seed'),
     (['simulate', '--kp', '40', '--kd', '1.8', '--out', '/sys/kernel'], '--out'),      # PermissionError
-    (['closed-loop', '--kp', '1e300', '--kd', '1.8'], 'closed loop'),   # numpy's RuntimeWarning lines first
+    # numpy's RuntimeWarning lines came first, then numpy's "Array must not contain infs or NaNs"
+    (['closed-loop', '--kp', '1e300', '--kd', '1.8'], 'too large: the closed loop\'s coefficients overflow'),
+    (['closed-loop', '--kp', '1', '--kd', '1e300'], 'too large: the closed loop\'s coefficients overflow'),
     (['design', '--kp', '30', '50', '3', '--kd', '1', '2', '3', '--samples', '2', '--out', '/sys/kernel'], '--out'),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, words):

@@ -62,6 +62,11 @@ def closed_loop(plant_num, plant_den, kp: float, kd: float, tau: float = DEFAULT
     open_den = np.polymul(cd, gd)
     char = _trim(_poly_add(open_den, open_num))
     num = _trim(open_num)
+    with np.errstate(over='ignore'):
+        # np.roots divides by the leading coefficient; the gains' terms must survive that too.
+        monic = char / char[0]
+    if not (np.all(np.isfinite(monic)) and np.all(np.isfinite(num))):
+        raise ValueError('gains too large: the closed loop\'s coefficients overflow a float')
     poles = np.roots(char) if char.size > 1 else np.array([], dtype=complex)
     stable = bool(char.size > 1 and strictly_stable(poles))
     if stable:
