@@ -190,6 +190,27 @@ def test_the_controller_limits_the_setpoint_by_the_travel_of_the_run_s_rig(tmp_p
     assert result.ok                                  # within 0.13 m: runs
 
 
+def test_a_rig_with_an_amplifier_gain_runs_as_flexcart_simulate_says(tmp_path):
+    """A +-4 V D/A behind a gain-2 amplifier, the supply at +-5 V: the PD saturates at 5 V at the
+    motor, which the D/A gives as 2.5 V. The plant took a command for D/A volts and refused every
+    saturated one as beyond the +-4 V D/A (120 refusals, a 60 s stall at sample 0, exit 0),
+    while the offline rig clipped it: the bag was not what `flexcart simulate --fidelity rig` gives."""
+    rig = (ROOT / 'ros2_ws/src/flexcart_core/flexcart_core/config/rig.yaml').read_text()
+    changed = {'dac_range:': 'dac_range: 4.0', 'amplifier_gain:': 'amplifier_gain: 2.0'}
+    gain2 = tmp_path / 'gain2.yaml'
+    gain2.write_text('\n'.join(next((v for k, v in changed.items() if ln.startswith(k)), ln)
+                               for ln in rig.splitlines()))
+    result = run_graph(40.0, 1.8, 0.02, 0.5, progress=False, params_file=str(gain2),
+                       bag=tmp_path / 'bag', log_dir=tmp_path / 'logs')
+    assert result.ok, f'{result.failed}: {result.message}'
+    data = load_run(result.bag_path)
+    sim = simulate(load_params(gain2), 40.0, 1.8, setpoint=0.02, duration=0.5, fidelity='rig')
+    assert np.max(np.abs(sim.voltage)) == 5.0                         # the saturated commands matter
+    assert data.state['rejected'][-1] == 0
+    assert np.array_equal(data.encoder['counts'], sim.counts)
+    assert np.array_equal(data.state['position'], sim.position)
+
+
 @pytest.mark.parametrize('node,item,option', [
     ('plant', 'duration:=0.5', '--duration'), ('plant', 'rate:=2000.0', '--plant-rate'),
     ('plant', 'wait_subscribers:=0', 'from the readers it starts'), ('controller', 'mode:=realtime', '--mode'),

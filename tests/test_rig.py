@@ -14,6 +14,7 @@ from flexcart_core import quantizers
 from flexcart_core import rig as rigmod
 from flexcart_core.quantizers import counts_to_position, dac_code, dac_output, position_to_counts
 from flexcart_core.rig import Rig
+from flexcart_core.simulate import simulate_rig
 
 # Appendix A values, copied (tests do not read ../shared).
 M1, M2 = 0.96, 0.47
@@ -99,6 +100,28 @@ def test_dac_quantizes_to_the_12_bit_code_grid_over_10_volts(params):
     # Amplifier supply limit after the D/A: 6 V asks for code 1229 but the motor sees 5 V.
     assert dac_code(6.0, params) == 1229 and dac_output(6.0, params) == 5.0
     assert dac_output(-7.0, params) == -5.0
+
+
+def test_a_command_is_in_motor_volts_whatever_the_amplifier_gain(params):
+    """A command is the voltage asked for at the motor (G1's input, the PD's output): the D/A is
+    written v / gain. A +-5 V D/A behind a gain-2 amplifier has the same steps at the motor
+    (10/4096 V x 2) as the shipped +-10 V D/A at gain 1, so the two rigs are the same rig. The
+    gain used to multiply the command instead: the loop gain doubled, and a 5 V command was
+    beyond the +-5 V D/A (the plant refused every saturated PD command)."""
+    gain2 = params.replace(dac_range=5.0, amplifier_gain=2.0)
+    assert dac_code(1.234, gain2) == dac_code(1.234, params) == 253
+    assert dac_output(1.234, gain2) == 253 * 20.0 / 4096
+    assert dac_output(5.0, gain2) == 5.0 and dac_code(5.0, gain2) == 1024
+    assert gain2.command_range == 10.0
+    shipped = simulate_rig(params, 40.0, 1.8, setpoint=0.05, duration=1.0)
+    other = simulate_rig(gain2, 40.0, 1.8, setpoint=0.05, duration=1.0)
+    assert np.max(np.abs(shipped.voltage)) == 5.0                     # saturated: the range matters
+    assert np.array_equal(shipped.position, other.position) and np.array_equal(shipped.counts, other.counts)
+    assert np.array_equal(shipped.voltage, other.voltage) and np.array_equal(shipped.dac_code, other.dac_code)
+    # Without the D/A's steps the motor gets the command itself, not gain x command.
+    rig = Rig(gain2, dac_quantization=False)
+    rig.step(1.234)
+    assert rig.state().voltage == 1.234
 
 
 def test_rig_applies_the_quantized_voltage(params):

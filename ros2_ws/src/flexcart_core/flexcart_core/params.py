@@ -117,6 +117,12 @@ class RigParams:
     def n_carts(self) -> int:
         return len(self.masses)
 
+    @property
+    def command_range(self) -> float:
+        """The most a command may ask at the motor (V): the D/A's full scale times the amplifier's
+        gain (a command is in motor volts; the D/A is written v / amplifier_gain)."""
+        return self.dac_range * self.amplifier_gain
+
     def replace(self, **changes) -> 'RigParams':
         """A validated copy with some values changed (e.g. a Monte Carlo sample)."""
         merged = dataclasses.asdict(self)

@@ -1,5 +1,9 @@
 """The rig's two quantizers: the D/A converter (volts -> code -> volts) and the cart encoders
-(position -> counts -> position). One definition each, used by the rig (also on its per-step fast
+(position -> counts -> position).
+
+A command is the voltage asked for at the motor (Va, the input of G1): the D/A is written
+v / amplifier_gain and the amplifier multiplies it back, as a QUARC model's amplifier-gain
+compensation block does before its HIL write. With the gain-1 cable nothing changes. One definition each, used by the rig (also on its per-step fast
 path), the offline simulation and the nodes.
 
 D/A rounding: LSB = 2*dac_range / 2^dac_bits (20 V / 4096 = 4.8828125 mV on the Q4);
@@ -40,11 +44,12 @@ def clip_code(code: int, half_code: int) -> int:
 
 
 def dac_code(commanded_voltage: float, params: RigParams) -> int:
-    """The D/A code for a commanded voltage: round(v / LSB) (ties to even), clipped to the code range."""
+    """The D/A code for a commanded motor voltage: round(v / gain / LSB) (ties to even), clipped
+    to the code range."""
     v = float(commanded_voltage)
     if not math.isfinite(v):
         raise ValueError(f'commanded voltage must be finite, got {v!r}')
-    return clip_code(dac_unclipped_code(v, dac_lsb(params)), 1 << (params.dac_bits - 1))
+    return clip_code(dac_unclipped_code(v / params.amplifier_gain, dac_lsb(params)), 1 << (params.dac_bits - 1))
 
 
 def volts_from_code(code: int, lsb: float) -> float:
@@ -53,7 +58,8 @@ def volts_from_code(code: int, lsb: float) -> float:
 
 
 def dac_output(commanded_voltage: float, params: RigParams) -> float:
-    """Voltage at the motor terminals (V): D/A quantization, amplifier gain, then +-voltage_limit."""
+    """Voltage at the motor terminals (V): the D/A's code of v / gain, times the gain, then
+    +-voltage_limit."""
     out = volts_from_code(dac_code(commanded_voltage, params), dac_lsb(params)) * params.amplifier_gain
     return float(min(max(out, -params.voltage_limit), params.voltage_limit))
 

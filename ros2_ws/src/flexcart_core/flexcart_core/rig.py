@@ -3,7 +3,8 @@
 One implementation, used by `flexcart simulate --fidelity rig` and by the plant node.
 
 Signal chain of one plant step (period dt, SI units):
-    commanded volts -> 12-bit D/A over +-dac_range -> amplifier gain -> clamp +-voltage_limit
+    commanded volts (at the motor) -> / amplifier gain -> 12-bit D/A over +-dac_range -> amplifier
+    gain -> clamp +-voltage_limit
     -> held constant over dt (zero-order hold) -> exact solution of x' = A x + B va
     -> end stops at +-travel/2 -> encoder counts of the new sample.
 
@@ -140,8 +141,7 @@ class Rig:
     a float for all or one per cart), within +-travel/2; encoder_noise: Gaussian std (counts);
     rng_seed: seed of the noise generator.
     The keyword-only switches take parts of the hardware out, for the ladder of fidelity
-    (`flexcart ladder`): dac_quantization=False applies the commanded volts times the amplifier
-    gain unquantized, saturation=False drops the +-voltage_limit clamp (and the D/A range),
+    (`flexcart ladder`): dac_quantization=False applies the commanded volts unquantized, saturation=False drops the +-voltage_limit clamp (and the D/A range),
     end_stops=False lets the carts run through the stops. The rig and the plant node use all.
     """
 
@@ -198,12 +198,12 @@ class Rig:
             raise ValueError(f'commanded voltage must be finite, got {commanded_voltage!r}')
         p = self.params
         lsb = self._lsb
-        code = dac_unclipped_code(v, lsb)
+        code = dac_unclipped_code(v / p.amplifier_gain, lsb)
         self._code = clip_code(code, self._half_code)
         if self.dac_quantization:
             u = volts_from_code(self._code if self.saturation else code, lsb) * p.amplifier_gain
         else:
-            u = v * p.amplifier_gain
+            u = v
         if self.saturation:
             u = min(max(u, -p.voltage_limit), p.voltage_limit)
         self._commanded = v

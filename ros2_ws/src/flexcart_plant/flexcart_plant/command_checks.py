@@ -6,20 +6,21 @@ import math
 import time
 
 
-def implausible_command(msg, dac_range: float, realtime_window=None):
+def implausible_command(msg, command_range: float, realtime_window=None):
     # msg: a flexcart_runtime.wire.CommandSample (voltage, sample, stamp_ns)
     """(kind, detail) when the MotorCommand cannot be a plausible one, else None.
 
-    Refused: a non-finite voltage, one beyond the D/A range (+-dac_range V: not clipped), a
+    Refused: a non-finite voltage, one beyond the D/A range (+-command_range V at the motor:
+    RigParams.command_range, dac_range times the amplifier gain; not clipped), a
     negative stamp; in realtime (realtime_window = (plant start, system ns; command_timeout, s))
     also a stamp from before the plant started or from the future, by more than command_timeout."""
     v = msg.voltage
     stamp_ns = msg.stamp_ns
     if not math.isfinite(v):
         return 'MotorCommand with a non-finite voltage', f'voltage {v!r} (sample {msg.sample})'
-    if abs(v) > dac_range:
+    if abs(v) > command_range:
         return ('MotorCommand beyond the D/A range',
-                f'{v:g} V is beyond the D/A range +-{dac_range:g} V (sample {msg.sample})')
+                f'{v:g} V is beyond the D/A range +-{command_range:g} V (sample {msg.sample})')
     if stamp_ns < 0:
         return 'MotorCommand stamped before the run', f'stamp {stamp_ns * 1e-9:.9g} s is negative'
     if realtime_window is not None:

@@ -253,7 +253,7 @@ class PlantNode(Node):
         nothing for `owner_timeout` s (it died, or stopped), the next source heard owns it; by
         then the amplifier is already at 0 V (command_timeout <= owner_timeout).
         """
-        bad = implausible_command(msg, self.rig_params.dac_range,
+        bad = implausible_command(msg, self.rig_params.command_range,
                                   (self.start_ns, self.command_timeout) if self.mode == 'realtime' else None)
         source, now = msg.frame_id, time.monotonic()
         takes_over = source != self.owner and (self.owner is None or now - self.owner_heard > self.owner_timeout)
