@@ -34,6 +34,10 @@ def flexcart(*args, timeout=120):
     # numpy's RuntimeWarning lines came first, then numpy's "Array must not contain infs or NaNs"
     (['closed-loop', '--kp', '1e300', '--kd', '1.8'], 'too large: the closed loop\'s coefficients overflow'),
     (['closed-loop', '--kp', '1', '--kd', '1e300'], 'too large: the closed loop\'s coefficients overflow'),
+    # The rungs without a supply limit overflowed (OverflowError in the D/A's round); the page's
+    # step figure hit a singular matrix at Kp 1e4: internal errors, exit 1.
+    (['ladder', '--kp', '1e9', '--kd', '1e9', '--graph', 'none'], "--kp must be within [-1000, 1000] (the PD node's range)"),
+    (['report', '--kp', '40', '--kd', '1e4', '--out', '/tmp/never-written'], "--kd must be within [-100, 100]"),
     (['design', '--kp', '30', '50', '3', '--kd', '1', '2', '3', '--samples', '2', '--out', '/sys/kernel'], '--out'),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, words):

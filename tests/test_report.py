@@ -188,7 +188,16 @@ def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
     assert cli.main(['report', '--out', str(tmp_path), '--chain-points', '1', '5']) == 2
     assert capsys.readouterr().err == 'flexcart: error: --chain-points needs at least 2 points per axis, got [1, 5]\n'
     assert cli.main(['report', '--out', str(tmp_path), '--chain-carts', '0', '2']) == 2
-    assert capsys.readouterr().err == 'flexcart: error: --chain-carts must all be >= 1, got [0, 2]\n'
+    assert capsys.readouterr().err.startswith('flexcart: error: --chain-carts must all be between 1 and 12, got [0, 2]')
+    # A chain's transfer function loses its poles to round-off beyond 12 carts (as `flexcart model`
+    # says): the page said a passive spring-damper chain of 40 carts had 16 unstable poles, exit 0.
+    for bad in (['--carts', '13'], ['--chain-carts', '2', '40']):
+        assert cli.main(['report', '--out', str(tmp_path), *bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith('flexcart: error: --') and 'between 1 and 12' in err and err.count('\n') == 1, err
+    # 25 M gain pairs: a MemoryError after 23 s, where --scan-points was refused at once.
+    assert cli.main(['report', '--out', str(tmp_path), '--chain-points', '5000', '5000']) == 2
+    assert capsys.readouterr().err == 'flexcart: error: grid of 25000000 points is larger than 20000000\n'
     assert cli.main(['report', '--out', str(tmp_path), '--plant', 'seed', '--carts', '3']) == 2
     err = capsys.readouterr().err
     assert err.startswith("flexcart: error: --plant seed is the seed's 2-cart G1") and err.count('\n') == 1
@@ -302,3 +311,23 @@ def test_ladder_table_leaves_out_rungs_not_run_and_says_so_once(ctx, page):
     assert 'not run' not in sec.split('<table')[1]          # no row of a rung that did not run
     assert 'NaN</td><td>NaN' not in sec
     assert sec.count('are not run for this page') == 1
+
+
+def test_ladder_text_gives_the_kick_of_the_pd_form_of_the_page():
+    """A step r on the error meets the PD's high-frequency gain at once: Kp + Kd/tau for
+    Kp + Kd s/(tau s + 1), but Kd/tau for (Kp + Kd s)/(tau s + 1) (its Kp term is filtered too).
+    The page said (Kp + Kd/tau) r = 130 r for filtered-pd Kp 30, Kd 1, tau 0.01: it is 100 r."""
+    pd = report.ReportContext(load_params(), kp=30.0, kd=1.0, tau=0.01, form='filtered-pd',
+                              scan_kp=(-200.0, 200.0, 5), scan_kd=(-10.0, 10.0, 5),
+                              chain_kp=(-200.0, 200.0, 5), chain_kd=(-10.0, 10.0, 5))
+    d = section(pd, 'ladder')
+    assert d['kick'] == pytest.approx(1.0 / 0.01)
+    rung1 = [r for r in d['rows'] if r['rung'] == 1 and r['variant'] == 'as designed']
+    for row in rung1:                        # the linear loop's first command is the kick itself
+        assert row['peak_command'] == pytest.approx(100.0 * row['step'], rel=1e-6), row
+
+
+def test_a_scan_grid_other_than_flexcart_scan_s_names_its_command(page):
+    # The page called an 11 x 11 grid "the grid of flexcart scan" (401 x 201).
+    assert '<code>flexcart scan --kp -200 200 11 --kd -10 10 11</code>' in page
+    assert 'the grid of <code>flexcart scan</code>' not in page

@@ -58,6 +58,15 @@ def check_gains(args) -> None:
         check_finite('--kd', args.kd)
 
 
+def check_node_gains(args) -> None:
+    """Gains within the PD node's ranges, where the discrete PD runs with rungs that have no
+    supply limit (ladder, report): Kp 1e9 overflowed a float there (an internal error)."""
+    from flexcart_core.pd import KD_RANGE, KP_RANGE
+    for flag, value, (lo, hi) in (('--kp', args.kp, KP_RANGE), ('--kd', args.kd, KD_RANGE)):
+        if value is not None and not lo <= value <= hi:
+            raise FlexcartError(f'{flag} must be within [{lo:g}, {hi:g}] (the PD node\'s range), got {value:g}')
+
+
 def check_controller_args(args, gains: bool = True, tau_zero: bool = False) -> None:
     """check_gains and a finite tau > 0; tau = 0 (the ideal PD) where the loop is only analysed
     (`tau_zero`), never where the discrete PD runs."""

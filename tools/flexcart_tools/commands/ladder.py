@@ -39,6 +39,7 @@ def register(sub) -> None:
 
 def _check(args) -> None:
     common.check_controller_args(args)
+    common.check_node_gains(args)
     for r in args.setpoint:
         if not math.isfinite(r) or r == 0:
             raise FlexcartError(f'--setpoint values must be finite and non-zero, got {r}')

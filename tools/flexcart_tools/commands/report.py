@@ -34,7 +34,9 @@ def register(sub) -> None:
 def run(args) -> int:
     from .. import report
     common.check_controller_args(args)
+    common.check_node_gains(args)
     common.check_finite('--step', args.step)
+    common.check_carts(args, common.MAX_TF_CARTS)        # every section but the simulations is a transfer function
     params = common.params_from_args(args)
     if not 0 < abs(args.step) < params.travel / 2:
         raise FlexcartError(f'--step must be non-zero and within the half travel {params.travel / 2} m, got {args.step}')
@@ -43,9 +45,11 @@ def run(args) -> int:
     common.check_grid_size(*args.scan_points)
     if min(args.chain_points) < 2:
         raise FlexcartError(f'--chain-points needs at least 2 points per axis, got {list(args.chain_points)}')
+    common.check_grid_size(*args.chain_points)
     common.check_seed_plant(args.plant, params)
-    if min(args.chain_carts) < 1:
-        raise FlexcartError(f'--chain-carts must all be >= 1, got {list(args.chain_carts)}')
+    if not all(1 <= n <= common.MAX_TF_CARTS for n in args.chain_carts):
+        raise FlexcartError(f'--chain-carts must all be between 1 and {common.MAX_TF_CARTS}, got {list(args.chain_carts)} '
+                            '(a transfer function of a longer chain loses its poles to round-off)')
     ctx = report.ReportContext(params, kp=args.kp, kd=args.kd, tau=args.tau, form=args.form, step_size=args.step,
                                plant=args.plant,
                                scan_kp=_grid(DEFAULT_KP, args.scan_points[0]),

@@ -98,5 +98,12 @@ def ladder_data(ctx: ReportContext) -> dict:
                                    collapsed=f'the whole {rungs[0].result.t[-1]:g} s run, {variant}'))
     if not rows:
         raise SectionSkipped('no rung of the ladder ran')
-    return {'kp': kp, 'kd': kd, 'how': how, 'tau': ctx.tau, 'graph': graph, 'kick': kp + kd / ctx.tau,
+    return {'kp': kp, 'kd': kd, 'how': how, 'tau': ctx.tau, 'form': ctx.form, 'graph': graph,
+            'kick': initial_command_per_metre(kp, kd, ctx.tau, ctx.form),
             'rows': rows, 'not_run': not_run, 'remedy': LADDER_REMEDY, 'figures': figs}
+
+
+def initial_command_per_metre(kp: float, kd: float, tau: float, form: str) -> float:
+    """The PD's answer at the instant of a unit step on the error (its high-frequency gain, V/m):
+    Kp + Kd/tau for Kp + Kd s/(tau s + 1), Kd/tau for (Kp + Kd s)/(tau s + 1)."""
+    return kd / tau if form == 'filtered-pd' else kp + kd / tau

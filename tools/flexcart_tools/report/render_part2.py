@@ -52,7 +52,11 @@ def stability(d: dict) -> str:
                 'needs every coefficient positive; with Kp = 0 the free integrator of G1 stays a closed-loop '
                 'pole at 0.')
     share = 100 * d['stable_count'] / d['points']
-    return (f'<p>Scan of {grid_text(d["grid"])} (the grid of <code>flexcart scan</code>), {esc(d["form"])} PD, '
+    g = d['grid']
+    command = ('the grid of <code>flexcart scan</code>' if (g['kp']['n'], g['kd']['n']) == (401, 201) else
+               f'<code>flexcart scan --kp {fmt(g["kp"]["min"])} {fmt(g["kp"]["max"])} {g["kp"]["n"]} '
+               f'--kd {fmt(g["kd"]["min"])} {fmt(g["kd"]["max"])} {g["kd"]["n"]}</code>')
+    return (f'<p>Scan of {grid_text(g)} ({command}), {esc(d["form"])} PD, '
             f'&tau; = {fmt(d["tau"])} s.{_plant_note(d["plant"])} A point is stable when every closed-loop pole has '
             f'Re &lt; 0. <b>{count("stable_count", d["stable_count"])} of {d["points"]} points are stable</b> '
             f'({fmt(share, 3)} %), spanning {region_text(d["stable_kp_range"], d["stable_kd_range"])}.{note}</p>'

@@ -49,7 +49,8 @@ from flexcart_runtime.ratelog import RateLimitedLog, shown
 from flexcart_runtime.wire import EncoderSample, MotorCommandWire, read_encoder_counts
 
 from flexcart_core.params import load_params
-from flexcart_core.pd import DERIVATIVE_ON, PD_FORMS, DiscretePD, SetpointShaper, controller_divisor
+from flexcart_core.pd import (DERIVATIVE_ON, KD_RANGE, KP_RANGE, PD_FORMS, DiscretePD, SetpointShaper,
+                              controller_divisor)
 from flexcart_core.quantizers import position_from_counts
 
 ENCODER_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
@@ -57,8 +58,6 @@ COMMAND_DEPTH = 1000       # realtime keep-last; lockstep keep-all (flexcart_run
 MODES = ('lockstep', 'realtime')
 RUNTIME_PARAMETERS = ('kp', 'kd', 'setpoint')
 # Declared ranges (also the run-time validation).
-KP_RANGE = (-1000.0, 1000.0)     # V/m
-KD_RANGE = (-100.0, 100.0)       # V*s/m
 SETPOINT_RANGE = (-0.5, 0.5)     # m (the travel is 0.814 m)
 PHASE_TARGET = 0.5               # realtime: tick phase on the sample grid (plant periods after a sample)
 PHASE_WINDOW = 250               # realtime: ticks per phase check (0.5 s at 500 Hz)

@@ -36,6 +36,10 @@ import math
 PD_FORMS = ('filtered-derivative', 'filtered-pd')
 DERIVATIVE_ON = ('error', 'measurement')
 DEFAULT_TAU = 0.005          # s, the seed's 1/200 s derivative filter
+# The gains the PD node takes (its declared parameter ranges); the commands that run the discrete
+# PD (ladder, report) hold to them too: beyond them the unsaturated rungs overflow a float.
+KP_RANGE = (-1000.0, 1000.0)     # V/m
+KD_RANGE = (-100.0, 100.0)       # V*s/m
 
 
 def controller_coefficients(kp: float, kd: float, tau: float = DEFAULT_TAU,
