@@ -211,6 +211,42 @@ def test_a_rig_with_an_amplifier_gain_runs_as_flexcart_simulate_says(tmp_path):
     assert np.array_equal(data.state['position'], sim.position)
 
 
+def test_a_short_run_without_a_bag_reports_the_time_it_simulated():
+    """The plant ran before its progress writer had matched the launcher's watcher (the watcher
+    sees the writer before the writer sees it): a 0.2 s run was reported as "0.000 s simulated"
+    in about 1 of 3 runs (8 runs pass by luck about 4 % of the time). The plant now waits for that
+    reader too."""
+    for _ in range(8):
+        result = run_graph(KP, KD, STEP, 0.2, progress=False)
+        assert result.ok and result.sim_time == pytest.approx(0.2), (result.sim_time, result.message)
+
+
+def test_an_explicit_domain_in_use_is_refused_and_a_hundred_carts_run(tmp_path):
+    """Two `flexcart run` on one --domain-id drove each other's plants and recorded each other's
+    samples, both exit 0. And `--carts 100`, which the README promises, failed in the plant
+    (its n_carts range stopped at 20)."""
+    import rclpy
+    from flexcart_tools.graph.launcher import pick_domain_id
+    domain = pick_domain_id()
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.create_node('someone_elses_node', context=ctx)
+    try:
+        env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+        proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'run', '--kp', '20', '--kd', '1', '--duration', '0.1',
+                               '--carts', '100', '--domain-id', str(domain)],
+                              capture_output=True, text=True, timeout=120, env=env)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith('flexcart:')]
+    assert proc.returncode == 2 and lines == [ln for ln in proc.stderr.splitlines() if ln.strip()], proc.stderr
+    assert f'--domain-id {domain} is in use' in lines[0], lines
+    result = run_graph(KP, KD, STEP, 0.1, progress=False, n_carts=100, bag=tmp_path / 'bag')
+    assert result.ok, f'{result.failed}: {result.message}'
+    assert load_run(result.bag_path).encoder['counts'].shape == (101, 100)
+
+
 @pytest.mark.parametrize('node,item,option', [
     ('plant', 'duration:=0.5', '--duration'), ('plant', 'rate:=2000.0', '--plant-rate'),
     ('plant', 'wait_subscribers:=0', 'from the readers it starts'), ('controller', 'mode:=realtime', '--mode'),

@@ -316,7 +316,8 @@ class PlantNode(Node):
             return True
         return (self.pub_encoder.get_subscription_count() >= w
                 and self.pub_state.get_subscription_count() + (self.sample_observer is not None) >= w - 1
-                and (self.pub_clock is None or self.pub_clock.get_subscription_count() >= self.wait_clock_subscribers))
+                and (self.pub_clock is None or self.pub_clock.get_subscription_count() >= self.wait_clock_subscribers)
+                and (self.pub_progress is None or self.pub_progress.get_subscription_count() > 0))  # the launcher's watch
 
     def _earlier_sample(self):
         """A sample inside a controller tick: its EncoderCounts, serialized (or None), and what
