@@ -38,6 +38,12 @@ def flexcart(*args, timeout=120):
     # step figure hit a singular matrix at Kp 1e4: internal errors, exit 1.
     (['ladder', '--kp', '1e9', '--kd', '1e9', '--graph', 'none'], "--kp must be within [-1000, 1000] (the PD node's range)"),
     (['report', '--kp', '40', '--kd', '1e4', '--out', '/tmp/never-written'], "--kd must be within [-100, 100]"),
+    # 0.1 ms rounded to 0 plant samples, which the plant takes for "run forever" (sim 124 s of 0.0001).
+    (['run', '--kp', '40', '--kd', '1.8', '--duration', '0.0001'], '--duration must be at least one controller period'),
+    # OFF: no node finds another, the run hung 120 s and blamed the plant; 'subnet': rcl's fallback.
+    (['--discovery-range', 'OFF', 'run', '--kp', '40', '--kd', '1.8', '--duration', '1'], "discovery range 'OFF'"),
+    (['run', '--kp', '40', '--kd', '1.8', '--plant-arg', 'use_sim_time:=true', '--duration', '0.5', '--json'],
+     'use_sim_time: must be false'),
     (['design', '--kp', '30', '50', '3', '--kd', '1', '2', '3', '--samples', '2', '--out', '/sys/kernel'], '--out'),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, words):

@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog='flexcart',
         description='Digital twin and design workbench of the Quanser IP02 + Linear Flexible Joint rig.')
     parser.add_argument('--debug', action='store_true', help='show tracebacks of errors')
-    parser.add_argument('--discovery-range', choices=['LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF'],
+    parser.add_argument('--discovery-range', choices=rosenv.DISCOVERY_RANGES,
                         help='ROS_AUTOMATIC_DISCOVERY_RANGE for the nodes started (default LOCALHOST)')
     sub = parser.add_subparsers(dest='command', metavar='COMMAND')
     for name in COMMAND_MODULES:
@@ -90,6 +90,10 @@ def main(argv: list[str] | None = None) -> int:
             if i + 1 < len(raw):
                 import os
                 os.environ['FLEXCART_DISCOVERY_RANGE'] = raw[i + 1]
+        bad_range = rosenv.bad_discovery_range()
+        if bad_range:
+            print(f'flexcart: error: {bad_range}', file=sys.stderr)
+            return 2
         rosenv.ensure_environment()
         for s, handler in ((signal.SIGTERM, _stop_as_ctrl_c), (signal.SIGHUP, _stop_as_ctrl_c),
                            (signal.SIGINT, _interrupt)):

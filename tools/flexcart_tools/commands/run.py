@@ -43,9 +43,11 @@ def run(args) -> int:
     common.check_reference_args(args, step=False)
     common.check_carts(args)
     common.check_rates(args)
+    common.check_run_length(args)
     if args.composed:
         from ..graph.composed import check_composed
         check_composed(args.mode, 'events', None, None, args.pin_cpus)
+    _check_domain_free(args.domain_id)
     live = _start_live(args) if args.live is not None else None
     try:
         result = _run(args, run_graph, live)
@@ -53,6 +55,17 @@ def run(args) -> int:
         if live is not None:
             live.stop()
     return _report(args, result)
+
+
+def _check_domain_free(domain_id) -> None:
+    """An explicit --domain-id that a DDS participant holds already is refused: two runs there
+    drove each other's plants and recorded each other's samples, both exit 0. (A run picks a free
+    domain itself when none is given; run_graph, called from Python, lets a test share one.)"""
+    from ..graph.launcher import domain_in_use
+    if domain_id is not None and 0 <= domain_id <= 232 and domain_in_use(domain_id):
+        raise FlexcartError(f'--domain-id {domain_id} is in use on this machine (another graph, or a node '
+                            'started there): a run there would mix its messages with theirs; choose '
+                            'another, or leave --domain-id out to get a free one')
 
 
 def _start_live(args):

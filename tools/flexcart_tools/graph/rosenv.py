@@ -26,6 +26,19 @@ MARKER = 'FLEXCART_ENV'
 # An inherited ROS_AUTOMATIC_DISCOVERY_RANGE is overridden, because the default range sends
 # discovery packets out of the machine's network interface.
 DEFAULT_DISCOVERY_RANGE = 'LOCALHOST'
+# OFF is left out: its nodes discover no other node, not even on this host, so no graph could run.
+DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT')
+
+
+def bad_discovery_range() -> str | None:
+    """Why FLEXCART_DISCOVERY_RANGE (or --discovery-range) cannot be used, or None. rcl falls
+    back to LOCALHOST on a value it does not know, with a warning in each node's log only."""
+    value = os.environ.get('FLEXCART_DISCOVERY_RANGE')
+    if value is None or value in DISCOVERY_RANGES:
+        return None
+    why = ' (no node would discover another, not even on this host)' if value == 'OFF' else ''
+    return (f'discovery range {value[:40]!r} is not one of {", ".join(DISCOVERY_RANGES)}{why} '
+            '(FLEXCART_DISCOVERY_RANGE or --discovery-range)')
 
 
 # Fast DDS defaults for every flexcart process (environment() points FAST*_DEFAULT_PROFILES_FILE

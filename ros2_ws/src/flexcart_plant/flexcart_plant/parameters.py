@@ -69,7 +69,7 @@ def declare_plant_parameters(node) -> None:
                                 'rig parameters YAML (default: the installed config/rig.yaml)')
     file_params = load_params(params_file)
     n_carts = _declare(node, 'n_carts', file_params.n_carts, 'number of carts in the chain',
-                            ints=(1, 20))
+                            ints=(1, 100))     # as flexcart run --carts, simulate and ladder
     base = with_n_carts(file_params, n_carts)
     values = {}
     for name, value in base.as_dict().items():
@@ -121,6 +121,10 @@ def declare_plant_parameters(node) -> None:
         floats=(1e-4, 3600.0))
     node.duration = _declare(node, 'duration', 0.0, 'simulated run length (s); 0 = run forever',
                                   floats=(0.0, 1e7))
+    if 0 < node.duration and round(node.duration * node.rate) == 0:
+        # It rounded to 0 samples, which is "run forever".
+        raise NodeConfigError(f'parameter duration: must be 0 (run forever) or at least one plant period '
+                              f'({1 / node.rate:g} s), got {node.duration:g}')
     _declare_start_readers(node)
     node.republish_period = _declare(node, 
         'republish_period', 0.5, 'lockstep: re-publish an unanswered sample after this long (s wall)',
@@ -136,7 +140,8 @@ def declare_plant_parameters(node) -> None:
         raise NodeConfigError(f'parameter owner_timeout: must be >= command_timeout '
                               f'({node.command_timeout:g} s), got {node.owner_timeout:g}')
     declare_realtime_parameters(node, node.mode)
-    if node.mode == 'realtime' and node.get_parameter('use_sim_time').value:
-        raise NodeConfigError('parameter use_sim_time: must be false in realtime (the samples follow '
-                              'the wall clock; sim time is what the plant publishes in lockstep)')
+    if node.get_parameter('use_sim_time').value:
+        # In lockstep its watchdog timer would wait for the /clock only this plant publishes.
+        raise NodeConfigError('parameter use_sim_time: must be false (the plant owns the time: in lockstep '
+                              'it publishes /clock itself, in realtime the samples follow the wall clock)')
     refuse_unknown_parameters(node)
