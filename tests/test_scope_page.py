@@ -64,3 +64,28 @@ def test_the_scope_server_turns_nagle_off_on_its_websockets_before_the_page_open
     websockets_without_nagle()                   # once: not wrapped twice
     assert WSHandler.open.without_nagle
     assert not getattr(WSHandler.open.__closure__[0].cell_contents, 'without_nagle', False)
+
+
+def test_a_window_a_page_sends_is_checked_and_stays_that_page_s():
+    """Any websocket client can set the window spinner's model: NaN made every later update of the
+    page fail ("cannot convert float NaN to integer"), and the window was the scope's, shared by
+    every page, so one tab at 1 s emptied the notes of a tab at 10 s."""
+    data = ScopeData(period=0.01)
+    node = QueuedSamples(data)
+    pages = [ScopePage(Document(), node, data, window=10.0, title='a'), ScopePage(Document(), node, data, window=10.0, title='b')]
+    for page in pages:
+        page.show()
+    spinner = pages[0].doc.get_model_by_name('window')
+    for bad in (float('nan'), float('inf'), -5.0):
+        spinner.value = bad
+        assert pages[0].state['window'] == (1.0 if bad == -5.0 else 10.0) and spinner.value == pages[0].state['window']
+        spinner.value = 10.0
+    node.queued = list(range(0, 31))
+    pages[0].update()                              # raised ValueError after the NaN
+    assert pages[0].pos_src.data['t'][-1] == 0.03
+    data.on_state(30, 1000.03, 5.0, 5.0, 0.1, False)          # a saturated sample at t = 0.03 s
+    node.queued = list(range(31, 2001))            # 2 s on
+    pages[1].doc.get_model_by_name('window').value = 1.0
+    for page in pages:
+        page.update()
+    assert [len(data.notes(p.state['window'])) for p in pages] == [1, 0]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -261,16 +262,38 @@ def monte_carlo_setup(args):
 
 # ------------------------------------------------------------------------------ the live scope page
 
-def check_scope_args(port: int, address: str, window: float) -> None:
-    """The page's port (free), address and window: of `flexcart scope` and `flexcart run --live`."""
-    from ..scope.server import WINDOW_RANGE, port_is_free
+def check_scope_args(port: int, address: str, window: float, port_flag: str = '--port') -> None:
+    """The page's port (free), address and window: of `flexcart scope` and `flexcart run --live`
+    (`port_flag`: the option that gives the port)."""
+    from ..scope.server import WINDOW_RANGE, listen_problem
     if not 1 <= port <= 65535:
-        raise FlexcartError(f'--port must be in 1..65535, got {port}')
+        raise FlexcartError(f'{port_flag} must be in 1..65535, got {port}')
+    if ':' in address:
+        # Bokeh's allowed origins and the printed URL are host:port, which an IPv6 address breaks.
+        raise FlexcartError(f'--address {address}: an IPv6 address is not served; give an IPv4 one (default 127.0.0.1)')
     lo, hi = WINDOW_RANGE
     if not lo <= window <= hi:
         raise FlexcartError(f'--window must be within [{lo:g}, {hi:g}] s, got {window:g}')
-    if not port_is_free(address, port):
-        raise FlexcartError(f'port {port} on {address} is in use (choose another with --port)')
+    problem = listen_problem(address, port)
+    if problem == 'in use':
+        raise FlexcartError(f'port {port} on {address} is in use (choose another with {port_flag})')
+    if problem:
+        raise FlexcartError(f'--address: {problem}')
+
+
+NAMESPACE = re.compile(r'(/[A-Za-z_][A-Za-z0-9_]*)+')
+
+
+def check_namespace(namespace: str) -> str:
+    """A ROS namespace ('' or '/a/b'; a leading '/' is added): names of letters, digits and '_',
+    not starting with a digit, joined by single '/'."""
+    if not namespace:
+        return ''
+    ns = namespace if namespace.startswith('/') else '/' + namespace
+    if not NAMESPACE.fullmatch(ns):
+        raise FlexcartError(f'--namespace {namespace[:60]!r} is not a ROS namespace (names of letters, digits and _, '
+                            'not starting with a digit, joined by single /)')
+    return ns
 
 
 # ------------------------------------------------------------------------------ output

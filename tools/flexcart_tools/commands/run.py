@@ -62,7 +62,9 @@ def _check_domain_free(domain_id) -> None:
     drove each other's plants and recorded each other's samples, both exit 0. (A run picks a free
     domain itself when none is given; run_graph, called from Python, lets a test share one.)"""
     from ..graph.launcher import domain_in_use
-    if domain_id is not None and 0 <= domain_id <= 232 and domain_in_use(domain_id):
+    if domain_id is not None and not 0 <= domain_id <= 232:
+        raise FlexcartError(f'--domain-id must be in 0..232, got {domain_id}')      # before --live's scope starts
+    if domain_id is not None and domain_in_use(domain_id):
         raise FlexcartError(f'--domain-id {domain_id} is in use on this machine (another graph, or a node '
                             'started there): a run there would mix its messages with theirs; choose '
                             'another, or leave --domain-id out to get a free one')
@@ -75,7 +77,7 @@ def _start_live(args):
     from pathlib import Path
     from ..graph.launcher import pick_domain_id
     from ..scope.server import LiveScope
-    common.check_scope_args(args.live, '127.0.0.1', 10.0)
+    common.check_scope_args(args.live, '127.0.0.1', 10.0, port_flag='--live PORT')
     if args.domain_id is None:
         args.domain_id = pick_domain_id()
     log = Path(tempfile.mkdtemp(prefix='flexcart-scope-')) / 'scope.log'

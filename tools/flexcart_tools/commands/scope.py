@@ -44,10 +44,8 @@ def run(args) -> int:
             raise FlexcartError(f'ROS_DOMAIN_ID={env!r} is not an integer; give --domain-id') from None
     if not 0 <= domain_id <= 232:
         raise FlexcartError(f'--domain-id must be in 0..232, got {domain_id}')
+    ns = common.check_namespace(args.namespace)
     common.check_scope_args(args.port, args.address, args.window)
-    ns = args.namespace
-    if ns and not ns.startswith('/'):
-        ns = '/' + ns
 
     def ready(url):
         print(f'flexcart scope: attached to ROS_DOMAIN_ID {domain_id}, namespace {ns or "/"}; open {url}',

@@ -351,13 +351,15 @@ class ScopeData:
         with self.lock:
             return self.step.info()
 
-    def notes(self) -> list[str]:
-        """Notes for what happened within the last `window` s of run time (saturation, current, stops)."""
+    def notes(self, window: float | None = None) -> list[str]:
+        """Notes for what happened within the last `window` s of run time (saturation, current,
+        stops); default: the scope's window. A page passes its own."""
+        window = self.window if window is None else window
         with self.lock:
             out = []
             for flag, text in NOTE_TEXT.items():
                 seen = self._flag_times[flag]
-                if seen > -math.inf and self.latest_t - seen <= self.window:
+                if seen > -math.inf and self.latest_t - seen <= window:
                     # Last seen to 0.1 s: the text changes only when it happens again.
                     out.append(text.format(v=self.limits.voltage_limit, i=self.limits.max_current)
                                + f' (last at t = {seen:.1f} s)')

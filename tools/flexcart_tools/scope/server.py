@@ -301,12 +301,18 @@ class ScopePage:
                       value=self.state['window'], name='window', width=100)
 
         def on_window(attr, old, new):
-            if new is None:
-                return
-            w = min(max(float(new), WINDOW_RANGE[0]), WINDOW_RANGE[1])
+            # What a page sends is untrusted (any websocket client can set the model): NaN made
+            # every later update of the page fail, and it was the shared window of every page.
+            w = self.state['window']
+            try:
+                if new is not None and math.isfinite(float(new)):
+                    w = min(max(float(new), WINDOW_RANGE[0]), WINDOW_RANGE[1])
+            except (TypeError, ValueError):
+                pass
+            if w != new:
+                win.value = w                   # the page shows the window in use
             self.state['window'] = w
             self.x_range.follow_interval = w
-            self.data.window = w
         win.on_change('value', on_window)
         return win
 
@@ -345,7 +351,7 @@ class ScopePage:
         rows = ''.join(f'<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>'
                        for k, v in format_step_info(data.step_info()))
         _put(texts['stepinfo'], f'<b>latest step (passive cart)</b><table>{rows}</table>')
-        _put(texts['notes'], '<br>'.join(html.escape(n) for n in data.notes()))
+        _put(texts['notes'], '<br>'.join(html.escape(n) for n in data.notes(self.state['window'])))
         ctl, seen, plant = self.node.snapshot()
         age = time.monotonic() - seen if seen is not None else None
         lag = time.time() - data.latest_wall if math.isfinite(data.latest_wall) else math.nan
@@ -448,14 +454,22 @@ def run_scope(*, domain_id: int, namespace: str = '', port: int = DEFAULT_PORT, 
 
 
 def port_is_free(address: str, port: int) -> bool:
+    return listen_problem(address, port) is None
+
+
+def listen_problem(address: str, port: int) -> str | None:
+    """Why the page could not listen on address:port ('in use', or the system's reason), or None."""
+    import errno
     import socket
     with socket.socket(socket.AF_INET6 if ':' in address else socket.AF_INET) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((address, port))
-        except OSError:
-            return False
-    return True
+        except socket.gaierror as exc:
+            return f'address {address!r} does not resolve ({exc.strerror})'
+        except OSError as exc:
+            return 'in use' if exc.errno == errno.EADDRINUSE else f'cannot listen on {address}: {exc.strerror}'
+    return None
 
 
 def main(argv=None) -> int:
