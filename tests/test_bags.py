@@ -637,3 +637,21 @@ def test_bag_info_prints_start_end_and_duration_to_the_nanosecond(tmp_path):
                           text=True, timeout=60).stdout
     assert '(1798178043.212434336)' in text and f'({(t0 + 49 * 10**6) // 10**9}.261434336)' in text, text
     assert 'Duration:          0.049000000s' in text, text
+
+
+def test_a_plant_killed_between_a_tick_s_encoder_messages_and_its_states_leaves_a_plausible_bag():
+    """The plant sends a controller tick's D encoder messages before their PlantStates: SIGKILLed
+    between the two, its bag had the encoder 2 samples ahead (1702 against 1700), and analyze
+    refused 2 of 5 such bags as implausible. One tick ahead is what the rig does; more is not."""
+    from flexcart_tools.analysis import implausible_reasons
+    from flexcart_tools.bags import RunData
+
+    def bag(encoder_last, state_last, controller_rate=500.0):
+        data = RunData.__new__(RunData)
+        data.meta = {'plant_rate': 1000.0, 'controller_rate': controller_rate}
+        data.encoder = {'sample': np.arange(encoder_last + 1), 'counts': np.zeros((encoder_last + 1, 2), np.int32)}
+        data.state = {'sample': np.arange(state_last + 1), 'stamp': np.arange(state_last + 1)}
+        return data
+    assert implausible_reasons(bag(1702, 1700)) == []
+    assert implausible_reasons(bag(1703, 1700)) == ['encoder sample numbers up to 1703, the plant reached 1700']
+    assert implausible_reasons(bag(1704, 1700, controller_rate=250.0)) == []

@@ -77,7 +77,10 @@ def implausible_reasons(data, travel: float = 0.814) -> list[str]:
                 reasons.append(f'encoder jumps {int(jump[i])} counts in {int(dk[i])} sample(s) at sample '
                                f'{int(enc["sample"][i + 1])} ({bad.size} such jumps; a cart moves at most '
                                f'{limit[i]:.0f} counts at {MAX_SPEED:g} m/s)')
-        if st is not None and st['sample'].size and enc['sample'][-1] > st['sample'][-1] + 1:
+        # A controller tick's encoder messages go out before their PlantStates: a plant killed
+        # between the two leaves the encoder up to one tick (D samples) ahead.
+        tick = max(1, int(round(rate / data.meta_float('controller_rate', 500.0))))
+        if st is not None and st['sample'].size and enc['sample'][-1] > st['sample'][-1] + tick:
             reasons.append(f'encoder sample numbers up to {int(enc["sample"][-1])}, the plant reached '
                            f'{int(st["sample"][-1])}')
     if st is not None and st['sample'].size > 1 and np.any(np.diff(st['stamp']) < 0):
