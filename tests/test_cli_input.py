@@ -42,6 +42,13 @@ def flexcart(*args, timeout=120):
     (['run', '--kp', '40', '--kd', '1.8', '--duration', '0.0001'], '--duration must be at least one controller period'),
     # OFF: no node finds another, the run hung 120 s and blamed the plant; 'subnet': rcl's fallback.
     (['--discovery-range', 'OFF', 'run', '--kp', '40', '--kd', '1.8', '--duration', '1'], "discovery range 'OFF'"),
+    # distributed's Client raised, then its half-built object's __del__ printed a traceback after
+    # a 20 s wait; '' ran serially, also beside --workers.
+    (['scan', '--kp', '-50', '50', '5', '--kd', '-5', '5', '5', '--no-figures', '--out', '/tmp/never-written',
+      '--scheduler', 'garbage://x'], "--scheduler 'garbage://x' is not a scheduler address"),
+    (['robust', '--kp', '40', '--kd', '1.8', '--samples', '5', '--scheduler', 'tcp://127.0.0.1:abc'], 'not a scheduler address'),
+    (['robust', '--kp', '40', '--kd', '1.8', '--samples', '5', '--scheduler', ''], "--scheduler '' is not a scheduler address"),
+    (['robust', '--kp', '40', '--kd', '1.8', '--samples', '5', '--scheduler', '', '--workers', '2'], 'exclude each other'),
     (['run', '--kp', '40', '--kd', '1.8', '--plant-arg', 'use_sim_time:=true', '--duration', '0.5', '--json'],
      'use_sim_time: must be false'),
     (['design', '--kp', '30', '50', '3', '--kd', '1', '2', '3', '--samples', '2', '--out', '/sys/kernel'], '--out'),

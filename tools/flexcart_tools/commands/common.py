@@ -355,14 +355,28 @@ def add_backend_args(parser) -> None:
     g.add_argument('--no-progress', action='store_true', help='no progress bar on stderr (also quiet under --json)')
 
 
+SCHEDULER_ADDRESS = re.compile(r'(?:tcp://)?(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.-]*):(\d{1,5})')
+
+
+def check_scheduler_address(address: str) -> str:
+    """tcp://HOST:PORT or HOST:PORT, refused in one line otherwise. distributed's Client raised
+    on a malformed one, and its half-built object's __del__ then waited 20 s to close and printed
+    a traceback."""
+    m = SCHEDULER_ADDRESS.fullmatch(address)
+    if not m or not 1 <= int(m.group(2)) <= 65535:
+        raise FlexcartError(f'--scheduler {address[:80]!r} is not a scheduler address: give tcp://HOST:PORT '
+                            '(the `dask scheduler` prints it)')
+    return address
+
+
 def backend_from_args(args):
     """SerialBackend, or a DaskBackend from --workers N / --scheduler ADDRESS."""
     workers = getattr(args, 'workers', None)
     scheduler = getattr(args, 'scheduler', None)
-    if workers is not None and scheduler:
+    if workers is not None and scheduler is not None:
         raise FlexcartError('--workers (a local cluster) and --scheduler (an existing one) exclude each other')
-    if scheduler:
-        return cluster.DaskBackend.connect(scheduler)
+    if scheduler is not None:
+        return cluster.DaskBackend.connect(check_scheduler_address(scheduler))
     if workers is None or workers == 0:
         return cluster.SerialBackend()
     if workers < 0 or workers > 512:
