@@ -262,3 +262,25 @@ def test_progress_reports_done_total_rate_and_time_left():
     q = Progress(5, 'mc', enabled=False, stream=quiet, delay=0.0)
     q.update(5)
     assert quiet.getvalue() == ''
+
+
+def test_a_scheduler_lost_mid_run_is_a_one_line_error_not_an_internal_one():
+    """A killed scheduler ended `robust --scheduler` in "internal error: ClosedClientError" (or
+    FutureCancelledError ... scheduler-connection-lost, an asyncio.CancelledError, not an
+    Exception) after distributed.client's own ERROR traceback. A task's own error still raises."""
+    from distributed.client import ClosedClientError, FutureCancelledError
+    from flexcart_core.errors import FlexcartError
+
+    class LostClient:
+        def __init__(self, exc):
+            self.exc = exc
+
+        def map(self, *args, **kwargs):
+            raise self.exc
+
+    for exc in (ClosedClientError("Client is closed. Can't send update-graph message."),
+                FutureCancelledError('robust_block-1', reason='scheduler-connection-lost')):
+        with pytest.raises(FlexcartError, match=r'^the Dask cluster was lost mid-run \('):
+            DaskBackend(LostClient(exc)).map(abs, [(1,), (2,)])
+    with pytest.raises(ZeroDivisionError):
+        DaskBackend(LostClient(ZeroDivisionError('a task'))).map(abs, [(1,)])

@@ -320,9 +320,10 @@ class DaskBackend:
                 timeout = float(os.environ.get('FLEXCART_SCHEDULER_TIMEOUT', CONNECT_TIMEOUT_S))
             except ValueError:
                 timeout = CONNECT_TIMEOUT_S
+        from distributed import Client
+        # After the import: distributed configures its loggers when it is imported.
         for name in ('distributed.client', 'distributed.comm', 'distributed.core'):
             logging.getLogger(name).setLevel(logging.CRITICAL)
-        from distributed import Client
         try:
             client = Client(address, timeout=f'{timeout}s', set_as_default=False)
         except Exception as exc:     # OSError/TimeoutError (unreachable), ValueError (malformed)
@@ -351,11 +352,13 @@ class DaskBackend:
                 return scattered[id(arg)][1]
             return arg
 
-        tasks = [tuple(ship(a) for a in args) for args in tasks]
-        futures = self.client.map(fn, *zip(*tasks), pure=False) if tasks else []
-        index = {id(f): i for i, f in enumerate(futures)}
-        out: list = [None] * len(futures)
+        futures: list = []
+        out: list = []
         try:
+            tasks = [tuple(ship(a) for a in args) for args in tasks]
+            futures = self.client.map(fn, *zip(*tasks), pure=False) if tasks else []
+            index = {id(f): i for i, f in enumerate(futures)}
+            out = [None] * len(futures)
             for fut in _completed(self.client, futures):
                 i = index[id(fut)]
                 try:
@@ -368,6 +371,12 @@ class DaskBackend:
                     progress.update()
                 if on_result is not None:
                     on_result(i, out[i])
+        except BaseException as exc:          # FutureCancelledError is an asyncio.CancelledError
+            if not _lost_cluster(exc):
+                raise
+            from .errors import FlexcartError
+            raise FlexcartError(f'the Dask cluster was lost mid-run ({type(exc).__name__}: '
+                                f'{str(exc).splitlines()[0] if str(exc) else "no detail"})') from None
         finally:
             for f in futures:
                 f.release()
@@ -392,6 +401,19 @@ class DaskBackend:
 
 def _identity(x):
     return x
+
+
+def _lost_cluster(exc: BaseException) -> bool:
+    """The scheduler went away (killed, its host down): the client closed, futures cancelled with
+    'scheduler-connection-lost', a comm closed. A task's own exception is not one of them."""
+    import asyncio
+    from distributed.client import FutureCancelledError
+    from distributed.comm.core import CommClosedError
+    try:
+        from distributed.client import ClosedClientError   # not in every distributed
+    except ImportError:
+        ClosedClientError = CommClosedError
+    return isinstance(exc, (FutureCancelledError, CommClosedError, ClosedClientError, asyncio.CancelledError))
 
 
 def _completed(client, futures):
