@@ -284,3 +284,35 @@ def test_a_scheduler_lost_mid_run_is_a_one_line_error_not_an_internal_one():
             DaskBackend(LostClient(exc)).map(abs, [(1,), (2,)])
     with pytest.raises(ZeroDivisionError):
         DaskBackend(LostClient(ZeroDivisionError('a task'))).map(abs, [(1,)])
+
+
+def test_ctrl_c_of_a_local_cluster_run_is_one_line_and_leaves_no_process():
+    """The terminal sends Ctrl-C to the whole process group: every worker printed a
+    KeyboardInterrupt traceback (69 lines) before `flexcart: interrupted`. The workers now start
+    with SIGINT ignored; the flexcart process alone takes it and closes the cluster."""
+    psutil = pytest.importorskip('psutil')
+    err_path = Path(os.environ.get('TMPDIR', '/tmp')) / f'flexcart-ctrlc-{os.getpid()}.err'
+    with open(err_path, 'w') as err:
+        proc = subprocess.Popen([str(Path(__file__).resolve().parents[1] / 'tools' / 'flexcart'), 'robust', '--kp', '40',
+                                 '--kd', '1.8', '--samples', '100000', '--workers', '2'],
+                                stdout=subprocess.DEVNULL, stderr=err, start_new_session=True,
+                                env=dict(os.environ, FLEXCART_PROGRESS_DELAY='0'),
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.monotonic() + 120
+        while 'tasks' not in err_path.read_text() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)                           # the cluster is up and working
+        assert proc.poll() is None, err_path.read_text()
+        family = [psutil.Process(proc.pid)] + psutil.Process(proc.pid).children(recursive=True)
+        assert len(family) >= 3                       # flexcart and its two workers at least
+        os.killpg(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=60) == 130
+        text = err_path.read_text()
+        assert 'Traceback' not in text and 'KeyboardInterrupt' not in text, text[-3000:]
+        assert text.rstrip().splitlines()[-1] == 'flexcart: interrupted'
+        _, alive = psutil.wait_procs(family[1:], timeout=10)
+        assert not alive, alive
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        err_path.unlink(missing_ok=True)

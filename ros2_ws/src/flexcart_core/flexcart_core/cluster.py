@@ -288,21 +288,34 @@ class DaskBackend:
     def local(cls, n_workers: int, **cluster_kwargs) -> 'DaskBackend':
         """A LocalCluster of n_workers processes with one thread each, all on 127.0.0.1."""
         import logging
-
-        from distributed import Client, LocalCluster
-        kw = dict(n_workers=int(n_workers), threads_per_worker=1, processes=True, host='127.0.0.1',
-                  scheduler_port=0, dashboard_address='127.0.0.1:0', silence_logs=logging.ERROR)
-        kw.update(cluster_kwargs)
-        import dask
-        with dask.config.set(LOCAL_CLUSTER_CONFIG):
-            cluster = LocalCluster(**kw)
+        import signal
+        import threading
+        # SIGINT ignored while the cluster spawns its workers: they inherit it ignored (across
+        # exec), and then neither Python nor asyncio installs a KeyboardInterrupt handler in them.
+        # A Ctrl-C, which the terminal sends to the whole process group, so ends this process
+        # alone, which closes the cluster: each worker printed a KeyboardInterrupt traceback
+        # before. (A blocked mask does not carry: distributed's threads start with none.) The cost:
+        # a Ctrl-C during the cluster's start-up, a second or two, is not seen.
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
         try:
-            # Results come straight from the worker that holds them, not relayed by the scheduler
-            # (which runs in this process: a relay would handle every byte three times here).
-            client = Client(cluster, set_as_default=False, direct_to_workers=True)
-        except Exception:
-            cluster.close()
-            raise
+            import dask
+            from distributed import Client, LocalCluster
+            kw = dict(n_workers=int(n_workers), threads_per_worker=1, processes=True, host='127.0.0.1',
+                      scheduler_port=0, dashboard_address='127.0.0.1:0', silence_logs=logging.ERROR)
+            kw.update(cluster_kwargs)
+            with dask.config.set(LOCAL_CLUSTER_CONFIG):
+                cluster = LocalCluster(**kw)
+            try:
+                # Results come straight from the worker that holds them, not relayed by the scheduler
+                # (which runs in this process: a relay would handle every byte three times here).
+                client = Client(cluster, set_as_default=False, direct_to_workers=True)
+            except Exception:
+                cluster.close()
+                raise
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
         return cls(client, cluster)
 
     @classmethod
