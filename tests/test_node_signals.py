@@ -113,3 +113,23 @@ def test_a_child_that_ignores_sigint_and_sigterm_leaves_its_stacks_in_its_log(tm
     assert 'Fatal Python error: Aborted' in log and 'in stuck_in_teardown' in log, log
     said = child.how_it_ended(code)
     assert 'did not stop on SIGINT or SIGTERM' in said and str(tmp_path / 'hung.log') in said, said
+
+
+def test_a_node_that_hangs_at_the_end_of_a_run_is_reported_hung_by_the_run(tmp_path, monkeypatch):
+    """The run's own message for a controller or recorder that had to be aborted at its stop: it
+    said "controller failed: killed by SIGKILL" for a controller stopped with SIGSTOP mid-run,
+    not that it hung and where its stacks are."""
+    from flexcart_tools.graph import launcher, processes
+    monkeypatch.setattr(processes, 'STOP_TIMEOUTS', (0.3, 0.3))
+    child = processes.NodeProcess('controller', [sys.executable, '-X', 'faulthandler', '-c', HUNG_CHILD],
+                                  env=dict(os.environ), log_dir=tmp_path)
+    t0 = time.monotonic()
+    while 'up' not in (tmp_path / 'controller.log').read_text():
+        assert time.monotonic() - t0 < 30, 'the child never started'
+        time.sleep(0.01)
+    run = launcher._GraphRun('lockstep', 1.0, 0, tmp_path, None, '', {}, False, 60.0, time.monotonic())
+    run.procs['controller'] = child
+    run.codes['controller'] = child.stop()
+    result = run._result(time.monotonic())
+    assert result.failed == 'controller'
+    assert 'did not stop on SIGINT or SIGTERM (hung)' in result.message and 'controller.log' in result.message, result.message

@@ -436,7 +436,8 @@ class _GraphRun:
             for name in ('controller', 'recorder'):
                 if self.codes.get(name, 0) != 0:
                     self.failed = name
-                    self.message = describe_exit(self.codes[name], self.procs[name].last_line())
+                    # how_it_ended: a node that had to be aborted is named hung, with its stacks
+                    self.message = self.procs[name].how_it_ended(self.codes[name])
                     break
         if self.fault and self.bag_path is not None and self.bag_path.is_dir():
             write_fault(self.bag_path, dict(self.fault, mode=self.mode))
