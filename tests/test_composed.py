@@ -232,6 +232,31 @@ def test_ctrl_c_mid_run_leaves_a_complete_readable_bag(tmp_path):
     assert np.array_equal(data.command['voltage'], sim.command[ticks])
 
 
+def test_ctrl_c_during_the_composed_start_up_still_closes_the_bag(tmp_path):
+    """Stopped while its nodes were being created, the composed process returned without closing
+    the recorder: a 58-byte MCAP file without an index, "recording: incomplete" (3 of 3 runs)."""
+    from flexcart_tools.bags import read_metadata
+    bag = tmp_path / 'early'
+    proc = subprocess.Popen([str(ROOT / 'tools' / 'flexcart'), 'run', '--composed', '--kp', str(KP), '--kd', str(KD),
+                             '--duration', '300', '--bag', str(bag)],
+                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_as_a_terminal_job)
+    try:
+        t0 = time.monotonic()
+        while not list(bag.glob('*.mcap')) and proc.poll() is None and time.monotonic() - t0 < 120:
+            time.sleep(0.005)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    meta = read_metadata(bag)
+    assert meta['custom_data']['recording'] == 'complete', meta
+
+
 def test_composed_realtime_is_refused_in_one_line():
     proc = subprocess.run([str(ROOT / 'tools' / 'flexcart'), 'run', '--composed', '--mode', 'realtime',
                            '--kp', str(KP), '--kd', str(KD)], capture_output=True, text=True, timeout=120, env=_env())

@@ -189,7 +189,8 @@ class ComposedGraph:
         executor, self.executor = self.executor, None
         if executor is not None:
             for node in (self.controller, self.plant, self.driver):
-                executor.remove_node(node)
+                if node is not None:          # a stop during _create leaves some uncreated
+                    executor.remove_node(node)
             executor.shutdown()
         for name in ('controller', 'plant', 'driver'):
             node = getattr(self, name)
@@ -224,7 +225,9 @@ class ComposedGraph:
             try:
                 self._create()
                 if self.stop:
-                    return 0
+                    # Stopped during the start-up: what the recorder has is still closed into a
+                    # bag (it was left a file of 58 bytes without an index).
+                    return self._end()
                 raised = None
                 try:
                     self._spin()
