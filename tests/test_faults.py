@@ -372,3 +372,42 @@ def test_realtime_nodes_stop_cleanly_on_sigint_mid_run():
             out = ''.join(lines[name])
             assert any(up[name] in ln for ln in lines[name]), f'{name}, round {round_}: never up:\n{out[-2000:]}'
             assert proc.returncode == 0 and 'Traceback' not in out, f'{name}, round {round_}:\n{out[-4000:]}'
+
+
+def test_a_ctrl_c_during_the_safe_stop_of_a_dead_controller_keeps_the_fault_record(tmp_path):
+    """The controller SIGKILLed mid-run, then Ctrl-C while the plant and the recorder run on
+    (the safe-stop window, 5 s in lockstep): the run said only "flexcart: interrupted", and the
+    bag had no flexcart_fault.yaml, so analyze printed no FAULT line."""
+    import psutil
+    import yaml
+    bag = tmp_path / 'bag'
+    env = {k: v for k, v in os.environ.items() if k != '_ROS_WHEELS_BOOTSTRAP_COMPLETE'}
+    proc = subprocess.Popen([str(Path(__file__).resolve().parents[1] / 'tools' / 'flexcart'), 'run', '--kp', '20',
+                             '--kd', '1', '--duration', '300', '--bag', str(bag)],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        controller, t0 = None, time.monotonic()
+        while controller is None and proc.poll() is None and time.monotonic() - t0 < 120:
+            time.sleep(0.1)
+            try:      # the run is under way: the recorder's last flush has encoder messages
+                info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+                running = any(t['topic_metadata']['name'] == '/encoder' and t['message_count'] > 500
+                              for t in info.get('topics_with_message_count') or ())
+            except (OSError, yaml.YAMLError, KeyError, TypeError):
+                running = False
+            kids = psutil.Process(proc.pid).children(recursive=True) if running else []
+            controller = next((p for p in kids if 'pd_controller' in ' '.join(p.cmdline())), None)
+        assert controller is not None, proc.communicate()
+        controller.kill()
+        time.sleep(1.0)                                 # within the 5 s window
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert 'before the stop, the controller had failed: killed by SIGKILL' in err, err
+    fault = yaml.safe_load((bag / 'flexcart_fault.yaml').read_text())
+    assert fault['node'] == 'controller' and fault['how'] == 'killed by SIGKILL', fault

@@ -274,6 +274,7 @@ class _GraphRun:
         if self.progress:
             print(f'flexcart run: {self.mode}, ROS_DOMAIN_ID={self.domain_id}, logs in {self.log_dir}',
                   file=sys.stderr)
+        stopped = False
         try:
             gate_w = self._start(argvs, envs, wrappers)
             try:
@@ -284,12 +285,26 @@ class _GraphRun:
             self._follow()
         except _Abort:
             pass
+        except BaseException:     # Ctrl-C, SIGTERM: _result is never reached
+            stopped = True
+            raise
         finally:
             if self.printed:
                 print(file=sys.stderr)
             with stops_held():
                 self._stop_all()
+            if stopped:
+                # A node that had died before the stop (during its safe stop, say) still leaves
+                # its record beside the bag, and a word on the terminal.
+                self._write_fault()
+                if self.fault:
+                    print(f'flexcart run: before the stop, the {self.fault.get("node")} had failed: '
+                          f'{self.fault.get("how")}', file=sys.stderr)
         return self._result(time.monotonic())
+
+    def _write_fault(self) -> None:
+        if self.fault and self.bag_path is not None and self.bag_path.is_dir():
+            write_fault(self.bag_path, dict(self.fault, mode=self.mode))
 
     def _start(self, argvs: dict, envs: dict, wrappers: dict) -> int:
         """Start every process (the plant with its start gate closed); the gate's write end."""
@@ -439,8 +454,7 @@ class _GraphRun:
                     # how_it_ended: a node that had to be aborted is named hung, with its stacks
                     self.message = self.procs[name].how_it_ended(self.codes[name])
                     break
-        if self.fault and self.bag_path is not None and self.bag_path.is_dir():
-            write_fault(self.bag_path, dict(self.fault, mode=self.mode))
+        self._write_fault()
         watch = self.watch
         result = RunResult(self.bag_path, self.codes, self.domain_id, self.mode, self.duration, self.sim_time,
                            self.wall_time, self.log_dir, self.failed, self.message,
