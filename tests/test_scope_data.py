@@ -213,3 +213,19 @@ def test_a_new_plant_run_resets_the_scope():
     assert data.resets == 0
     feed(data, 0, 10, lambda k: 0)
     assert data.resets == 1 and data.step_info()['t0'] == 0.0 and data.step_info()['samples'] == 10
+
+
+def test_a_new_run_whose_first_samples_were_lost_still_resets_the_scope():
+    """Samples come best effort: a scope left running across two runs that missed the new run's
+    sample 0 kept the old run's traces and dropped the new run's samples as out of order until
+    they passed the old run's end (seen: "run time 18.00 s" 6 s into a run)."""
+    data = ScopeData()
+    data.set_setpoint(0.01)
+    feed(data, 0, 4000, lambda k: 10)
+    feed(data, 3, 13, lambda k: 0)                  # samples 0-2 of the new run lost
+    assert data.resets == 1 and data.latest_t == 0.012
+    info = data.step_info()
+    assert info['t0'] == 0.0 and info['samples'] == 10     # the run's own step, from t = 0
+    feed(data, 13, 14, lambda k: 0)
+    feed(data, 13, 14, lambda k: 0)                 # a re-published latest sample is no new run
+    assert data.resets == 1

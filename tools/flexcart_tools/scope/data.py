@@ -35,6 +35,7 @@ SETTLED_HOLD = 1.0        # s inside the band after SettlingTime before a step c
 BACKFILL = 2.0            # s of full-rate samples kept to start a step that is learnt late
 MAX_STEP_SAMPLES = 600_000   # 10 min at 1 kHz; later samples of one step are not added
 HISTORY = 60.0            # s of decimated points kept for the pages (the longest window)
+RUN_START_GRACE = 0.05    # s: a run first heard this early still gets its own step from t = 0
 
 
 class Decimator:
@@ -195,8 +196,11 @@ class ScopeData:
 
     # ------------------------------------------------------------------ feeding
     def _check_restart(self, sample: int) -> None:
-        # Sample 0 again after later samples: a new plant run; forget the old one.
-        if sample == 0 and self.first_sample is not None and self.latest_t > 0:
+        # A sample before the latest: a new plant run; forget the old one. Not only sample 0
+        # again: it comes best effort, and a scope left running across runs that missed it took
+        # the new run's samples for stale ones until it passed the old run's end. (A lockstep
+        # plant re-publishes its latest sample, never an earlier one.)
+        if self.first_sample is not None and sample / self.plant_rate < self.latest_t:
             self.pos_dec.reset()
             self.el_dec.reset()
             self.step = LiveStep()
@@ -220,7 +224,7 @@ class ScopeData:
             active, passive = counts[0] * res, counts[-1] * res
             if self.first_sample is None:
                 self.first_sample = sample
-                if sample == 0 and math.isfinite(self.setpoint):
+                if sample / self.plant_rate <= RUN_START_GRACE and math.isfinite(self.setpoint):
                     # The run's own step: from the start-up position to the setpoint, at t = 0.
                     self.step.start(0.0, 0.0, self.setpoint)
                     self._changes.append((0.0, self.setpoint))
