@@ -49,6 +49,9 @@ def flexcart(*args, timeout=120):
     (['robust', '--kp', '40', '--kd', '1.8', '--samples', '5', '--scheduler', 'tcp://127.0.0.1:abc'], 'not a scheduler address'),
     (['robust', '--kp', '40', '--kd', '1.8', '--samples', '5', '--scheduler', ''], "--scheduler '' is not a scheduler address"),
     (['robust', '--kp', '40', '--kd', '1.8', '--samples', '5', '--scheduler', '', '--workers', '2'], 'exclude each other'),
+    # The recorder failed with a PermissionError traceback in its log, after every node had started.
+    (['run', '--kp', '40', '--kd', '1.8', '--duration', '0.2', '--bag', '/sys/flexcart-bag', '--json'],
+     'cannot create the bag in /sys'),
     (['run', '--kp', '40', '--kd', '1.8', '--plant-arg', 'use_sim_time:=true', '--duration', '0.5', '--json'],
      'use_sim_time: must be false'),
     (['design', '--kp', '30', '50', '3', '--kd', '1', '2', '3', '--samples', '2', '--out', '/sys/kernel'], '--out'),

@@ -136,6 +136,10 @@ def _check_arguments(numbers: dict, duration, storage, mode, domain_id, params_f
             raise FlexcartError(f'bag {bag_path} exists already; choose a new directory')
         if not bag_path.parent.is_dir():
             raise FlexcartError(f'directory {bag_path.parent} for the bag does not exist')
+        try:      # a folder can be made there (/sys takes none, even from root): before any node starts
+            os.rmdir(tempfile.mkdtemp(dir=bag_path.parent, prefix='.flexcart-bag-check-'))
+        except OSError as exc:
+            raise FlexcartError(f'cannot create the bag in {bag_path.parent}: {exc.strerror}') from None
     return bag_path
 
 
