@@ -25,6 +25,8 @@ from flexcart_core.simulate import simulate
 from flexcart_tools.bags import load_run
 from flexcart_tools.graph.launcher import run_graph
 
+from interrupt import ctrl_c_when
+
 ROOT = Path(__file__).resolve().parents[1]
 KP, KD, STEP = 40.0, 1.8, 0.01
 DURATION = 3.0
@@ -198,17 +200,7 @@ def test_ctrl_c_mid_run_leaves_a_complete_readable_bag(tmp_path):
                              '--setpoint', str(STEP), '--duration', str(duration), '--bag', str(bag)],
                             env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_as_a_terminal_job)
-    try:
-        t0 = time.monotonic()
-        while _encoder_count(bag) < 1000 and proc.poll() is None and time.monotonic() - t0 < 120:
-            time.sleep(0.05)
-        assert proc.poll() is None, proc.communicate()
-        proc.send_signal(signal.SIGINT)             # what Ctrl-C in the terminal sends the CLI
-        out, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    out, err = ctrl_c_when(proc, lambda: _encoder_count(bag) >= 1000)
     assert proc.returncode == 130, err
     assert 'Traceback' not in err and err.strip().splitlines()[-1] == 'flexcart: interrupted', err
     data = load_run(bag)
@@ -241,17 +233,7 @@ def test_ctrl_c_during_the_composed_start_up_still_closes_the_bag(tmp_path):
                              '--duration', '300', '--bag', str(bag)],
                             env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_as_a_terminal_job)
-    try:
-        t0 = time.monotonic()
-        while not list(bag.glob('*.mcap')) and proc.poll() is None and time.monotonic() - t0 < 120:
-            time.sleep(0.005)
-        assert proc.poll() is None, proc.communicate()
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    out, err = ctrl_c_when(proc, lambda: list(bag.glob('*.mcap')))     # while its nodes are created
     assert proc.returncode == 130, err
     meta = read_metadata(bag)
     assert meta['custom_data']['recording'] == 'complete', meta

@@ -26,6 +26,8 @@ from flexcart_tools.analysis import analyze_run
 from flexcart_tools.graph.launcher import CONTROLLER_EXE, PLANT_EXE, fastdds_profiles_file, pick_domain_id, run_graph
 from flexcart_tools.graph.processes import popen_holding_stop_signals
 
+from interrupt import ctrl_c_when
+
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 TRAVEL_HALF = 0.814 / 2
 
@@ -386,27 +388,24 @@ def test_a_ctrl_c_during_the_safe_stop_of_a_dead_controller_keeps_the_fault_reco
                              '--kd', '1', '--duration', '300', '--bag', str(bag)],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    try:
-        controller, t0 = None, time.monotonic()
-        while controller is None and proc.poll() is None and time.monotonic() - t0 < 120:
-            time.sleep(0.1)
-            try:      # the run is under way: the recorder's last flush has encoder messages
-                info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
-                running = any(t['topic_metadata']['name'] == '/encoder' and t['message_count'] > 500
-                              for t in info.get('topics_with_message_count') or ())
-            except (OSError, yaml.YAMLError, KeyError, TypeError):
-                running = False
-            kids = psutil.Process(proc.pid).children(recursive=True) if running else []
-            controller = next((p for p in kids if 'pd_controller' in ' '.join(p.cmdline())), None)
-        assert controller is not None, proc.communicate()
+
+    def controller_killed_mid_run():
+        # the run is under way (the recorder's last flush has encoder messages): kill the
+        # controller, and Ctrl-C 1 s later, within the 5 s window
+        try:
+            info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+            running = any(t['topic_metadata']['name'] == '/encoder' and t['message_count'] > 500
+                          for t in info.get('topics_with_message_count') or ())
+        except (OSError, yaml.YAMLError, KeyError, TypeError):
+            return False
+        controller = next((p for p in psutil.Process(proc.pid).children(recursive=True)
+                           if 'pd_controller' in ' '.join(p.cmdline())), None) if running else None
+        if controller is None:
+            return False
         controller.kill()
-        time.sleep(1.0)                                 # within the 5 s window
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        time.sleep(1.0)
+        return True
+    out, err = ctrl_c_when(proc, controller_killed_mid_run)
     assert proc.returncode == 130, err
     assert 'before the stop, the controller had failed: killed by SIGKILL' in err, err
     fault = yaml.safe_load((bag / 'flexcart_fault.yaml').read_text())

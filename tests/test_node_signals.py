@@ -94,19 +94,25 @@ stuck_in_teardown()
 '''
 
 
+def _hung_child(name, tmp_path, monkeypatch):
+    """HUNG_CHILD as node `name`, up; stops escalate after 0.3 s each."""
+    from flexcart_tools.graph import processes
+    monkeypatch.setattr(processes, 'STOP_TIMEOUTS', (0.3, 0.3))
+    child = processes.NodeProcess(name, [sys.executable, '-X', 'faulthandler', '-c', HUNG_CHILD],
+                                  env=dict(os.environ), log_dir=tmp_path)
+    t0 = time.monotonic()
+    while 'up' not in (tmp_path / f'{name}.log').read_text():
+        assert time.monotonic() - t0 < 30, 'the child never started'
+        time.sleep(0.01)
+    return child
+
+
 def test_a_child_that_ignores_sigint_and_sigterm_leaves_its_stacks_in_its_log(tmp_path, monkeypatch):
     """processes.NodeProcess.stop(): SIGINT, SIGTERM, then SIGABRT, which faulthandler (on in every
     child) answers with each thread's Python stack in the child's log, then SIGKILL if needed.
     (A stop that went straight to SIGKILL left nothing to say where a node hung; fresh-clone
     `make test` s9a: "controller: killed by SIGKILL" after 8 s, its log silent.)"""
-    from flexcart_tools.graph import processes
-    monkeypatch.setattr(processes, 'STOP_TIMEOUTS', (0.3, 0.3))
-    child = processes.NodeProcess('hung', [sys.executable, '-X', 'faulthandler', '-c', HUNG_CHILD],
-                                  env=dict(os.environ), log_dir=tmp_path)
-    t0 = time.monotonic()
-    while 'up' not in (tmp_path / 'hung.log').read_text():
-        assert time.monotonic() - t0 < 30, 'the child never started'
-        time.sleep(0.01)
+    child = _hung_child('hung', tmp_path, monkeypatch)
     code = child.stop()
     log = (tmp_path / 'hung.log').read_text()
     assert code == -signal.SIGABRT, log
@@ -119,14 +125,8 @@ def test_a_node_that_hangs_at_the_end_of_a_run_is_reported_hung_by_the_run(tmp_p
     """The run's own message for a controller or recorder that had to be aborted at its stop: it
     said "controller failed: killed by SIGKILL" for a controller stopped with SIGSTOP mid-run,
     not that it hung and where its stacks are."""
-    from flexcart_tools.graph import launcher, processes
-    monkeypatch.setattr(processes, 'STOP_TIMEOUTS', (0.3, 0.3))
-    child = processes.NodeProcess('controller', [sys.executable, '-X', 'faulthandler', '-c', HUNG_CHILD],
-                                  env=dict(os.environ), log_dir=tmp_path)
-    t0 = time.monotonic()
-    while 'up' not in (tmp_path / 'controller.log').read_text():
-        assert time.monotonic() - t0 < 30, 'the child never started'
-        time.sleep(0.01)
+    from flexcart_tools.graph import launcher
+    child = _hung_child('controller', tmp_path, monkeypatch)
     run = launcher._GraphRun('lockstep', 1.0, 0, tmp_path, None, '', {}, False, 60.0, time.monotonic())
     run.procs['controller'] = child
     run.codes['controller'] = child.stop()

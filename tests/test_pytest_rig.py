@@ -241,7 +241,7 @@ class Misbehaving(MyPController):
 def test_a_run_shorter_than_one_plant_period_is_refused_not_a_hang(flexcart_rig, seconds):
     # round(seconds * rate) = 0 samples meant "run forever" to the plant.
     flexcart_rig.add_node(MyPController(flexcart_rig.context, 20.0, 0.01))
-    with pytest.raises(RigError, match=r'run length .* is shorter than one plant period \(0\.001 s\)'):
+    with pytest.raises(RigError, match=r'plant: parameter duration: must be 0 \(run forever\) or at least one plant period \(0\.001 s\)'):
         flexcart_rig.run(seconds)
 
 

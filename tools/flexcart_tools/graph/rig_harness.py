@@ -365,11 +365,7 @@ class FlexcartRig:
         self.plant = plant
         rate = float(plant.get_parameter('rate').value)
         D = int(round(rate / float(plant.get_parameter('controller_rate').value)))
-        n_steps = int(round(seconds * rate))
-        if n_steps < 1:        # 0 samples is "no end" to the plant: the run never ended
-            plant.destroy_node()
-            self.plant = None
-            raise RigError(f'run length {seconds:g} s is shorter than one plant period ({1 / rate:g} s)')
+        n_steps = int(round(seconds * rate))     # >= 1: the plant refuses a duration under a period
         watch = Watch(D, n_steps)
         self._watch_box[0] = watch
         self._stop.clear()

@@ -48,6 +48,15 @@ def _declare(node, name, default, description, **kwargs):
     return declare_checked(node, name, default, description, **kwargs)
 
 
+def _declare_run_length(node) -> None:
+    node.duration = _declare(node, 'duration', 0.0, 'simulated run length (s); 0 = run forever',
+                             floats=(0.0, 1e7))
+    if 0 < node.duration and round(node.duration * node.rate) == 0:
+        # It rounded to 0 samples, which is "run forever".
+        raise NodeConfigError(f'parameter duration: must be 0 (run forever) or at least one plant period '
+                              f'({1 / node.rate:g} s), got {node.duration:g}')
+
+
 def _declare_start_readers(node) -> None:
     """The readers the plant waits for before its first sample."""
     node.wait_subscribers = _declare(node,
@@ -119,12 +128,7 @@ def declare_plant_parameters(node) -> None:
     node.command_timeout = _declare(node, 
         'command_timeout', 0.05, 'a command older than this drives the amplifier to 0 V (s)',
         floats=(1e-4, 3600.0))
-    node.duration = _declare(node, 'duration', 0.0, 'simulated run length (s); 0 = run forever',
-                                  floats=(0.0, 1e7))
-    if 0 < node.duration and round(node.duration * node.rate) == 0:
-        # It rounded to 0 samples, which is "run forever".
-        raise NodeConfigError(f'parameter duration: must be 0 (run forever) or at least one plant period '
-                              f'({1 / node.rate:g} s), got {node.duration:g}')
+    _declare_run_length(node)
     _declare_start_readers(node)
     node.republish_period = _declare(node, 
         'republish_period', 0.5, 'lockstep: re-publish an unanswered sample after this long (s wall)',
