@@ -79,3 +79,25 @@ def test_an_unstable_simulation_is_not_within_the_supply_or_the_current_limit():
     assert out['saturated'] is not False and out['over_current'] is not False, out
     text = flexcart('simulate', '--kp', '1e6', '--kd', '1.8').stdout
     assert 'within the supply' not in text and 'within the 1 A' not in text, text
+
+
+def test_the_cli_of_a_checkout_never_set_up_says_so_instead_of_re_executing_for_ever(tmp_path):
+    """`python -m flexcart_tools.cli` with PYTHONPATH at a checkout without its .venv re-executed
+    itself for ever, silent, at 100 % of a core (and out of reach of `timeout`, whose signal
+    each new image reset)."""
+    import shutil
+    import signal
+    shutil.copytree(ROOT / 'tools' / 'flexcart_tools', tmp_path / 'tools' / 'flexcart_tools',
+                    ignore=shutil.ignore_patterns('__pycache__'))
+    env = {k: v for k, v in os.environ.items() if k not in ('_ROS_WHEELS_BOOTSTRAP_COMPLETE', 'FLEXCART_ENV')}
+    env['PYTHONPATH'] = f'{tmp_path / "tools"}:{env.get("PYTHONPATH", "")}'
+    proc = subprocess.Popen([os.path.realpath(shutil.which('python3')), '-m', 'flexcart_tools.cli', 'model'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 2 and err.count('\n') == 1, err
+    assert err.startswith('flexcart: error: ') and f'the environment of {tmp_path}' in err, err

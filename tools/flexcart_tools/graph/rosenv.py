@@ -200,6 +200,7 @@ def environment(base: dict[str, str] | None = None, discovery_range: str | None 
                                             or DEFAULT_DISCOVERY_RANGE)
     env.pop('ROS_LOCALHOST_ONLY', None)  # deprecated; the range above says it
     env.pop(BOOTSTRAP_GUARD, None)
+    env.pop(REEXEC_GUARD, None)
     # The project's Fast DDS profile, unless the user points Fast DDS at one of their own.
     ours = str(ROOT / '.cache' / 'fastdds_profiles.xml')
     if env.get('FASTRTPS_DEFAULT_PROFILES_FILE', ours) in ('', ours):
@@ -224,11 +225,24 @@ def _shared_profiles_file() -> Path:
     return path
 
 
+REEXEC_GUARD = 'FLEXCART_REEXEC'
+
+
 def ensure_environment() -> None:
     """Re-exec this process once with the flexcart environment if it does not have it yet."""
     if os.environ.get(MARKER) == str(ROOT) and os.environ.get(BOOTSTRAP_GUARD):
+        os.environ.pop(REEXEC_GUARD, None)     # not for the children
         return
-    os.execve(sys.executable, sys.orig_argv, environment())
+    if os.environ.get(REEXEC_GUARD) == str(ROOT):
+        # Re-executed once and still without the ROS wheels' bootstrap: this Python is not the
+        # checkout's set-up venv. It re-executed itself for ever at 100 % of a core, silent
+        # (`python -m flexcart_tools.cli` with PYTHONPATH at a checkout never set up).
+        sys.stderr.write(f'flexcart: error: {sys.executable} does not get the environment of {ROOT}: '
+                         f'is it set up (make setup there), and is this its .venv\'s python?\n')
+        raise SystemExit(2)
+    env = environment()
+    env[REEXEC_GUARD] = str(ROOT)
+    os.execve(sys.executable, sys.orig_argv, env)
 
 
 def bootstrapped_ld_path(existing: str | None) -> str | None:
