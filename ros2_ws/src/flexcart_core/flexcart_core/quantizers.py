@@ -1,10 +1,10 @@
 """The rig's two quantizers: the D/A converter (volts -> code -> volts) and the cart encoders
-(position -> counts -> position).
+(position -> counts -> position). One definition each, used by the rig (also on its per-step fast
+path), the offline simulation and the nodes.
 
 A command is the voltage asked for at the motor (Va, the input of G1): the D/A is written
 v / amplifier_gain and the amplifier multiplies it back, as a QUARC model's amplifier-gain
-compensation block does before its HIL write. With the gain-1 cable nothing changes. One definition each, used by the rig (also on its per-step fast
-path), the offline simulation and the nodes.
+compensation block does before its HIL write. With the gain-1 cable nothing changes.
 
 D/A rounding: LSB = 2*dac_range / 2^dac_bits (20 V / 4096 = 4.8828125 mV on the Q4);
 code = round(v / LSB) (ties to even, numpy's rint), clipped to [-2^(bits-1), 2^(bits-1) - 1];

@@ -141,8 +141,9 @@ class Rig:
     a float for all or one per cart), within +-travel/2; encoder_noise: Gaussian std (counts);
     rng_seed: seed of the noise generator.
     The keyword-only switches take parts of the hardware out, for the ladder of fidelity
-    (`flexcart ladder`): dac_quantization=False applies the commanded volts unquantized, saturation=False drops the +-voltage_limit clamp (and the D/A range),
-    end_stops=False lets the carts run through the stops. The rig and the plant node use all.
+    (`flexcart ladder`): dac_quantization=False applies the commanded volts unquantized,
+    saturation=False drops the +-voltage_limit clamp (and the D/A range), end_stops=False lets
+    the carts run through the stops. The rig and the plant node use all.
     """
 
     def __init__(self, params: RigParams, dt: float = 0.001, initial_position=0.0,
