@@ -260,6 +260,13 @@ def monte_carlo_setup(args):
     return plant, parse_uncertainty(args.uncertainty, plant.params)
 
 
+# ------------------------------------------------------------------------------ ROS domains
+
+def check_domain_id(domain_id) -> None:
+    if domain_id is not None and not 0 <= domain_id <= 232:
+        raise FlexcartError(f'--domain-id must be in 0..232, got {domain_id}')
+
+
 # ------------------------------------------------------------------------------ the live scope page
 
 def check_scope_args(port: int, address: str, window: float, port_flag: str = '--port') -> None:

@@ -62,8 +62,7 @@ def _check_domain_free(domain_id) -> None:
     drove each other's plants and recorded each other's samples, both exit 0. (A run picks a free
     domain itself when none is given; run_graph, called from Python, lets a test share one.)"""
     from ..graph.launcher import domain_in_use
-    if domain_id is not None and not 0 <= domain_id <= 232:
-        raise FlexcartError(f'--domain-id must be in 0..232, got {domain_id}')      # before --live's scope starts
+    common.check_domain_id(domain_id)      # before --live's scope starts
     if domain_id is not None and domain_in_use(domain_id):
         raise FlexcartError(f'--domain-id {domain_id} is in use on this machine (another graph, or a node '
                             'started there): a run there would mix its messages with theirs; choose '

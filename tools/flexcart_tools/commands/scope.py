@@ -42,8 +42,7 @@ def run(args) -> int:
             domain_id = int(env) if env else 0
         except ValueError:
             raise FlexcartError(f'ROS_DOMAIN_ID={env!r} is not an integer; give --domain-id') from None
-    if not 0 <= domain_id <= 232:
-        raise FlexcartError(f'--domain-id must be in 0..232, got {domain_id}')
+    common.check_domain_id(domain_id)
     ns = common.check_namespace(args.namespace)
     common.check_scope_args(args.port, args.address, args.window)
 

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from flexcart_core.pd import controller_coefficients
+
 from ..plots.ladder import ladder_png
 from . import figures
 from .context import ReportContext, SectionSkipped
@@ -103,7 +105,9 @@ def ladder_data(ctx: ReportContext) -> dict:
             'rows': rows, 'not_run': not_run, 'remedy': LADDER_REMEDY, 'figures': figs}
 
 
+
 def initial_command_per_metre(kp: float, kd: float, tau: float, form: str) -> float:
-    """The PD's answer at the instant of a unit step on the error (its high-frequency gain, V/m):
-    Kp + Kd/tau for Kp + Kd s/(tau s + 1), Kd/tau for (Kp + Kd s)/(tau s + 1)."""
-    return kd / tau if form == 'filtered-pd' else kp + kd / tau
+    """The PD's answer at the instant of a unit step on the error (V/m): its high-frequency gain,
+    the ratio of the s coefficients of C(s) (Kp + Kd/tau, or Kd/tau for filtered-pd)."""
+    num, den = controller_coefficients(kp, kd, tau, form)
+    return float(num[0] / den[0])

@@ -420,12 +420,8 @@ def _lost_cluster(exc: BaseException) -> bool:
     """The scheduler went away (killed, its host down): the client closed, futures cancelled with
     'scheduler-connection-lost', a comm closed. A task's own exception is not one of them."""
     import asyncio
-    from distributed.client import FutureCancelledError
+    from distributed.client import ClosedClientError, FutureCancelledError
     from distributed.comm.core import CommClosedError
-    try:
-        from distributed.client import ClosedClientError   # not in every distributed
-    except ImportError:
-        ClosedClientError = CommClosedError
     return isinstance(exc, (FutureCancelledError, CommClosedError, ClosedClientError, asyncio.CancelledError))
 
 
